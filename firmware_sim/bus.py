@@ -65,6 +65,11 @@ DEFAULT_PORT = 29536
 DEFAULT_CHANNEL = "vcan0"
 #: How long frames for a client are held after its rawmode ``< ok >`` (see module doc).
 RAWMODE_GRACE_S = 0.02
+#: A client that has never sent a frame only listens (a trace, candump): its frames go out
+#: in batches at most this far apart, so a listener costs one write per batch instead of one
+#: per loop pass - a syscall on the simulator's critical path, and a wake-up of the listening
+#: process competing for the CPU with the loop. Frame lines carry their own timestamps.
+LISTENER_BATCH_S = 0.005
 #: A client whose unsent backlog exceeds this is too slow for the bus: it is dropped.
 MAX_BACKLOG_BYTES = 4 << 20
 #: A line longer than this without ``>`` is garbage.
@@ -184,6 +189,10 @@ class Reactor:
     def after_events(self, fn: Callable[[], None]) -> None:
         """Run ``fn`` at the end of every loop pass (the hub flushes its writes there)."""
         self._after.append(fn)
+
+    def remove_after(self, fn: Callable[[], None]) -> None:
+        if fn in self._after:
+            self._after.remove(fn)
 
     # waking / stopping
     def wakeup_fd(self) -> int:
@@ -731,6 +740,9 @@ class Hub:
                     self._dirty.add(c)
                     continue
                 self._write(c)
+                if not c.frames_in and c.state == "raw":
+                    c.hold_until = now + LISTENER_BATCH_S
+                    self._arm_hold_timer(c.hold_until)
         if self._unflushed:
             t = _now()
             for f in self._unflushed:

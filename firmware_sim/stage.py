@@ -24,6 +24,12 @@ Lockstep clock (``clock.mode: lockstep``)
     (within one cycle the RPDOs are serialised by arbitration, independent of the order they
     arrived in). Heartbeats still run on the wall clock (they never touch the plant) and the
     watchdog counts SYNCs only, so the same frames give identical samples on every run.
+    Look-ahead: once a SYNC's TPDOs are out, nothing the host sends in reply can act before
+    the earliest modelled RPDO end (TPDO bus time + host time + one RPDO). The plant is
+    stepped up to the last sub-step grid point before that while the host computes, instead
+    of after the next SYNC arrives: the same steps, off the critical path of the cycle. A
+    frame that acts at once (NMT, a fault) therefore acts at that horizon at the earliest -
+    where a host's reaction to the samples could land anyway.
 
 Between events the plant is stepped on its own sub-step grid (partial steps only to reach a
 grid point or an event), one sub-step at a time near a limit switch, so that the switch trips
@@ -37,7 +43,7 @@ import time
 from typing import Any
 
 from .bus import Attachment, Frame, Hub, Reactor
-from .bustime import BusTiming, CycleModel
+from .bustime import RPDO_BYTES, TPDO_BYTES, BusTiming, CycleModel
 from .config import SimConfig
 from .drive import DriveNode, DriveParams, State
 
@@ -192,6 +198,9 @@ class SimulatedStage:
         self._switch = [0, 0]
         self._cycle: _Cycle | None = None
         self._last_sync_seq = -1
+        self._lookahead_seq = -1
+        self._t_rpdo_us = self.timing.frame_time_s(RPDO_BYTES) * 1e6
+        self._t_tpdo_us = self.timing.frame_time_s(TPDO_BYTES) * 1e6
         self._sample_seq = -1
         self._samples: tuple[int, int] = (0, 0)
         self._tick = None
@@ -255,6 +264,8 @@ class SimulatedStage:
             self._tick = self.reactor.call_later(_TICK_S, self._on_tick)
             if self.spin:
                 self.reactor.on_spin = self._on_spin
+        else:
+            self.reactor.after_events(self._look_ahead)  # after the hub's flush
 
     def stop(self) -> None:
         for node in self.nodes:
@@ -263,6 +274,7 @@ class SimulatedStage:
             if t is not None:
                 t.cancel()
         self._tick = self._catch_up = None
+        self.reactor.remove_after(self._look_ahead)
         if self.reactor.on_spin == self._on_spin:
             self.reactor.on_spin = None
             self.reactor.spin_window(0.0, 0.0)
@@ -305,6 +317,22 @@ class SimulatedStage:
         now = self.wall_us(_perf())
         h = self._h_us
         target = now - now % h if h else now
+        if target > self._t_us:
+            self.advance_to(target)
+
+    def _look_ahead(self) -> None:
+        """Lockstep: step up to the causality horizon of the current cycle (module doc)."""
+        c = self._cycle
+        if c is None or c.sync_seq == self._lookahead_seq or not self.started:
+            return
+        self._lookahead_seq = c.sync_seq
+        n = len(c.tpdos)
+        horizon = c.t_sample_us + n * self._t_tpdo_us + (self.host_time_s * 1e6 if n else 0.0) \
+            + self._t_rpdo_us
+        h = self._h_us
+        target = int(horizon) - int(horizon) % h if h else int(horizon)
+        # floor, and one us of margin for the model's float rounding of the end time
+        target = min(target, int(math.floor(horizon)) - 1)
         if target > self._t_us:
             self.advance_to(target)
 
