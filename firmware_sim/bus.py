@@ -157,6 +157,7 @@ class Reactor:
         self._timers: list[tuple[float, int, _Timer]] = []
         self._seq = itertools.count()
         self._after: list[Callable[[], None]] = []
+        self._n_last = 0  # the last hooks of _after (after_events(last=True))
         self._running = False
         self._stop = False
         self._spin_from = 0.0
@@ -186,13 +187,21 @@ class Reactor:
         self._spin_from = t_from
         self._spin_to = t_to
 
-    def after_events(self, fn: Callable[[], None]) -> None:
-        """Run ``fn`` at the end of every loop pass (the hub flushes its writes there)."""
-        self._after.append(fn)
+    def after_events(self, fn: Callable[[], None], last: bool = False) -> None:
+        """Run ``fn`` at the end of every loop pass (the hub flushes its writes there);
+        ``last``: after every hook added without it (work that may wait for the others)."""
+        if last:
+            self._after.append(fn)
+            self._n_last += 1
+        else:
+            self._after.insert(len(self._after) - self._n_last, fn)
 
     def remove_after(self, fn: Callable[[], None]) -> None:
         if fn in self._after:
-            self._after.remove(fn)
+            i = self._after.index(fn)
+            if i >= len(self._after) - self._n_last:
+                self._n_last -= 1
+            del self._after[i]
 
     # waking / stopping
     def wakeup_fd(self) -> int:
@@ -301,7 +310,7 @@ class Attachment:
 
 class _Client:
     __slots__ = ("sock", "addr", "state", "rbuf", "wbuf", "wlen", "hold_until", "name",
-                 "frames_in", "frames_out", "errors", "write_registered")
+                 "frames_in", "frames_out", "errors", "write_registered", "lazy")
 
     def __init__(self, sock: socket.socket, addr: Any):
         self.sock = sock
@@ -316,13 +325,23 @@ class _Client:
         self.frames_out = 0
         self.errors = 0
         self.write_registered = False
+        #: wbuf holds Frame objects too (a listener's, formatted when its batch goes out)
+        self.lazy = False
 
 
 def _format_frame(f: Frame) -> bytes:
-    cid = f"{f.can_id:08X}" if f.extended else f"{f.can_id:03X}"
     # An empty payload still gets its field separator: python-can's client splits on spaces
     # and indexes the data field.
-    return f"< frame {cid} {f.wall:.6f} {f.data.hex().upper()} >".encode("ascii")
+    return (b"< frame %08X %.6f %s >" if f.extended else b"< frame %03X %.6f %s >") % (
+        f.can_id, f.wall, f.data.hex().upper().encode("ascii"))
+
+
+#: What a queued, not yet formatted frame counts towards a client's backlog.
+_LINE_BYTES = 40
+
+
+def _materialise(wbuf: list) -> bytes:
+    return b"".join(x if x.__class__ is bytes else _format_frame(x) for x in wbuf)
 
 
 class Hub:
@@ -369,6 +388,7 @@ class Hub:
         if port is not None:
             self._listen(host, port)
         reactor.after_events(self.flush)
+        reactor.after_events(self.flush_listeners, last=True)
 
     # ------------------------------------------------------------------ server socket
     def _listen(self, host: str, port: int) -> None:
@@ -548,7 +568,16 @@ class Hub:
                     raise ValueError("extended id out of range")
             elif can_id > 0x7FF:
                 raise ValueError("standard id out of range")
-            data = bytes(int(b, 16) for b in parts[3:])  # ValueError if a byte > 255
+            data = None
+            if dlc:
+                try:  # python-can's client writes two hex digits per byte
+                    data = bytes.fromhex(b" ".join(parts[3:]).decode("ascii"))
+                except (ValueError, UnicodeDecodeError):
+                    data = None
+                if data is not None and len(data) != dlc:
+                    data = None
+            if data is None:
+                data = bytes(int(b, 16) for b in parts[3:])  # ValueError if a byte > 255
         except ValueError as exc:
             self._bad(c, f"malformed send: {exc}")
             return
@@ -571,7 +600,11 @@ class Hub:
         if not c.wbuf:
             self._want_write(c, False)
             return
-        data = c.wbuf[0] if len(c.wbuf) == 1 else b"".join(c.wbuf)
+        if c.lazy:
+            data = _materialise(c.wbuf)
+            c.lazy = False
+        else:
+            data = c.wbuf[0] if len(c.wbuf) == 1 else b"".join(c.wbuf)
         try:
             n = c.sock.send(data)
         except (BlockingIOError, InterruptedError):
@@ -682,10 +715,18 @@ class Hub:
             for c in self._raw:
                 if c is src:
                     continue
-                if line is None:
-                    line = _format_frame(f)
-                c.wbuf.append(line)
-                c.wlen += len(line)
+                if c.frames_in:
+                    if line is None:
+                        line = _format_frame(f)
+                    c.wbuf.append(line)
+                    c.wlen += len(line)
+                elif line is not None:
+                    c.wbuf.append(line)
+                    c.wlen += len(line)
+                else:  # a listener: formatted with its batch, off the cycle's path
+                    c.wbuf.append(f)
+                    c.wlen += _LINE_BYTES
+                    c.lazy = True
                 c.frames_out += 1
                 self._dirty.add(c)
         cid = f.can_id
@@ -729,25 +770,37 @@ class Hub:
             self._drop(c, why)
         return len(clients)
 
-    def flush(self) -> None:
-        """Hand queued frames to the TCP clients: one write per client (end of a loop pass)."""
+    def flush(self, listeners: bool = False) -> None:
+        """Hand queued frames to the TCP clients: one write per client (end of a loop pass).
+        Listeners (clients that never sent a frame) are left to :meth:`flush_listeners`, the
+        reactor's last hook, unless ``listeners``."""
         if self._dirty:
             now = _now()
             dirty = self._dirty
             self._dirty = set()
             for c in dirty:  # a write can drop its client: iterate over the old set
-                if c.hold_until > now:
+                if c.hold_until > now or (not c.frames_in and not listeners):
                     self._dirty.add(c)
                     continue
                 self._write(c)
-                if not c.frames_in and c.state == "raw":
-                    c.hold_until = now + LISTENER_BATCH_S
-                    self._arm_hold_timer(c.hold_until)
         if self._unflushed:
             t = _now()
             for f in self._unflushed:
                 f.t_out = t
             self._unflushed = []
+
+    def flush_listeners(self) -> None:
+        """The listeners' batches (:data:`LISTENER_BATCH_S`), after every other hook of the
+        loop pass: after the frames of the cycle went out and the stage stepped ahead."""
+        if not self._dirty:
+            return
+        now = _now()
+        for c in [c for c in self._dirty if not c.frames_in and c.hold_until <= now]:
+            self._dirty.discard(c)
+            self._write(c)
+            if c.state == "raw":
+                c.hold_until = now + LISTENER_BATCH_S
+                self._arm_hold_timer(c.hold_until)
 
     # ------------------------------------------------------------------ info / teardown
     @property

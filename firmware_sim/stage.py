@@ -95,7 +95,7 @@ class _Cycle:
     """One SYNC's worth of the latency model."""
 
     __slots__ = ("t_sample_us", "sync_seq", "tpdo_ids", "tpdos", "model", "begun", "actions",
-                 "t_ref_wall", "has_tpdo", "timing")
+                 "t_ref_wall", "has_tpdo", "timing", "offers")
 
     def __init__(self, timing: BusTiming, t_sample_us: int, sync_seq: int, t_ref_wall: float):
         self.t_sample_us = t_sample_us
@@ -108,6 +108,7 @@ class _Cycle:
         self.actions: dict[int, tuple[int, _Action]] = {}  # key -> (axis, action)
         self.t_ref_wall = t_ref_wall
         self.has_tpdo = False
+        self.offers: list[tuple[int, float, int]] = []  # lockstep: (node, host_s, now - sample)
 
 
 class _NodeIO:
@@ -199,6 +200,7 @@ class SimulatedStage:
         self._cycle: _Cycle | None = None
         self._last_sync_seq = -1
         self._lookahead_seq = -1
+        self._ends_memo: dict[tuple, dict[int, int]] = {}
         self._t_rpdo_us = self.timing.frame_time_s(RPDO_BYTES) * 1e6
         self._t_tpdo_us = self.timing.frame_time_s(TPDO_BYTES) * 1e6
         self._sample_seq = -1
@@ -247,12 +249,13 @@ class SimulatedStage:
         for node in sorted(self.nodes, key=lambda n: n.node_id):
             io = self._ios[node.axis]
             # The acceptance filter drops what the sibling drive produces (its TPDO, EMCY and
-            # heartbeat): nothing for this node, and a third of the frames at 1 kHz.
+            # heartbeat) and the host's RPDO to it: nothing for this node, and half the frames
+            # at 1 kHz.
             sib = self.nodes[1 - node.axis].node_id
             io.att = self.hub.attach(f"drive-{'xy'[node.axis]}-{node.node_id}",
                                      node.on_frame,
                                      reject=frozenset((0x180 + sib, 0x080 + sib,
-                                                       0x700 + sib)))
+                                                       0x700 + sib, 0x200 + sib)))
         for node in sorted(self.nodes, key=lambda n: n.node_id):
             # The 1 kHz path calls these straight, without the _NodeIO forwarding layer.
             node._io_send = self._ios[node.axis].att.send
@@ -537,18 +540,22 @@ class SimulatedStage:
             c = self._cycle = _Cycle(self.timing, t0, -1, f.t)
         if not c.begun:
             c.begun = True
-            c.model = CycleModel(c.timing)
-            c.model.begin(c.t_sample_us * 1e-6, c.tpdo_ids)
+            if not self.lockstep:
+                c.model = CycleModel(c.timing)
+                c.model.begin(c.t_sample_us * 1e-6, c.tpdo_ids)
             if c.tpdos:
                 c.t_ref_wall = max(tp.t_out or tp.t for tp in c.tpdos)
             else:
                 c.t_ref_wall = f.t
         if self.lockstep:
             host_s = self.host_time_s if c.has_tpdo else 0.0
+            ends = self._lockstep_ends(c, node_id, host_s)
         else:
             host_s = max(0.0, f.t - c.t_ref_wall)
+            ends = {k: int(round(e * 1e6))
+                    for k, e in c.model.add_rpdo(node_id, host_s,
+                                                 now_s=self._t_us * 1e-6).items()}
         self.host_stats.add(host_s * 1e6)
-        ends = c.model.add_rpdo(node_id, host_s, now_s=self._t_us * 1e-6)
         key = max(ends)  # the newest offer has the highest key
         a = _Action(0, volts, key, c.t_sample_us)
         c.actions[key] = (axis, a)
@@ -556,11 +563,12 @@ class SimulatedStage:
             self.n_cycles_with_rpdo += 1
         # (Re)place every action of this cycle that has not acted yet.
         touched = set()
-        for k, end_s in ends.items():
+        t_now = self._t_us
+        for k, t_end in ends.items():
             ax, act = c.actions[k]
             if act.applied:
                 continue
-            act.t_us = max(int(round(end_s * 1e6)), self._t_us)
+            act.t_us = t_end if t_end > t_now else t_now
             touched.add(ax)
         touched.add(axis)
         pend = self._pending[axis]
@@ -577,6 +585,26 @@ class SimulatedStage:
         # real time: a command that is already due (slow host path) acts now
         if a.t_us <= self._t_us:
             self._apply_due(self._t_us)
+
+    def _lockstep_ends(self, c: _Cycle, node_id: int, host_s: float) -> dict[int, int]:
+        """The action time (us) of every RPDO of a lockstep cycle after this offer. In
+        lockstep the host time is a constant, so a cycle's offers repeat from cycle to cycle:
+        the bus model runs once per distinct sequence (on times relative to the sample) and
+        is looked up after that."""
+        c.offers.append((node_id, host_s, self._t_us - c.t_sample_us))
+        key = (tuple(c.tpdo_ids), tuple(c.offers))
+        rel = self._ends_memo.get(key)
+        if rel is None:
+            model = CycleModel(c.timing)
+            model.begin(0.0, c.tpdo_ids)
+            for n, hs, now_rel_us in c.offers:
+                ends = model.add_rpdo(n, hs, now_s=now_rel_us * 1e-6)
+            rel = {k: int(round(e * 1e6)) for k, e in ends.items()}
+            if len(self._ends_memo) >= 256:
+                self._ends_memo.clear()
+            self._ends_memo[key] = rel
+        t0 = c.t_sample_us
+        return {k: t0 + r for k, r in rel.items()}
 
     # ------------------------------------------------------------------ info
     def stats(self) -> dict[str, Any]:
