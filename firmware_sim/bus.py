@@ -131,6 +131,10 @@ class Frame:
 
 # ---------------------------------------------------------------------------- the loop
 
+def _noop() -> None:
+    pass
+
+
 class _Timer:
     __slots__ = ("t", "fn", "cancelled")
 
@@ -385,10 +389,13 @@ class Hub:
         #: every frame before it goes on the bus; True means it took the frame (dropped,
         #: delayed, held) and may put it on later with :meth:`reinject`.
         self.fault_filter: Callable[[Frame, Any], bool] | None = None
+        #: Until then (perf_counter) the stage flushes the listeners (see flush_listeners).
+        self.listeners_managed_until = 0.0
+        self._managed_timer: _Timer | None = None
         if port is not None:
             self._listen(host, port)
         reactor.after_events(self.flush)
-        reactor.after_events(self.flush_listeners, last=True)
+        reactor.after_events(self._flush_listeners_hook, last=True)
 
     # ------------------------------------------------------------------ server socket
     def _listen(self, host: str, port: int) -> None:
@@ -790,8 +797,10 @@ class Hub:
             self._unflushed = []
 
     def flush_listeners(self) -> None:
-        """The listeners' batches (:data:`LISTENER_BATCH_S`), after every other hook of the
-        loop pass: after the frames of the cycle went out and the stage stepped ahead."""
+        """The listeners' batches (:data:`LISTENER_BATCH_S`): the reactor's last hook, after
+        the frames of the pass went out. A lockstep stage calls it itself once per cycle,
+        after its look-ahead, when the host is busy computing, and holds the hook off with
+        :attr:`listeners_managed_until` while SYNCs keep coming."""
         if not self._dirty:
             return
         now = _now()
@@ -801,6 +810,16 @@ class Hub:
             if c.state == "raw":
                 c.hold_until = now + LISTENER_BATCH_S
                 self._arm_hold_timer(c.hold_until)
+
+    def _flush_listeners_hook(self) -> None:
+        if not self._dirty:
+            return
+        until = self.listeners_managed_until
+        if _now() >= until:
+            self.flush_listeners()
+        elif self._managed_timer is None or self._managed_timer.t < until:
+            # SYNCs may stop: a pass then, whose hook writes what the stage did not.
+            self._managed_timer = self.reactor.call_at(until, _noop)
 
     # ------------------------------------------------------------------ info / teardown
     @property

@@ -42,6 +42,7 @@ import math
 import time
 from typing import Any
 
+from .bus import LISTENER_BATCH_S as hub_batch_s
 from .bus import Attachment, Frame, Hub, Reactor
 from .bustime import RPDO_BYTES, TPDO_BYTES, BusTiming, CycleModel
 from .config import SimConfig
@@ -278,6 +279,7 @@ class SimulatedStage:
                 t.cancel()
         self._tick = self._catch_up = None
         self.reactor.remove_after(self._look_ahead)
+        self.hub.listeners_managed_until = 0.0
         if self.reactor.on_spin == self._on_spin:
             self.reactor.on_spin = None
             self.reactor.spin_window(0.0, 0.0)
@@ -338,6 +340,10 @@ class SimulatedStage:
         target = min(target, int(math.floor(horizon)) - 1)
         if target > self._t_us:
             self.advance_to(target)
+        # A trace's batch goes out now, while the host computes, not in a pass it waits for.
+        hub = self.hub
+        hub.listeners_managed_until = _perf() + 2 * hub_batch_s
+        hub.flush_listeners()
 
     # ------------------------------------------------------------------ plant stepping
     def advance_to(self, target_us: int) -> None:
