@@ -64,6 +64,11 @@ _SPIN_TO_FRACTION = 1.3
 #: Real time without the spin: a timer at this fraction of the period after a SYNC catches
 #: the plant up to then, so the next SYNC has less to integrate before it can answer.
 _CATCH_UP_FRACTION = 0.8
+#: Lockstep: after a cycle's TPDOs (and the look-ahead) busy-poll this long for the host's
+#: RPDOs (they come some 60 us later): the host's send then finds the simulator awake - no
+#: cross-CPU wake-up in its path nor in ours - and a cycle is ~5 % shorter. Bounded, so even
+#: under SCHED_FIFO it takes a fraction of the CPU; ``clock.spin: off`` turns it off too.
+_LOCKSTEP_SPIN_S = 2e-4
 
 _perf = time.perf_counter
 
@@ -212,6 +217,7 @@ class SimulatedStage:
         #: Fault injection (firmware_sim/faults.py): maps each SYNC's encoder counts.
         self.sample_filter: Any = None
         self.spin = (not self.lockstep) and spin_enabled(c.spin)
+        self._lockstep_spin = self.lockstep and c.spin != "off"
         # statistics
         self.n_syncs = 0
         self.n_cycles_with_rpdo = 0
@@ -342,8 +348,11 @@ class SimulatedStage:
             self.advance_to(target)
         # A trace's batch goes out now, while the host computes, not in a pass it waits for.
         hub = self.hub
-        hub.listeners_managed_until = _perf() + 2 * hub_batch_s
+        now = _perf()
+        hub.listeners_managed_until = now + 2 * hub_batch_s
         hub.flush_listeners()
+        if self._lockstep_spin:
+            self.reactor.spin_window(now, now + _LOCKSTEP_SPIN_S)
 
     # ------------------------------------------------------------------ plant stepping
     def advance_to(self, target_us: int) -> None:
