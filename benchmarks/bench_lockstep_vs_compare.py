@@ -12,7 +12,10 @@ per axis (bus time of both TPDOs + the configured host time + the RPDOs up to th
 * ``latency``: the plain per-axis latency, everything else as compare always does.
 
 Prints bus/compare ratios of x/y RMS and max and of AE (target: within 5 %), and the lockstep
-speed (cycles / wall time of the loop, x real time; target >= 5x). Experiments whose reference
+speed: simulated time (cycles x period) over the wall time of those cycles, metrics.json's
+``timing.lockstep_speed_x`` (target >= 5x). Also the same over the loop process's whole life,
+which adds connecting and the wait for the drives' first heartbeats (a protocol constant of up
+to one heartbeat period, 0.1 s, that no speed-up of the stepping shortens). Experiments whose reference
 does not start where the stage rests need a lead-in move on the bus that compare does not
 model: the exact reference is then only as close as two noise seeds.
 """
@@ -58,7 +61,8 @@ def main() -> int:
     print(f"{'experiment':18s} {'ref':8s} " + " ".join(f"{(a or '') + ' ' + k[:-3]:>9s}" for a, k in KEYS)
           + f" {'worst':>7s} {'speed':>7s}")
     worst_exact = worst_latency = 0.0
-    speeds = []
+    speeds: list[float] = []
+    overall: list[float] = []
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     with tempfile.TemporaryDirectory() as tmp:
         for name in names:
@@ -73,8 +77,9 @@ def main() -> int:
                 print(f"{name:18s} bus run failed (exit {p.returncode}): {p.stderr.strip()[-300:]}")
                 continue
             m = json.loads((out / "metrics.json").read_text())
-            speed = m["timing"]["cycles"] / 1000.0 / m["timing"]["wall_s"]
+            speed = m["timing"]["lockstep_speed_x"]
             speeds.append(speed)
+            overall.append(m["timing"]["cycles"] * stage.loop.period_s / m["timing"]["wall_s"])
             lead = m.get("lead_in_s") or 0.0
             for label, kw in (("exact", {"bus": bus}), ("latency", {"latency_s": lat})):
                 ref = simulate(exp, args.controller, stage, **kw).metrics
@@ -91,13 +96,18 @@ def main() -> int:
                       + (f" {speed:6.2f}x" if label == "exact" else "") + note)
             print(f"{'':18s} {'':8s} bus run: x rms {m['x']['rms_um']:.3f} um, y rms "
                   f"{m['y']['rms_um']:.3f} um, {m['timing']['cycles']} cycles in "
-                  f"{m['timing']['wall_s']:.2f} s, wall incl. start-up {time.monotonic() - t0:.1f} s")
+                  f"{m['timing']['cycles_wall_s']:.2f} s; loop process {m['timing']['wall_s']:.2f} s "
+                  f"with connect and heartbeat wait ({overall[-1]:.2f}x); command "
+                  f"{time.monotonic() - t0:.1f} s with start-up")
     if speeds:
         print(f"worst deviation: exact model {worst_exact * 100:.2f} % "
               f"({'PASS' if worst_exact <= 0.05 else 'FAIL'} <= 5 %), plain latency model "
               f"{worst_latency * 100:.2f} %")
-        print(f"lockstep speed: min {min(speeds):.2f}x, mean {sum(speeds) / len(speeds):.2f}x real "
-              f"time ({'PASS' if min(speeds) >= 5 else 'FAIL'} >= 5x)")
+        print(f"lockstep speed (cycles x period / their wall time): min {min(speeds):.2f}x, mean "
+              f"{sum(speeds) / len(speeds):.2f}x real time "
+              f"({'PASS' if min(speeds) >= 5 else 'FAIL'} >= 5x)")
+        print(f"  with connecting and the wait for the first heartbeats (up to 0.1 s): min "
+              f"{min(overall):.2f}x, mean {sum(overall) / len(overall):.2f}x")
     return 0
 
 

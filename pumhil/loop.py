@@ -99,6 +99,8 @@ class LoopResult:
     events: list[str] = field(default_factory=list)
     t_start_ns: int = 0
     t_end_ns: int = 0
+    t_cycles_start_ns: int = 0         # the first cycle's start (after connect, heartbeats)
+    t_cycles_end_ns: int = 0           # the last cycle's end
     lead_in_s: float = 0.0
     disabled_confirmed: bool = False
     error: str = ""
@@ -266,6 +268,7 @@ def run_loop(spec: LoopSpec, stop_flag: list) -> LoopResult:
         gc.collect()
         gc.freeze()
         gc.disable()
+        res.t_cycles_start_ns = _mono()
         _cycles(spec, res, sup, drives, ctrl, vel, traj, tel_names, duration, dist_x, dist_y,
                 rec, snap, stop_flag, (mm_x, mm_y), (off_x, off_y), Reference)
     except _Stop:
@@ -282,6 +285,8 @@ def run_loop(spec: LoopSpec, stop_flag: list) -> LoopResult:
         except BusLost:
             pass
     finally:
+        if res.t_cycles_start_ns:
+            res.t_cycles_end_ns = _mono()
         gc.enable()
     # -------------------------------------------------------------- shut down
     if sup.trip is None or sup.trip.reason is not Reason.BUS_LOST:

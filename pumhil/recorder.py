@@ -263,6 +263,13 @@ def compute_metrics(columns: tuple[str, ...] | None, data: np.ndarray | None, *,
         "wall_s": round((loop_result.get("t_end_ns", 0) - loop_result.get("t_start_ns", 0))
                         * 1e-9, 3),
     }
+    # The cycles alone, without connecting and the wait for the drives' heartbeats (up to one
+    # heartbeat period, a protocol constant): in lockstep, the speed of the stepping.
+    t_cyc = (loop_result.get("t_cycles_end_ns", 0) - loop_result.get("t_cycles_start_ns", 0)) * 1e-9
+    if t_cyc > 0:
+        doc["timing"]["cycles_wall_s"] = round(t_cyc, 4)
+        if lockstep:
+            doc["timing"]["lockstep_speed_x"] = round(cycles * period_s / t_cyc, 3)
     bus = dict(loop_result.get("bus") or {})
     budget = cycle_budget(bitrate, 2, host_time_s, period_s=period_s)
     errors = sum(int(bus.get(k, 0)) for k in ("malformed", "send_errors"))
