@@ -1,13 +1,16 @@
 """The 1 kHz loop in real time on the simulated drives, with and without SCHED_FIFO.
 
-    python benchmarks/bench_realtime.py [--seconds 60] [--controller asmc] [--only fifo|normal]
+    python benchmarks/bench_realtime.py [--seconds 60] [--controller asmc] [--only fifo|normal|plain]
                                         [--tolerant] [--set KEY=VALUE ...]
 
 Runs ``pumhil run --sim`` on a 10 Hz, 1 mm circle of ``--seconds`` (the paper's Table 1
 experiment, made longer), twice: with the stage config's real-time settings (loop SCHED_FIFO
 at loop.priority on the last CPU, mlockall; the simulator SCHED_FIFO one below on the other
-CPUs) and with ``loop.realtime=false`` / ``loop.sim_realtime=false``. Then the same experiment
-in lockstep, whose tracking is the reference.
+CPUs) and with ``loop.scheduler=other``: everything but SCHED_FIFO (the loop still pinned to
+its CPU with memory locked and no timer slack, the simulator and pumhil's other threads on the
+other CPUs) - what a lab user without real-time priority gets. ``--only plain`` runs
+``loop.realtime=false`` (nothing of it: every process where the scheduler puts it). The lockstep
+run of the same experiment is the reference for the tracking.
 
 Prints per run: cycle lateness (SYNC sent - deadline) p50/p99/p99.9/max, overrun share, host
 time (last TPDO received -> both RPDOs sent) p50/p99, missing-sample cycles, dropped records,
@@ -55,7 +58,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--controller", default="asmc")
-    ap.add_argument("--only", choices=("fifo", "normal"))
+    ap.add_argument("--only", choices=("fifo", "normal", "plain"))
     ap.add_argument("--tolerant", action="store_true",
                     help="sample window 0.9 ms, 4 missing samples in a row (see the doc)")
     ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
@@ -81,13 +84,14 @@ def main() -> int:
               f"lockstep reference: x rms {ref['x']['rms_um']:.3f} um, y rms "
               f"{ref['y']['rms_um']:.3f} um ({ref['timing']['cycles'] / 1000 / ref['timing']['wall_s']:.1f}x "
               f"real time)")
-        modes = [("fifo", []), ("normal", ["--set", "loop.realtime=false",
-                                            "--set", "loop.sim_realtime=false"])]
+        modes = [("fifo", []), ("normal", ["--set", "loop.scheduler=other"]),
+                 ("plain", ["--set", "loop.realtime=false", "--set", "loop.sim_realtime=false"])]
         for name, extra in modes:
-            if args.only and name != args.only:
+            if (args.only and name != args.only) or (name == "plain" and not args.only):
                 continue
             code, m, err = run(exp, Path(tmp) / name, args.controller, extra + common, env)
-            label = "SCHED_FIFO" if name == "fifo" else "no SCHED_FIFO"
+            label = {"fifo": "SCHED_FIFO", "normal": "no SCHED_FIFO (loop.scheduler: other)",
+                     "plain": "nothing real-time (loop.realtime: false)"}[name]
             if not m:
                 print(f"{label}: no metrics (exit {code}): {err.strip()[-400:]}")
                 continue

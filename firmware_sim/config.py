@@ -192,6 +192,9 @@ def validate(cfg: SimConfig) -> SimConfig:
     if round(c.period_s * 1e6) < 1 or abs(c.period_s * 1e6 - round(c.period_s * 1e6)) > 1e-6:
         raise _err(s, "clock.period_s", c.period_s, "must be a whole number of microseconds")
     _check_float(s, "clock.host_time_s", c.host_time_s, ge=0.0, le=1.0)
+    if isinstance(c.spin, bool):  # YAML 1.1 reads a bare on/off as a boolean
+        c = dataclasses.replace(c, spin="on" if c.spin else "off")
+        cfg = dataclasses.replace(cfg, clock=c)
     _check_choice(s, "clock.spin", c.spin, SPIN)
     _check_int(s, "seed", cfg.seed, 0)
     return cfg

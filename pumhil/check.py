@@ -259,7 +259,11 @@ class Checker:
                      "--set loop.realtime=true", kind="config")
         else:
             ok, err = _try_fifo(lc.priority)
-            if ok:
+            if lc.scheduler != "fifo":
+                self.add("SCHED_FIFO", WARNING, "loop.scheduler is other: the loop runs at normal "
+                         "priority (pinned, memory locked) and cycles will be late under load",
+                         "--set loop.scheduler=fifo", kind="config")
+            elif ok:
                 self.add("SCHED_FIFO", OK, f"SCHED_FIFO priority {lc.priority} permitted", kind="host")
             else:
                 self.add("SCHED_FIFO", WARNING, f"SCHED_FIFO priority {lc.priority} not permitted "

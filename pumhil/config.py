@@ -178,6 +178,7 @@ class LoopConfig:
     host_time_s: float = spec(200e-6, doc="--sim --lockstep: the host time of the simulator's latency model, s", min=0, max=0.001)
     realtime: bool = spec(True, doc="ask for SCHED_FIFO, CPU affinity and mlockall (a one-line warning where not permitted)")
     priority: int = spec(80, doc="SCHED_FIFO priority of the loop process", min=1, max=99)
+    scheduler: Literal["fifo", "other"] = spec("fifo", doc="fifo: SCHED_FIFO at priority where permitted; other: the normal scheduler, still pinned, locked and without timer slack (where real-time priority is not wanted or not granted)")
     cpu: int | None = spec(None, doc="CPU the loop is pinned to (null: the last CPU)", min=0)
     sim_realtime: bool = spec(True, doc="--sim: run the simulator SCHED_FIFO at priority-1 on another CPU, where permitted")
     enable_timeout_s: float = spec(0.5, doc="CiA 402 enable sequence must finish within this, s", min=0.01, max=10.0)

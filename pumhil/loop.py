@@ -115,9 +115,20 @@ _GRANT = ("run as root, or `sudo setcap cap_sys_nice,cap_ipc_lock+ep "
           "$(readlink -f $(which python3))`, or raise `ulimit -r` / `ulimit -l`")
 
 
-def setup_realtime(priority: int, cpu: int | None, enable: bool = True) -> list[str]:
-    """SCHED_FIFO at ``priority``, pinned to ``cpu`` (default: the last CPU), mlockall.
-    Each step that is not permitted adds a one-line warning and the loop carries on."""
+def set_timer_slack_ns(ns: int) -> bool:
+    """prctl(PR_SET_TIMERSLACK) for the calling thread; False where it is not there."""
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        return libc.prctl(29, ctypes.c_ulong(ns), 0, 0, 0) == 0  # PR_SET_TIMERSLACK
+    except (OSError, AttributeError):
+        return False
+
+
+def setup_realtime(priority: int, cpu: int | None, enable: bool = True,
+                   fifo: bool = True) -> list[str]:
+    """SCHED_FIFO at ``priority`` (unless not ``fifo``), pinned to ``cpu`` (default: the last
+    CPU), mlockall, no timer slack. Each step that is not permitted adds a one-line warning
+    and the loop carries on."""
     warnings: list[str] = []
     if not enable:
         return ["real-time scheduling off (loop.realtime: false)"]
@@ -127,11 +138,15 @@ def setup_realtime(priority: int, cpu: int | None, enable: bool = True) -> list[
         os.sched_setaffinity(0, {target})
     except (OSError, AttributeError, ValueError) as exc:
         warnings.append(f"CPU affinity not set ({exc}); the loop may migrate between CPUs")
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except (PermissionError, OSError, AttributeError) as exc:
-        warnings.append(f"SCHED_FIFO priority {priority} not permitted ({exc}): the loop runs "
-                        f"at normal priority; to grant it: {_GRANT}")
+    # A normal task's sleeps end up to 50 us late by default (timer slack, merged wake-ups);
+    # SCHED_FIFO tasks have none. Asking for 1 ns needs no privilege.
+    set_timer_slack_ns(1)
+    if fifo:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        except (PermissionError, OSError, AttributeError) as exc:
+            warnings.append(f"SCHED_FIFO priority {priority} not permitted ({exc}): the loop "
+                            f"runs at normal priority; to grant it: {_GRANT}")
     try:
         import resource
 
@@ -262,7 +277,7 @@ def run_loop(spec: LoopSpec, stop_flag: list) -> LoopResult:
             drives.send_nmt(NmtCommand.START, n)
 
         # -------------------------------------------------------------- real time
-        res.warnings += setup_realtime(lc.priority, lc.cpu, lc.realtime)
+        res.warnings += setup_realtime(lc.priority, lc.cpu, lc.realtime, lc.scheduler == "fifo")
         for w in res.warnings:
             print(f"pumhil loop: warning: {w}", file=sys.stderr, flush=True)
         gc.collect()

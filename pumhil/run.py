@@ -231,6 +231,39 @@ def probe_bus(bus_kwargs: dict[str, Any], source: str) -> None:
 # ---------------------------------------------------------------------------- the run
 
 
+def _set_threads(cpus: set[int], policy: int | None = None) -> None:
+    """CPU affinity (and scheduling policy) of every thread of this process."""
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            os.sched_setaffinity(int(tid), cpus)
+            if policy is not None:
+                os.sched_setscheduler(int(tid), policy, os.sched_param(0))
+        except OSError:
+            pass  # a thread that just ended, or a policy only root may take back
+
+
+def _make_way(cpu: int | None) -> tuple[set[int], int] | None:
+    """Make way for the loop and the simulator: every thread of this process (CSV writer,
+    trace logger, dashboard) off the loop's CPU and SCHED_IDLE, so that it only ever runs on
+    time the loop and the simulator leave. Without SCHED_FIFO the scheduler would otherwise
+    share the loop's CPU between them and the spinning loop, and the CSV writer waking every
+    20 ms would hold the simulator's CPU while a SYNC waits (measured: a TPDO missing its
+    window every 22 ms). Needs no privilege. Returns what to restore afterwards (None:
+    nothing changed)."""
+    try:
+        cpus = set(os.sched_getaffinity(0))
+        policy = os.sched_getscheduler(0)
+    except (AttributeError, OSError):
+        return None
+    loop_cpu = max(cpus) if cpu is None else cpu
+    others = cpus - {loop_cpu}
+    if not others or loop_cpu not in cpus:
+        return None
+    idle = getattr(os, "SCHED_IDLE", None)
+    _set_threads(others, idle if policy == os.SCHED_OTHER else None)
+    return cpus, policy
+
+
 def _say(msg: str, quiet: bool = False) -> None:
     if not quiet:
         print(msg, flush=True)
@@ -277,6 +310,7 @@ def execute(plan: RunPlan) -> int:
     rec_ring = snap_ring = None
     recorder = None
     trace = None
+    made_way = None  # this process's CPUs and policy before it made way for the loop
     dash = None  # the live dashboard (pumhil/dashboard.py), on a terminal only
     result: dict | None = None
     exit_code = EXIT_BUS_FAILURE
@@ -303,7 +337,8 @@ def execute(plan: RunPlan) -> int:
                             host_time_s=lc.host_time_s, log_path=out / "sim.log",
                             config_dir=out,
                             realtime_priority=(lc.priority - 1 if lc.sim_realtime and lc.realtime
-                                               and lc.priority > 1 else None),
+                                               and lc.scheduler == "fifo" and lc.priority > 1
+                                               else None),
                             cpus=others if lc.realtime else None,
                             seed=stage.simulation.seed,
                             extra_args=(["--truth", stage.simulation.truth]
@@ -347,6 +382,8 @@ def execute(plan: RunPlan) -> int:
         t0 = time.monotonic()
         proc.start()
         w_conn.close()
+        if lc.realtime and not plan.lockstep:
+            made_way = _make_way(lc.cpu)
         _say(f"pumhil: {exp.name} with {plan.controller} ({mode}), loop pid {proc.pid}, "
              f"folder {out}", q)
         from pumhil.snapshot import SnapshotReader  # noqa: F401 (the same layout)
@@ -392,6 +429,8 @@ def execute(plan: RunPlan) -> int:
                       "stop": {"reason": "operator", "text": "stopped before the loop started"}}
         exit_code = int(result["exit_code"])
     finally:
+        if made_way is not None:
+            _set_threads(*made_way)
         if proc is not None and proc.exitcode is None:
             proc.join(3.0)
             if proc.exitcode is None:

@@ -54,6 +54,7 @@ def _preexec(realtime_priority: int | None, cpus: set[int] | None):
         try:
             libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
             libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+            libc.prctl(29, ctypes.c_ulong(1), 0, 0, 0)  # PR_SET_TIMERSLACK 1 ns: prompt wake-ups
         except Exception:  # noqa: BLE001
             pass
         if cpus:

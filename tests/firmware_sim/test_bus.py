@@ -340,3 +340,63 @@ def test_client_gone_while_frames_are_queued_for_it(sim):
             assert set(host.cycle()) == {1, 2}
     sim.stop()
     assert sim.stats["loop_errors"] == 0
+
+
+@pytest.mark.timeout(30)
+def test_listener_gets_batches_a_sender_gets_each_frame_at_once():
+    """A client that never sent a frame gets its frames in batches (one write per
+    LISTENER_BATCH_S), complete and in order; one that sends gets each pass's frames in that
+    pass's flush."""
+    from firmware_sim.bus import LISTENER_BATCH_S
+
+    reactor = Reactor()
+    hub = Hub(reactor, port=0, rawmode_grace_s=0.0)
+    member = hub.attach("node", lambda f: None)
+    listener = Raw.__new__(Raw)
+    sender = Raw.__new__(Raw)
+    for r in (listener, sender):
+        r.s = socket.create_connection(("127.0.0.1", hub.port), timeout=2)
+        r.buf = b""
+        for cmd in (None, b"< open vcan0 >", b"< rawmode >"):
+            if cmd:
+                r.s.sendall(cmd)
+            reactor.run(until=time.perf_counter() + 0.02)
+            r.s.recv(256)
+    sender.s.sendall(b"< send 123 1 01 >")
+    reactor.run(until=time.perf_counter() + 0.02)
+    sender.s.setblocking(False)
+    listener.s.setblocking(False)
+    reads = {"listener": 0, "sender": 0}
+    got = {"listener": b"", "sender": b""}
+
+    def read(name: str, r: Raw) -> None:
+        try:
+            d = r.s.recv(65536)
+        except BlockingIOError:
+            return
+        reads[name] += 1
+        got[name] += d
+
+    n = 40
+    t_end = time.perf_counter() + 0.2
+    for i in range(n):                       # a frame per 1 ms pass, as a 1 kHz node sends
+        member.send(0x181, bytes([i]))
+        reactor.run(until=time.perf_counter() + 0.001)
+        read("sender", sender)
+        read("listener", listener)
+    while time.perf_counter() < t_end:
+        reactor.run(until=time.perf_counter() + 0.005)
+        read("listener", listener)
+        read("sender", sender)
+    for name in got:
+        data = [bytes.fromhex(m.group(4).decode()) for m in FRAME_RE.finditer(got[name])
+                if m.group(1) == b"181"]
+        assert data == [bytes([i]) for i in range(n)], name
+    assert reads["sender"] >= n * 0.8          # about one read per frame
+    # the listener's n frames over n ms arrive in batches at most LISTENER_BATCH_S apart
+    assert reads["listener"] <= n * 0.001 / LISTENER_BATCH_S + 3
+    assert hub.stats()["frames"] == n + 1
+    for r in (listener, sender):
+        r.s.close()
+    hub.close()
+    reactor.close()

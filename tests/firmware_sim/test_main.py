@@ -177,3 +177,12 @@ def test_overrides_are_validated_too():
 def test_fd_timing_config():
     cfg = from_dict({"bus": {"fd": True, "data_bitrate": 5_000_000}})
     assert cfg.bus.fd and cfg.bus.data_bitrate == 5_000_000
+
+
+@pytest.mark.parametrize("text, spin", [("off", "off"), ("on", "on"), ("'off'", "off"),
+                                        ("auto", "auto")])
+def test_bare_yaml_on_off_for_spin(tmp_path, text, spin):
+    # YAML 1.1 reads a bare on/off as a boolean; the file's author meant the word
+    p = tmp_path / "s.yaml"
+    p.write_text(f"clock:\n  spin: {text}\n")
+    assert load_sim_config(p).clock.spin == spin

@@ -147,3 +147,10 @@ def test_bringup_fix_line():
     assert bringup_fix("can0", 1000000) == (
         "sudo ip link set can0 down; sudo ip link set can0 type can bitrate 1000000 && "
         "sudo ip link set can0 txqueuelen 1000 && sudo ip link set up can0")
+
+
+def test_scheduler_other_is_named_as_a_choice_with_the_way_back():
+    code, findings, out = check("--no-bus", "--set", "loop.scheduler=other")
+    f = by_check(findings)["SCHED_FIFO"]
+    assert f["level"] == "warning" and "loop.scheduler is other" in f["message"]
+    assert "loop.scheduler=fifo" in out

@@ -56,6 +56,12 @@ def test_lockstep_bus_run_gives_the_metrics_of_compare(tmp_path, experiment):
     assert bus["x"]["rms_um"] == pytest.approx(ref["x"]["rms_um"], rel=1e-9)
     assert bus["ae_um"] == pytest.approx(ref["ae_um"], rel=1e-9)
     assert bus["evaluation"]["n_samples"] == ref["n_samples"]
+    # the stepping's speed: the cycles' simulated time over their wall time, which excludes
+    # connecting and the heartbeat wait and so is shorter than the loop process's life
+    t = bus["timing"]
+    assert 0 < t["cycles_wall_s"] < t["wall_s"]
+    assert t["lockstep_speed_x"] == pytest.approx(
+        t["cycles"] * stage.loop.period_s / t["cycles_wall_s"], rel=1e-3)
 
 
 # ------------------------------------------------------------------------------------------
@@ -235,3 +241,80 @@ def test_an_emcy_stops_the_run_exit_3(tmp_path):
     assert res.exit_code == 3 and res.stop["reason"] == "emcy" and res.stop["axis"] == "y"
     assert "0x5000" in res.stop["text"]
     assert drives.rpdos[-1][2:] == (0x0000, 0)
+
+
+# ------------------------------------------------------------------------------------------
+# real-time set-up (in a child process: it changes the calling process)
+# ------------------------------------------------------------------------------------------
+
+_PROBE = """
+import json, os, sys
+from pumhil.loop import setup_realtime
+warnings = setup_realtime(80, None, True, fifo=sys.argv[1] == "fifo")
+print(json.dumps({"policy": os.sched_getscheduler(0), "cpus": sorted(os.sched_getaffinity(0)),
+                  "slack": int(open("/proc/self/timerslack_ns").read()), "warnings": warnings}))
+"""
+
+
+def _probe(mode: str) -> dict:
+    import subprocess
+    import sys
+
+    p = subprocess.run([sys.executable, "-c", _PROBE, mode], capture_output=True, text=True,
+                       timeout=60)
+    assert p.returncode == 0, p.stderr
+    return json.loads(p.stdout)
+
+
+def test_scheduler_other_pins_and_drops_timer_slack_without_fifo():
+    import os
+
+    r = _probe("other")
+    assert r["policy"] == os.SCHED_OTHER
+    assert r["cpus"] == [max(os.sched_getaffinity(0))]
+    assert r["slack"] == 1
+    assert not any("SCHED_FIFO" in w for w in r["warnings"])
+
+
+def test_scheduler_fifo_where_permitted():
+    import os
+
+    r = _probe("fifo")
+    if r["policy"] != os.SCHED_FIFO:
+        assert any("SCHED_FIFO priority 80 not permitted" in w for w in r["warnings"])
+    assert r["slack"] == 1 or r["policy"] == os.SCHED_FIFO
+
+
+_MAKE_WAY = """
+import json, os, threading
+from pumhil.run import _make_way, _set_threads
+ev = threading.Event()
+t = threading.Thread(target=ev.wait, daemon=True)
+t.start()
+made = _make_way(None)
+during = {tid: (sorted(os.sched_getaffinity(int(tid))), os.sched_getscheduler(int(tid)))
+          for tid in os.listdir("/proc/self/task")}
+_set_threads(*made)
+after = (sorted(os.sched_getaffinity(0)), os.sched_getscheduler(0))
+ev.set()
+print(json.dumps({"during": list(during.values()), "after": after}))
+"""
+
+
+def test_parent_makes_way_for_the_loop_and_restores():
+    import os
+    import subprocess
+    import sys
+
+    cpus = sorted(os.sched_getaffinity(0))
+    if len(cpus) < 2:
+        pytest.skip("one CPU: there is no other CPU to make way to")
+    p = subprocess.run([sys.executable, "-c", _MAKE_WAY], capture_output=True, text=True,
+                       timeout=60)
+    assert p.returncode == 0, p.stderr
+    r = json.loads(p.stdout)
+    assert len(r["during"]) >= 2                   # the main thread and the other one
+    for tcpus, policy in r["during"]:
+        assert max(cpus) not in tcpus and tcpus    # off the loop's CPU (the last)
+        assert policy == os.SCHED_IDLE
+    assert r["after"] == [cpus, os.SCHED_OTHER]
