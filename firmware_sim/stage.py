@@ -374,15 +374,20 @@ class SimulatedStage:
             h_s = self._h_s
             lim = self.limit_mm
             sw = self._switch
+            mx = self.max_abs_mm
+            true_state = self.plant.true_state
+            watchdog_due = None if self.lockstep else self._watchdog_due_us
+            wd = None
             while t < target_us:
                 nxt = target_us
                 if pend_x and t < pend_x[0].t_us < nxt:
                     nxt = pend_x[0].t_us
                 if pend_y and t < pend_y[0].t_us < nxt:
                     nxt = pend_y[0].t_us
-                wd = self._watchdog_due_us()
-                if wd is not None and t < wd < nxt:
-                    nxt = wd
+                if watchdog_due is not None:
+                    wd = watchdog_due()
+                    if wd is not None and t < wd < nxt:
+                        nxt = wd
                 if h:
                     off = t % h
                     if off:                         # partial step up to the grid
@@ -406,8 +411,7 @@ class SimulatedStage:
                         else nxt
                     advance((end - t) * 1e-6)
                 t = self._t_us = end
-                qx, qy = self.plant.true_state()[0]
-                mx = self.max_abs_mm
+                qx, qy = true_state()[0]
                 if qx > mx[0] or -qx > mx[0]:
                     mx[0] = abs(qx)
                 if qy > mx[1] or -qy > mx[1]:
