@@ -6,11 +6,13 @@
 Runs ``pumhil run --sim`` on a 10 Hz, 1 mm circle of ``--seconds`` (the paper's Table 1
 experiment, made longer), twice: with the stage config's real-time settings (loop SCHED_FIFO
 at loop.priority on the last CPU, mlockall; the simulator SCHED_FIFO one below on the other
-CPUs) and with ``loop.scheduler=other``: everything but SCHED_FIFO (the loop still pinned to
-its CPU with memory locked and no timer slack, the simulator and pumhil's other threads on the
-other CPUs) - what a lab user without real-time priority gets. ``--only plain`` runs
-``loop.realtime=false`` (nothing of it: every process where the scheduler puts it). The lockstep
-run of the same experiment is the reference for the tracking.
+CPUs) and with ``loop.scheduler=other``: the loop without SCHED_FIFO (still pinned to its CPU,
+memory locked, no timer slack; pumhil's other threads SCHED_IDLE on the other CPUs) - what a
+lab user without real-time priority gets. The simulator keeps its SCHED_FIFO in both runs: it
+stands for the drives, whose firmware answers on time whatever the host's scheduling, and the
+figures are the loop's. ``--only plain`` runs ``loop.realtime=false`` and
+``loop.sim_realtime=false`` (nothing of it: every process where the scheduler puts it). The
+lockstep run of the same experiment is the reference for the tracking.
 
 Prints per run: cycle lateness (SYNC sent - deadline) p50/p99/p99.9/max, overrun share, host
 time (last TPDO received -> both RPDOs sent) p50/p99, missing-sample cycles, dropped records,

@@ -180,7 +180,7 @@ class LoopConfig:
     priority: int = spec(80, doc="SCHED_FIFO priority of the loop process", min=1, max=99)
     scheduler: Literal["fifo", "other"] = spec("fifo", doc="fifo: SCHED_FIFO at priority where permitted; other: the normal scheduler, still pinned, locked and without timer slack (where real-time priority is not wanted or not granted)")
     cpu: int | None = spec(None, doc="CPU the loop is pinned to (null: the last CPU)", min=0)
-    sim_realtime: bool = spec(True, doc="--sim: run the simulator SCHED_FIFO at priority-1 on another CPU, where permitted")
+    sim_realtime: bool = spec(True, doc="--sim: run the simulator SCHED_FIFO at priority-1 on another CPU, where permitted (also with scheduler other: the simulated drives stand for hardware, which answers on time whatever the host's scheduling)")
     enable_timeout_s: float = spec(0.5, doc="CiA 402 enable sequence must finish within this, s", min=0.01, max=10.0)
     lead_in_speed_mm_s: float = spec(2.0, doc="mean speed of the minimum-jerk move to the trajectory's start, mm/s", min=0, exclusive_min=True, max=50.0)
     lead_in_min_s: float = spec(0.1, doc="shortest move to the start, s", min=0, max=10.0)

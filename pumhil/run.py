@@ -246,10 +246,8 @@ def _make_way(cpu: int | None) -> tuple[set[int], int] | None:
     """Make way for the loop and the simulator: every thread of this process (CSV writer,
     trace logger, dashboard) off the loop's CPU and SCHED_IDLE, so that it only ever runs on
     time the loop and the simulator leave. Without SCHED_FIFO the scheduler would otherwise
-    share the loop's CPU between them and the spinning loop, and the CSV writer waking every
-    20 ms would hold the simulator's CPU while a SYNC waits (measured: a TPDO missing its
-    window every 22 ms). Needs no privilege. Returns what to restore afterwards (None:
-    nothing changed)."""
+    share the loop's CPU between them and the spinning loop. Needs no privilege. Returns what
+    to restore afterwards (None: nothing changed)."""
     try:
         cpus = set(os.sched_getaffinity(0))
         policy = os.sched_getscheduler(0)
@@ -337,8 +335,7 @@ def execute(plan: RunPlan) -> int:
                             host_time_s=lc.host_time_s, log_path=out / "sim.log",
                             config_dir=out,
                             realtime_priority=(lc.priority - 1 if lc.sim_realtime and lc.realtime
-                                               and lc.scheduler == "fifo" and lc.priority > 1
-                                               else None),
+                                               and lc.priority > 1 else None),
                             cpus=others if lc.realtime else None,
                             seed=stage.simulation.seed,
                             extra_args=(["--truth", stage.simulation.truth]
