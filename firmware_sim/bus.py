@@ -20,7 +20,10 @@ The socketcand protocol as python-can's client speaks it (can/interfaces/socketc
 The client checks ``< hi >`` and each ``< ok >`` with one ``recv`` compared for equality, so
 those three go out alone, and frames for a client are held for :data:`RAWMODE_GRACE_S` after
 its rawmode ``< ok >`` (queued, not dropped). Frames to one client are batched per loop pass
-into one TCP write (both TPDOs of a SYNC arrive in one segment).
+into one TCP write (both TPDOs of a SYNC arrive in one segment). A client that has never sent
+a frame only listens (a trace logger, candump): its frames are formatted and written in
+batches at most :data:`LISTENER_BATCH_S` apart, after the pass's other work, each line with
+its own bus timestamp - so a trace costs the 1 kHz cycle nothing but a write every 5 ms.
 
 Single-threaded: one selector loop (:class:`Reactor`), non-blocking sockets, TCP_NODELAY. A
 client that disconnects is dropped, a malformed line is counted and ignored, and the others
