@@ -7,7 +7,7 @@ Runs ``pumhil run --sim`` on a 10 Hz, 1 mm circle of ``--seconds`` (the paper's 
 experiment, made longer), twice: with the stage config's real-time settings (loop SCHED_FIFO
 at loop.priority on the last CPU, mlockall; the simulator SCHED_FIFO one below on the other
 CPUs) and with ``loop.scheduler=other``: the loop without SCHED_FIFO (still pinned to its CPU,
-memory locked, no timer slack; pumhil's other threads SCHED_IDLE on the other CPUs) - what a
+memory locked, no timer slack; pumhil's other threads niced on the other CPUs) - what a
 lab user without real-time priority gets. The simulator keeps its SCHED_FIFO in both runs: it
 stands for the drives, whose firmware answers on time whatever the host's scheduling, and the
 figures are the loop's. ``--only plain`` runs ``loop.realtime=false`` and

@@ -10,9 +10,11 @@ lateness p99 and the tracking error (RMS per axis, the adaptation's drift would 
     python benchmarks/soak.py --minutes 2     # quicker
     python benchmarks/soak.py --lockstep      # the simulator's lockstep clock, stopped after N min
 
-Verdict: RSS growth of the loop process and the simulator from the end of the first minute to
-the end < 5 %. The parent keeps every recorded row in memory for metrics.json (about 0.4 kB a
-row, 25 MB a minute at 1 kHz): its growth is reported separately, and expected.
+Verdict: RSS growth of the loop process, the simulator and the parent (CSV writer; it keeps
+running sums and fixed histograms for metrics.json, not the rows) from the end of the first
+minute to the end < 5 %. A run that a safety stop ends early (on a shared VM, a stall of the
+whole machine for 5 ms trips the drives' command watchdog, as it would on a stage) still gives
+its figures up to the stop, marked ENDED EARLY.
 Not part of the test suite (it takes minutes); see docs/reliability.md.
 """
 

@@ -540,7 +540,7 @@ def _drives(st: DashState):
 
     sp = st.spec
     s = st.snap or {}
-    inferred = not any(f"nmt_{a}" in s for a in "xy")
+    inferred = not any(s.get(f"nmt_{a}", -1) >= 0 for a in "xy")  # no heartbeat read yet
     caption, cstyle = None, "dim"
     if st.final is not None:
         ok = st.final.get("drives_disabled_confirmed")
@@ -559,7 +559,7 @@ def _drives(st: DashState):
     nmt_names = {v.value: v.name.lower().replace("_", "-") for v in NmtState}
     for i, ax in enumerate("xy"):
         sw = s.get(f"status_{ax}")
-        if f"nmt_{ax}" in s:
+        if s.get(f"nmt_{ax}", -1) >= 0:
             nmt = nmt_names.get(int(s[f"nmt_{ax}"]), f"0x{int(s[f'nmt_{ax}']):02X}")
         elif sw:
             nmt = "operational*"   # TPDO1 flows only in NMT operational

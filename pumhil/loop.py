@@ -376,6 +376,7 @@ def _cycles(spec, res, sup, drives, ctrl, vel, traj, tel_names, duration, dist_x
     vel_update = vel.update
     push = rec.push
     snap_push = snap.push
+    hb_state = sup.heartbeat_state
     check_motion = sup.check_motion
     check_samples = sup.check_samples
     check_status = sup.check_status
@@ -627,7 +628,8 @@ def _cycles(spec, res, sup, drives, ctrl, vel, traj, tel_names, duration, dist_x
         if cycle % snap_every == 0:
             snap_push((cycle, phase, t_exp, qx, qy, rpx, rpy, (qx - rpx) * 1000.0,
                        (qy - rpy) * 1000.0, u_x, u_y, lateness_us, lat_max, host_max,
-                       overruns, rec.dropped, missing_cycles, code, sw_x, sw_y))
+                       overruns, rec.dropped, missing_cycles, code, sw_x, sw_y,
+                       hb_state[0], hb_state[1], drives.frames_sent, drives.frames_received))
             lat_max = host_max = 0.0
         cycle += 1
         if lost is not None:

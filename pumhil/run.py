@@ -231,35 +231,39 @@ def probe_bus(bus_kwargs: dict[str, Any], source: str) -> None:
 # ---------------------------------------------------------------------------- the run
 
 
-def _set_threads(cpus: set[int], policy: int | None = None) -> None:
-    """CPU affinity (and scheduling policy) of every thread of this process."""
+#: The nice value of pumhil's own threads during a real-time run (see _make_way).
+_OWN_NICE = 10
+
+
+def _set_threads(cpus: set[int], nice: int) -> None:
+    """CPU affinity and nice value of every thread of this process (on Linux both are per
+    thread; threads started later inherit the starting thread's)."""
     for tid in os.listdir("/proc/self/task"):
         try:
             os.sched_setaffinity(int(tid), cpus)
-            if policy is not None:
-                os.sched_setscheduler(int(tid), policy, os.sched_param(0))
+            os.setpriority(os.PRIO_PROCESS, int(tid), nice)
         except OSError:
-            pass  # a thread that just ended, or a policy only root may take back
+            pass  # a thread that just ended, or a nice value only root may lower again
 
 
 def _make_way(cpu: int | None) -> tuple[set[int], int] | None:
-    """Make way for the loop and the simulator: every thread of this process (CSV writer,
-    trace logger, dashboard) off the loop's CPU and SCHED_IDLE, so that it only ever runs on
-    time the loop and the simulator leave. Without SCHED_FIFO the scheduler would otherwise
-    share the loop's CPU between them and the spinning loop. Needs no privilege. Returns what
-    to restore afterwards (None: nothing changed)."""
+    """Make way for the loop: every thread of this process (CSV writer, trace logger, the
+    dashboard process started after this) off the loop's CPU, at nice 10. Without SCHED_FIFO
+    the scheduler would otherwise share the loop's CPU between them and the spinning loop;
+    niced, they still get a share under load (the records ring holds 16 s), where SCHED_IDLE
+    would starve them behind any busy process. Needs no privilege. Returns what to restore
+    afterwards (None: nothing changed)."""
     try:
         cpus = set(os.sched_getaffinity(0))
-        policy = os.sched_getscheduler(0)
+        nice = os.getpriority(os.PRIO_PROCESS, 0)
     except (AttributeError, OSError):
         return None
     loop_cpu = max(cpus) if cpu is None else cpu
     others = cpus - {loop_cpu}
     if not others or loop_cpu not in cpus:
         return None
-    idle = getattr(os, "SCHED_IDLE", None)
-    _set_threads(others, idle if policy == os.SCHED_OTHER else None)
-    return cpus, policy
+    _set_threads(others, max(nice, _OWN_NICE))
+    return cpus, nice
 
 
 def _say(msg: str, quiet: bool = False) -> None:
@@ -308,7 +312,7 @@ def execute(plan: RunPlan) -> int:
     rec_ring = snap_ring = None
     recorder = None
     trace = None
-    made_way = None  # this process's CPUs and policy before it made way for the loop
+    made_way = None  # this process's CPUs and nice value before it made way for the loop
     dash = None  # the live dashboard (pumhil/dashboard.py), on a terminal only
     result: dict | None = None
     exit_code = EXIT_BUS_FAILURE

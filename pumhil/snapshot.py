@@ -38,6 +38,8 @@ FIELDS = (
     "missing_samples",  # cycles with a missing TPDO, since the start
     "safety",           # pumhil.safety.Reason code (0: running)
     "status_x", "status_y",
+    "nmt_x", "nmt_y",   # the NMT state of each drive's latest heartbeat (-1: none yet)
+    "frames_sent", "frames_received",  # the loop's bus counters since the start
 )
 
 SNAPSHOT_ROWS = 8

@@ -276,8 +276,9 @@ def test_not_a_terminal_plain_lines_without_escape_codes(tmp_path, no_leftover_p
     assert not (out / "summary.md").exists()
 
 
-def test_fields_a_future_snapshot_may_carry_are_shown():
-    """NMT state from the heartbeats and the loop's frame counters (proposed snapshot fields)."""
+def test_nmt_state_and_frame_counters_of_the_snapshot_are_shown():
+    """NMT state from the heartbeats and the loop's frame counters (the loop publishes them;
+    without them, as in the other tests here, the NMT column is inferred from the TPDOs)."""
     st = DashState(spec())
     st.on_snapshot(snapshot(nmt_x=0x05, nmt_y=0x7F, frames_sent=3000, frames_received=2000,
                             bus_errors=2), 10.0)

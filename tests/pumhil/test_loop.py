@@ -292,10 +292,10 @@ ev = threading.Event()
 t = threading.Thread(target=ev.wait, daemon=True)
 t.start()
 made = _make_way(None)
-during = {tid: (sorted(os.sched_getaffinity(int(tid))), os.sched_getscheduler(int(tid)))
+during = {tid: (sorted(os.sched_getaffinity(int(tid))), os.getpriority(os.PRIO_PROCESS, int(tid)))
           for tid in os.listdir("/proc/self/task")}
 _set_threads(*made)
-after = (sorted(os.sched_getaffinity(0)), os.sched_getscheduler(0))
+after = (sorted(os.sched_getaffinity(0)), os.getpriority(os.PRIO_PROCESS, 0))
 ev.set()
 print(json.dumps({"during": list(during.values()), "after": after}))
 """
@@ -314,7 +314,11 @@ def test_parent_makes_way_for_the_loop_and_restores():
     assert p.returncode == 0, p.stderr
     r = json.loads(p.stdout)
     assert len(r["during"]) >= 2                   # the main thread and the other one
-    for tcpus, policy in r["during"]:
+    nice = os.getpriority(os.PRIO_PROCESS, 0)
+    for tcpus, tnice in r["during"]:
         assert max(cpus) not in tcpus and tcpus    # off the loop's CPU (the last)
-        assert policy == os.SCHED_IDLE
-    assert r["after"] == [cpus, os.SCHED_OTHER]
+        assert tnice == max(nice, 10)
+    if os.geteuid() == 0:                          # only root may lower a nice value again
+        assert r["after"] == [cpus, nice]
+    else:
+        assert r["after"][0] == cpus

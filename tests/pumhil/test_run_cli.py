@@ -162,6 +162,8 @@ def test_operator_stop_disables_the_drives_and_exits_130(tmp_path, how):
             sim.close()
     # the snapshot hook: another process read the loop's state while it ran
     assert snap["phase"] == 2 and snap["safety"] == 0 and abs(snap["err_x_um"]) < 200
+    assert snap["nmt_x"] == snap["nmt_y"] == 0x05            # operational, by heartbeat
+    assert snap["frames_sent"] > 3 * 300 and snap["frames_received"] > 2 * 300  # >= 0.3 s of cycles
     for node in (1, 2):
         rp = _rpdos(frames, node)
         assert rp[-1][1:] == (0x0000, 0), rp[-3:]  # last RPDO: disable voltage, 0 mV
