@@ -74,8 +74,8 @@ class ClockConfig:
     period_s: float = 0.001
     #: Host time of the latency model on the lockstep clock (real time measures it).
     host_time_s: float = 0.0002
-    #: Real time: busy-poll around the expected SYNC (see stage.py). ``auto``: on unless the
-    #: process runs under a real-time scheduling policy.
+    #: Busy-poll around the expected SYNC (real time) or for the RPDOs (lockstep); see
+    #: stage.py. ``auto``: on where the machine has more than one CPU.
     spin: str = "auto"
 
 

@@ -27,9 +27,9 @@ clock:
   mode: realtime
   period_s: 0.001
   host_time_s: 0.0002      # host time of the latency model on the lockstep clock
-  # Real time: busy-poll around the expected SYNC so the reply runs on a warm CPU (on a VM a
-  # halted vCPU wakes slowly). auto: on, except under SCHED_FIFO/RR. on | off: force.
-  # Lockstep: a bounded 0.2 ms poll for the host's RPDOs after each cycle's TPDOs, unless off.
+  # Real time: busy-poll from 0.7 to 1.3 periods after each SYNC so the reply runs on a warm
+  # CPU (on a VM a halted vCPU wakes slowly, even for SCHED_FIFO). Lockstep: a 0.2 ms poll
+  # for the host's RPDOs after each cycle's TPDOs. auto: on where the machine has more than one CPU. on | off.
   spin: auto
 
 seed: 0                    # the plant's noise seed

@@ -9,8 +9,8 @@ Real-time clock (``clock.mode: realtime``)
     the encoders; a fault reaction or NMT change advances it to now; a 5 ms tick catches up
     while the bus is quiet. In between, the command is held. While the next SYNC is due the
     loop busy-polls (``clock.spin``) and steps the plant in whole sub-steps up to now, so the
-    SYNC finds less than one sub-step left and a warm CPU (under a real-time scheduling
-    policy it does not spin; a timer at 0.8 of the period catches up instead). Stepping only
+    SYNC finds less than one sub-step left and a warm CPU (with ``clock.spin: off`` a timer
+    at 0.8 of the period catches up instead). Stepping only
     ever goes up to the present, so nothing received later could have acted earlier: the
     result is the same as stepping lazily at the SYNC. An RPDO does not act when it
     arrives over TCP but at its modelled action time: sample time + TPDO bus time (id order)
@@ -67,23 +67,23 @@ _CATCH_UP_FRACTION = 0.8
 #: Lockstep: after a cycle's TPDOs (and the look-ahead) busy-poll this long for the host's
 #: RPDOs (they come some 60 us later): the host's send then finds the simulator awake - no
 #: cross-CPU wake-up in its path nor in ours - and a cycle is ~5 % shorter. Bounded, so even
-#: under SCHED_FIFO it takes a fraction of the CPU; ``clock.spin: off`` turns it off too.
+#: under SCHED_FIFO it takes a fraction of the CPU; ``clock.spin`` (spin_enabled) governs it too.
 _LOCKSTEP_SPIN_S = 2e-4
 
 _perf = time.perf_counter
 
 
 def spin_enabled(setting: str) -> bool:
-    """``clock.spin``: ``on``/``off``, or ``auto``: on under normal scheduling, off under a
-    real-time policy (SCHED_FIFO/RR), where busy-polling would starve every normal task on
-    that CPU and where a wake-up preempts at once anyway."""
+    """``clock.spin``: ``on``/``off``, or ``auto``: on where the machine has more than one CPU
+    (the simulator itself is usually pinned to the CPUs the loop leaves). The poll is bounded
+    (0.7 to 1.3 periods after each SYNC), so even under SCHED_FIFO it leaves the CPU's normal
+    tasks 40 % of it; on a single CPU it would take that from the host. Measured under SCHED_FIFO on a 2-CPU VM (bench_realtime.py, three
+    30 s pairs): 0-173 missing samples with the poll, 374-499 without, and the host's
+    RPDO sends faster too - a wake-up preempts at once, but a halted vCPU wakes slowly."""
     if setting in ("on", "off"):
         return setting == "on"
-    try:
-        import os
-        return os.sched_getscheduler(0) not in (os.SCHED_FIFO, os.SCHED_RR)
-    except (AttributeError, OSError):
-        return True
+    import os
+    return (os.cpu_count() or 1) > 1
 
 
 class _Action:
@@ -217,7 +217,7 @@ class SimulatedStage:
         #: Fault injection (firmware_sim/faults.py): maps each SYNC's encoder counts.
         self.sample_filter: Any = None
         self.spin = (not self.lockstep) and spin_enabled(c.spin)
-        self._lockstep_spin = self.lockstep and c.spin != "off"
+        self._lockstep_spin = self.lockstep and spin_enabled(c.spin)
         # statistics
         self.n_syncs = 0
         self.n_cycles_with_rpdo = 0

@@ -186,3 +186,16 @@ def test_bare_yaml_on_off_for_spin(tmp_path, text, spin):
     p = tmp_path / "s.yaml"
     p.write_text(f"clock:\n  spin: {text}\n")
     assert load_sim_config(p).clock.spin == spin
+
+
+def test_spin_auto_is_on_with_more_than_one_cpu_only(monkeypatch):
+    import os
+
+    from firmware_sim.stage import spin_enabled
+
+    assert spin_enabled("on") and not spin_enabled("off")
+    monkeypatch.setattr(os, "cpu_count", lambda: 1)
+    assert not spin_enabled("auto")           # one CPU: the poll would take the host's time
+    assert spin_enabled("on")
+    monkeypatch.setattr(os, "cpu_count", lambda: 2)
+    assert spin_enabled("auto")               # even when this process is pinned to one CPU
