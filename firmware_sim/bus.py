@@ -450,17 +450,23 @@ class Hub:
             c.wbuf.append(data)
             c.wlen += len(data)
             return
-        try:
-            n = c.sock.send(data)
-        except (BlockingIOError, InterruptedError):
-            n = 0
-        except OSError:
-            self._drop(c, "send failed")
+        n = self._try_send(c, data)
+        if n is None:
             return
         if n < len(data):
             c.wbuf.append(data[n:])
             c.wlen += len(data) - n
             self._want_write(c, True)
+
+    def _try_send(self, c: _Client, data: bytes) -> int | None:
+        """The bytes the socket took (0: its buffer is full); None: the client was dropped."""
+        try:
+            return c.sock.send(data)
+        except (BlockingIOError, InterruptedError):
+            return 0
+        except OSError:
+            self._drop(c, "send failed")
+            return None
 
     def _on_client(self, c: _Client, mask: int) -> None:
         if mask & selectors.EVENT_WRITE:
@@ -615,12 +621,8 @@ class Hub:
             c.lazy = False
         else:
             data = c.wbuf[0] if len(c.wbuf) == 1 else b"".join(c.wbuf)
-        try:
-            n = c.sock.send(data)
-        except (BlockingIOError, InterruptedError):
-            n = 0
-        except OSError:
-            self._drop(c, "send failed")
+        n = self._try_send(c, data)
+        if n is None:
             return
         if n == len(data):
             c.wbuf = []
