@@ -152,7 +152,8 @@ def main(argv: list[str] | None = None) -> int:
         reactor.run()
     finally:
         stage.stop()
-        hub.flush(listeners=True)
+        hub.flush()
+        hub.flush_listeners()
         stats = {"bus": hub.stats(), "stage": stage.stats(),
                  "loop_errors": reactor.loop_errors}
         if injector is not None:

@@ -164,7 +164,6 @@ class Reactor:
         self._timers: list[tuple[float, int, _Timer]] = []
         self._seq = itertools.count()
         self._after: list[Callable[[], None]] = []
-        self._n_last = 0  # the last hooks of _after (after_events(last=True))
         self._running = False
         self._stop = False
         self._spin_from = 0.0
@@ -194,21 +193,14 @@ class Reactor:
         self._spin_from = t_from
         self._spin_to = t_to
 
-    def after_events(self, fn: Callable[[], None], last: bool = False) -> None:
-        """Run ``fn`` at the end of every loop pass (the hub flushes its writes there);
-        ``last``: after every hook added without it (work that may wait for the others)."""
-        if last:
-            self._after.append(fn)
-            self._n_last += 1
-        else:
-            self._after.insert(len(self._after) - self._n_last, fn)
+    def after_events(self, fn: Callable[[], None]) -> None:
+        """Run ``fn`` at the end of every loop pass, in the order added (the hub flushes its
+        writes there)."""
+        self._after.append(fn)
 
     def remove_after(self, fn: Callable[[], None]) -> None:
         if fn in self._after:
-            i = self._after.index(fn)
-            if i >= len(self._after) - self._n_last:
-                self._n_last -= 1
-            del self._after[i]
+            self._after.remove(fn)
 
     # waking / stopping
     def wakeup_fd(self) -> int:
@@ -392,13 +384,12 @@ class Hub:
         #: every frame before it goes on the bus; True means it took the frame (dropped,
         #: delayed, held) and may put it on later with :meth:`reinject`.
         self.fault_filter: Callable[[Frame, Any], bool] | None = None
-        #: Until then (perf_counter) the stage flushes the listeners (see flush_listeners).
-        self.listeners_managed_until = 0.0
+        self._managed_until = 0.0  # until then a stage flushes the listeners (flush_listeners)
         self._managed_timer: _Timer | None = None
         if port is not None:
             self._listen(host, port)
         reactor.after_events(self.flush)
-        reactor.after_events(self._flush_listeners_hook, last=True)
+        reactor.after_events(self._flush_listeners_hook)
 
     # ------------------------------------------------------------------ server socket
     def _listen(self, host: str, port: int) -> None:
@@ -782,16 +773,15 @@ class Hub:
             self._drop(c, why)
         return len(clients)
 
-    def flush(self, listeners: bool = False) -> None:
+    def flush(self) -> None:
         """Hand queued frames to the TCP clients: one write per client (end of a loop pass).
-        Listeners (clients that never sent a frame) are left to :meth:`flush_listeners`, the
-        reactor's last hook, unless ``listeners``."""
+        Listeners (clients that never sent a frame) are left to :meth:`flush_listeners`."""
         if self._dirty:
             now = _now()
             dirty = self._dirty
             self._dirty = set()
             for c in dirty:  # a write can drop its client: iterate over the old set
-                if c.hold_until > now or (not c.frames_in and not listeners):
+                if c.hold_until > now or not c.frames_in:
                     self._dirty.add(c)
                     continue
                 self._write(c)
@@ -801,14 +791,16 @@ class Hub:
                 f.t_out = t
             self._unflushed = []
 
-    def flush_listeners(self) -> None:
-        """The listeners' batches (:data:`LISTENER_BATCH_S`): the reactor's last hook, after
-        the frames of the pass went out. A lockstep stage calls it itself once per cycle,
-        after its look-ahead, when the host is busy computing, and holds the hook off with
-        :attr:`listeners_managed_until` while SYNCs keep coming."""
+    def flush_listeners(self, managed: bool = False) -> None:
+        """The listeners' batches, one write each at most :data:`LISTENER_BATCH_S` apart. The
+        reactor's hook after :meth:`flush` calls it; a lockstep stage calls it itself with
+        ``managed`` once per cycle, when the host is busy computing, and the hook then holds
+        off while the stage keeps calling (SYNCs keep coming)."""
+        now = _now()
+        if managed:
+            self._managed_until = now + 2 * LISTENER_BATCH_S
         if not self._dirty:
             return
-        now = _now()
         for c in [c for c in self._dirty if not c.frames_in and c.hold_until <= now]:
             self._dirty.discard(c)
             self._write(c)
@@ -819,7 +811,7 @@ class Hub:
     def _flush_listeners_hook(self) -> None:
         if not self._dirty:
             return
-        until = self.listeners_managed_until
+        until = self._managed_until
         if _now() >= until:
             self.flush_listeners()
         elif self._managed_timer is None or self._managed_timer.t < until:

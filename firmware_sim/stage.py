@@ -42,7 +42,6 @@ import math
 import time
 from typing import Any
 
-from .bus import LISTENER_BATCH_S as hub_batch_s
 from .bus import Attachment, Frame, Hub, Reactor
 from .bustime import RPDO_BYTES, TPDO_BYTES, BusTiming, CycleModel
 from .config import SimConfig
@@ -285,7 +284,6 @@ class SimulatedStage:
                 t.cancel()
         self._tick = self._catch_up = None
         self.reactor.remove_after(self._look_ahead)
-        self.hub.listeners_managed_until = 0.0
         if self.reactor.on_spin == self._on_spin:
             self.reactor.on_spin = None
             self.reactor.spin_window(0.0, 0.0)
@@ -347,11 +345,9 @@ class SimulatedStage:
         if target > self._t_us:
             self.advance_to(target)
         # A trace's batch goes out now, while the host computes, not in a pass it waits for.
-        hub = self.hub
-        now = _perf()
-        hub.listeners_managed_until = now + 2 * hub_batch_s
-        hub.flush_listeners()
+        self.hub.flush_listeners(managed=True)
         if self._lockstep_spin:
+            now = _perf()
             self.reactor.spin_window(now, now + _LOCKSTEP_SPIN_S)
 
     # ------------------------------------------------------------------ plant stepping

@@ -258,7 +258,7 @@ class Checker:
             self.add("real time", WARNING, "loop.realtime is false: the loop runs at normal priority",
                      "--set loop.realtime=true", kind="config")
         else:
-            ok, err = _try_fifo(lc.priority)
+            ok, err = _try_fifo(lc.priority) if lc.scheduler == "fifo" else (False, "")
             if lc.scheduler != "fifo":
                 self.add("SCHED_FIFO", WARNING, "loop.scheduler is other: the loop runs at normal "
                          "priority (pinned, memory locked) and cycles will be late under load",
