@@ -152,8 +152,7 @@ def main(argv: list[str] | None = None) -> int:
         reactor.run()
     finally:
         stage.stop()
-        hub.flush()
-        hub.flush_listeners()
+        hub.flush_all()
         stats = {"bus": hub.stats(), "stage": stage.stats(),
                  "loop_errors": reactor.loop_errors}
         if injector is not None:

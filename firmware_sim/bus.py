@@ -808,6 +808,14 @@ class Hub:
                 c.hold_until = now + LISTENER_BATCH_S
                 self._arm_hold_timer(c.hold_until)
 
+    def flush_all(self) -> None:
+        """At exit: every client's queued frames now, held (rawmode grace, a listener's batch)
+        or not."""
+        for c in list(self._dirty):
+            c.hold_until = 0.0
+        self.flush()
+        self.flush_listeners()
+
     def _flush_listeners_hook(self) -> None:
         if not self._dirty:
             return

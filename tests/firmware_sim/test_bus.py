@@ -396,6 +396,16 @@ def test_listener_gets_batches_a_sender_gets_each_frame_at_once():
     # the listener's n frames over n ms arrive in batches at most LISTENER_BATCH_S apart
     assert reads["listener"] <= n * 0.001 / LISTENER_BATCH_S + 3
     assert hub.stats()["frames"] == n + 1
+    # at exit a held batch still goes out
+    member.send(0x181, b"\xff")
+    reactor.run(until=time.perf_counter() + 0.001)
+    read("listener", listener)                 # the batch just written, or nothing yet
+    member.send(0x181, b"\xfe")
+    hub.flush_all()
+    time.sleep(0.05)
+    read("listener", listener)
+    tail = [bytes.fromhex(m.group(4).decode()) for m in FRAME_RE.finditer(got["listener"])]
+    assert tail[-2:] == [b"\xff", b"\xfe"]
     for r in (listener, sender):
         r.s.close()
     hub.close()
