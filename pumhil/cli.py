@@ -1,7 +1,7 @@
 """The ``pumhil`` command line.
 
-Exit codes, for every command: 0 ok, 2 bad input (nothing moved), 3 safety stop, 4 bus or node
-failure, 130 operator stop.
+Exit codes, for every command (pumhil/exitcodes.py): 0 ok, 2 bad input (nothing moved), 3 safety
+stop, 4 bus or node failure, 5 host failure (a full disk, a closed stdout), 130 operator stop.
 """
 
 from __future__ import annotations
@@ -11,11 +11,8 @@ import sys
 
 from pumhil.schema import ConfigError
 
-EXIT_OK = 0
-EXIT_BAD_INPUT = 2
-EXIT_SAFETY_STOP = 3
-EXIT_BUS_FAILURE = 4
-EXIT_OPERATOR_STOP = 130
+from pumhil.exitcodes import (EXIT_BAD_INPUT, EXIT_BUS_FAILURE, EXIT_HOST_FAILURE,  # noqa: F401
+                              EXIT_OK, EXIT_OPERATOR_STOP, EXIT_SAFETY_STOP)
 
 
 def add_bus_flags(p: argparse.ArgumentParser) -> None:
@@ -77,8 +74,18 @@ def cmd_sweep(args) -> int:
 def cmd_run(args) -> int:
     from pumhil import run
 
-    plan = run.prepare(args)  # every input validated: ConfigError -> exit 2, nothing sent
-    code = run.execute(plan)
+    # From the first line on: a stop signal while validating ends with exit 130 (nothing was
+    # started), one after is a safe stop of the run (pumhil/run.py)
+    signals = run.StopSignals().install()
+    try:
+        try:
+            plan = run.prepare(args)  # every input validated: ConfigError -> exit 2, nothing sent
+        except run.Interrupted as exc:
+            print(f"pumhil: stopped ({exc}) before anything was started", file=sys.stderr)
+            return EXIT_OPERATOR_STOP
+        code = run.execute(plan, signals)
+    finally:
+        signals.restore()
     if not args.no_report and (plan.out_dir / "records.csv").exists():
         from pumhil.report import report_run
 

@@ -954,7 +954,10 @@ def wanted(plan) -> bool:
     if os.environ.get("TERM") == "dumb":
         return False
     try:
-        return os.isatty(sys.stdout.fileno())
+        fd = sys.stdout.fileno()
+        # in a background process group (``cmd &``, under ``timeout``) every touch of the
+        # terminal would stop the whole group with SIGTTOU: plain lines instead
+        return os.isatty(fd) and os.tcgetpgrp(fd) == os.getpgrp()
     except (OSError, ValueError, AttributeError):
         return False
 

@@ -38,7 +38,7 @@ from pumhil.protocol.codec import (
 from pumhil.protocol.cobid import cob_id
 from pumhil.protocol.definitions import Function, NmtCommand
 
-__all__ = ["BusLost", "Drives", "open_bus", "quiet_python_can", "transient_send_error", "TPDO",
+__all__ = ["BusLost", "first_line", "Drives", "open_bus", "quiet_python_can", "transient_send_error", "TPDO",
            "EMCY", "HEARTBEAT"]
 
 TPDO, EMCY, HEARTBEAT = 1, 2, 3
@@ -54,6 +54,14 @@ _OLDER_WITHIN_NS = 30_000_000
 
 class BusLost(Exception):
     """The bus connection is gone (closed by the peer, or send/recv failed)."""
+
+
+def first_line(exc: BaseException) -> str:
+    """A library's error as one line for a user's message (python-can's texts can hold a
+    whole traceback); the full text belongs in the run's log."""
+    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+    text = lines[0] if lines else type(exc).__name__
+    return text if len(text) <= 200 else text[:197] + "..."
 
 
 def quiet_python_can() -> None:
@@ -130,6 +138,10 @@ class Drives:
         self.frames_dropped = 0     # frames lost to a transient send error (not sent)
         self.bits_received = 0
         self.last_error = ""
+        self.last_error_detail = ""
+        #: the time stamp of heartbeats and EMCYs given to the callbacks; lockstep sets it to
+        #: the simulated clock, so their timeouts count simulated periods (None: arrival time)
+        self.event_clock: Callable[[], int] | None = None
         self._sock = _socketcand_socket(bus)
 
     # ------------------------------------------------------------------ sending
@@ -138,7 +150,8 @@ class Drives:
             self.bus.send(msg)
         except (can.CanError, OSError) as exc:
             self.send_errors += 1
-            self.last_error = f"send failed: {exc}"
+            self.last_error = f"send failed: {first_line(exc)}"
+            self.last_error_detail = f"send failed: {type(exc).__name__}: {exc}"
             if (self._send_error_run < self.transient_send_errors
                     and transient_send_error(exc)):
                 self._send_error_run += 1
@@ -174,7 +187,8 @@ class Drives:
         try:
             return self.bus.recv(timeout_s)
         except (can.CanError, OSError) as exc:
-            self.last_error = f"receive failed: {exc}"
+            self.last_error = f"receive failed: {first_line(exc)}"
+            self.last_error_detail = f"receive failed: {type(exc).__name__}: {exc}"
             raise BusLost(self.last_error) from None
 
     def _dispatch(self, msg: can.Message, t_ns: int) -> int:
@@ -204,6 +218,8 @@ class Drives:
                 self.sample_us[axis] = st
                 self.t_rx_ns[axis] = t_ns
                 return axis + 1
+            if self.event_clock is not None:
+                t_ns = self.event_clock()
             if kind == EMCY:
                 e = decode_emcy(data)
                 if self.on_emcy is not None:

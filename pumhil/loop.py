@@ -41,10 +41,11 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from pumhil.config import Experiment, StageConfig
-from pumhil.drives import BusLost, Drives, open_bus
+from pumhil.drives import BusLost, Drives, first_line, open_bus
 from pumhil.protocol.cia402 import next_controlword_to_enable, state_of
 from pumhil.protocol.codec import next_sync_counter, unwrap_counts, wrap_delta_u16
 from pumhil.protocol.definitions import Controlword, NmtCommand, State
+from pumhil.parentlink import ParentLink, StopWatch
 from pumhil.records import BASE_COLUMNS
 from pumhil.ring import ShmRing
 from pumhil.safety import Reason, Supervisor
@@ -82,6 +83,8 @@ class LoopSpec:
     snapshot_ring: str
     lockstep: bool = False
     duration_s: float | None = None
+    #: the parent's stop request and heartbeat (pumhil/parentlink.py); None: no parent watch
+    parent: ParentLink | None = None
 
 
 @dataclass
@@ -104,6 +107,8 @@ class LoopResult:
     lead_in_s: float = 0.0
     disabled_confirmed: bool = False
     error: str = ""
+    #: the full text of a library's error whose first line is in ``stop`` (for the run's log)
+    error_detail: str = ""
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
@@ -225,6 +230,10 @@ def run_loop(spec: LoopSpec, stop_flag: list) -> LoopResult:
     dist_x, dist_y = exp.disturbance.x, exp.disturbance.y
     sup = Supervisor(lim, sc, lc.period_s)
 
+    # a silent parent in lockstep endangers no hardware: only a long silence stops it there
+    parent_timeout_s = sc.parent_timeout_s if not spec.lockstep else max(sc.parent_timeout_s, 2.0)
+    watch = StopWatch(stop_flag, spec.parent, parent_timeout_s)
+
     rec = ShmRing.attach(spec.record_ring)
     snap = ShmRing.attach(spec.snapshot_ring)
     width = len(BASE_COLUMNS) + len(tel_names)
@@ -246,7 +255,9 @@ def run_loop(spec: LoopSpec, stop_flag: list) -> LoopResult:
         bus = open_bus(spec.bus_kwargs)
     except Exception as exc:  # noqa: BLE001 - any backend error: the bus is not there
         t = _mono()
-        sup.stop(Reason.BUS_LOST, f"cannot open the CAN bus {spec.bus_kwargs}: {exc}", t)
+        shown = {k: v for k, v in spec.bus_kwargs.items() if k in ("interface", "channel", "host", "port")}
+        res.error_detail = f"{type(exc).__name__}: {exc}"
+        sup.stop(Reason.BUS_LOST, f"cannot open the CAN bus {shown}: {first_line(exc)}", t)
         return _finish(res, sup, None)
     # a transient send error (ENOBUFS: the transmit queue is full) drops that frame; more than
     # missing_samples_limit of them in a row is a lost bus (the drives' watchdog trips at 5)
@@ -262,10 +273,19 @@ def run_loop(spec: LoopSpec, stop_flag: list) -> LoopResult:
 
     try:
         # -------------------------------------------------------------- heartbeats, NMT
-        silent = drives.wait_heartbeats(sc.heartbeat_timeout_s, lambda: stop_flag[0])
-        if stop_flag[0]:
-            sup.stop(Reason.OPERATOR, f"operator stop ({stop_flag[0]}) while waiting for the "
-                                      f"drives' heartbeats", _mono())
+        # in lockstep this waits for a process to come up, not a protocol timeout: a loaded
+        # machine may take longer than the drives' boot-up would
+        hb_wait_s = sc.heartbeat_timeout_s if not spec.lockstep else max(sc.heartbeat_timeout_s, 10.0)
+        stopped: list = [None]
+
+        def should_stop() -> bool:
+            stopped[0] = watch.cause(_mono())
+            return stopped[0] is not None
+
+        silent = drives.wait_heartbeats(hb_wait_s, should_stop)
+        if stopped[0] is not None:
+            code, text = stopped[0]
+            sup.stop(Reason(code), f"{text}, while waiting for the drives' heartbeats", _mono())
             raise _Stop
         if silent:
             names = ", ".join(who(a) for a in silent)
@@ -285,15 +305,17 @@ def run_loop(spec: LoopSpec, stop_flag: list) -> LoopResult:
         gc.disable()
         res.t_cycles_start_ns = _mono()
         _cycles(spec, res, sup, drives, ctrl, vel, traj, tel_names, duration, dist_x, dist_y,
-                rec, snap, stop_flag, (mm_x, mm_y), (off_x, off_y), Reference)
+                rec, snap, watch, (mm_x, mm_y), (off_x, off_y), Reference)
     except _Stop:
         pass
     except BusLost as exc:
+        res.error_detail = drives.last_error_detail
         sup.stop(Reason.BUS_LOST, f"bus lost: {exc}", _mono())
     except Exception as exc:  # noqa: BLE001 - a bug in the loop: stop the drives, report it
         res.error = traceback.format_exc()
         print(f"pumhil loop: error:\n{res.error}", file=sys.stderr, flush=True)
-        sup.stop(Reason.INTERNAL_ERROR, f"loop error: {exc!r}", _mono())
+        sup.stop(Reason.INTERNAL_ERROR, f"loop error: {type(exc).__name__}: {first_line(exc)}",
+                 _mono())
         try:
             for _ in range(3):
                 drives.send_rpdos(_CW_DISABLE, 0.0, _CW_DISABLE, 0.0)
@@ -332,7 +354,7 @@ def _finish(res: LoopResult, sup: Supervisor, drives: Drives | None) -> LoopResu
 
 
 def _cycles(spec, res, sup, drives, ctrl, vel, traj, tel_names, duration, dist_x, dist_y,
-            rec, snap, stop_flag, mm, off, Reference) -> None:
+            rec, snap, watch, mm, off, Reference) -> None:
     """The cycle loop proper. Everything is a local: attribute lookups cost at 1 kHz.
 
     Phase clocks (lead-in, experiment, ramp-down) are integer microseconds of the drives'
@@ -391,6 +413,13 @@ def _cycles(spec, res, sup, drives, ctrl, vel, traj, tel_names, duration, dist_x
     counter = 1
     cycle = 0
     deadline = mono() + P
+    # Lockstep is a pure simulation: every protocol time (heartbeat loss, enable timeout,
+    # disable wait, the supervisor's stamps) is on the simulated clock, one period per SYNC,
+    # so a loaded machine changes nothing. Real time: the monotonic clock.
+    sim0 = deadline
+    sim_t = [sim0]
+    if lockstep:
+        drives.event_clock = lambda: sim_t[0]
     t_enable_start = deadline
     t_stop_start = 0
     seen = [False, False]          # a sample seen per axis
@@ -431,8 +460,12 @@ def _cycles(spec, res, sup, drives, ctrl, vel, traj, tel_names, duration, dist_x
             while mono() < deadline:
                 pass
         t_deadline = deadline
-        if stop_flag[0] and sup.trip is None:
-            sup.stop(Reason.OPERATOR, f"operator stop ({stop_flag[0]})", mono())
+        if lockstep:
+            sim_t[0] = sim0 + cycle * P
+        if sup.trip is None:
+            cause = watch.cause(mono())
+            if cause is not None:
+                sup.stop(Reason(cause[0]), cause[1], sim_t[0] if lockstep else mono())
 
         # ---------------------------------------------------------- 2. SYNC
         drain()
@@ -455,7 +488,7 @@ def _cycles(spec, res, sup, drives, ctrl, vel, traj, tel_names, duration, dist_x
                 fy, stale_y = False, True
             seen[1], seen_st[1] = True, st
         missing = (0 if fx else 1) | (0 if fy else 2)
-        t_now = mono()
+        t_now = sim_t[0] if lockstep else mono()
         if missing:
             missing_cycles += 1
             if closed():
@@ -665,19 +698,33 @@ def _cycles(spec, res, sup, drives, ctrl, vel, traj, tel_names, duration, dist_x
 # ---------------------------------------------------------------------------- process entry
 
 
+#: Signals that stop the loop safely (the same set pumhil run handles).
+_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT)
+
+
 def process_main(spec: LoopSpec, conn) -> None:
     """Entry of the spawned loop process: runs the loop, sends the :class:`LoopResult` as a
     dict through ``conn``, exits with its exit code."""
-    _set_parent_death_signal()
     stop_flag: list = [None]
 
     def on_signal(signum, frame):
         stop_flag[0] = signal.Signals(signum).name
 
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
-    if os.getppid() == 1:  # the parent died before the death signal was armed
-        stop_flag[0] = "parent gone"
+    for sig in _STOP_SIGNALS:
+        signal.signal(sig, on_signal)
+    # Job control must never freeze a loop that commands the drives: a session of its own
+    # takes it out of the terminal's process group (Ctrl-C, Ctrl-Z, a hang-up reach only
+    # pumhil run, which asks it to stop through the parent link), and the stop signals of
+    # job control are ignored should one be sent to it directly.
+    for sig in (signal.SIGTSTP, signal.SIGTTIN, signal.SIGTTOU):
+        signal.signal(sig, signal.SIG_IGN)
+    try:
+        os.setsid()
+    except OSError:
+        pass  # already a session leader
+    _set_parent_death_signal()
+    if spec.parent is not None and not spec.parent.parent_alive():
+        stop_flag[0] = "parent gone"  # it died before the death signal was armed
     try:
         res = run_loop(spec, stop_flag)
     except BaseException as exc:  # noqa: BLE001 - report whatever happened to the parent

@@ -32,11 +32,15 @@ from typing import Any
 import yaml
 
 from pumhil.config import Experiment, StageConfig, load_experiment, load_stage
+from pumhil.drives import first_line
+from pumhil.exitcodes import (EXIT_BAD_INPUT, EXIT_BUS_FAILURE, EXIT_HOST_FAILURE, EXIT_OK,
+                              EXIT_OPERATOR_STOP, EXIT_SAFETY_STOP)
+from pumhil.parentlink import ParentLink, encode_request
+from pumhil.safety import Reason
 from pumhil.schema import ConfigError, to_plain
 
-__all__ = ["RunPlan", "prepare", "execute", "resolve_bus_kwargs", "lockstep_latency_s"]
-
-EXIT_OK, EXIT_BAD_INPUT, EXIT_SAFETY_STOP, EXIT_BUS_FAILURE, EXIT_OPERATOR_STOP = 0, 2, 3, 4, 130
+__all__ = ["RunPlan", "prepare", "execute", "resolve_bus_kwargs", "lockstep_latency_s",
+           "StopSignals", "Interrupted", "EXIT_BAD_INPUT", "EXIT_SAFETY_STOP"]
 
 
 @dataclass
@@ -112,6 +116,39 @@ def _default_out(exp: str, controller: str) -> Path:
     return Path("runs") / f"{stamp}-{exp}-{controller}"
 
 
+#: The file whose exclusive creation claims a run folder (written in full at the start).
+_CLAIM = "config.yaml"
+
+
+def claim_run_folder(out: Path, default: bool) -> Path:
+    """Create the run folder for this run alone: ``mkdir`` without ``exist_ok``, or - for an
+    empty folder the user made - the exclusive creation of its config.yaml. Two runs given
+    the same ``--out`` cannot both get it; a default name taken in the same second gets a
+    ``-2``, ``-3``, ... suffix."""
+    base = out
+    for n in range(2, 1000):
+        try:
+            out.parent.mkdir(parents=True, exist_ok=True)
+            try:
+                out.mkdir()
+            except FileExistsError:
+                if not out.is_dir() or any(p.name != _CLAIM for p in out.iterdir()):
+                    raise
+            with open(out / _CLAIM, "x", encoding="utf-8"):
+                pass
+            return out
+        except FileExistsError:
+            if not default:
+                raise ConfigError("--out", str(base), "exists and is not an empty folder (or "
+                                  "another run has just claimed it): a run folder is never "
+                                  "overwritten or shared") from None
+            out = base.with_name(f"{base.name}-{n}")
+        except OSError as exc:
+            raise ConfigError("--out", str(base), f"cannot create the run folder: "
+                              f"{_os_error_text(exc)}") from None
+    raise ConfigError("--out", str(base), "no free run folder name")
+
+
 def prepare(args: Any) -> RunPlan:
     """Validate every input; :class:`ConfigError` (exit 2) before anything is started."""
     from pumhil.assembly import build_controller
@@ -143,14 +180,8 @@ def prepare(args: Any) -> RunPlan:
             raise ConfigError("--host-fault", "", str(exc)) from None
     if not args.sim and bus_kwargs is not None:
         probe_bus(bus_kwargs, bus_source(stage, args))
-    out = Path(args.out) if args.out else _default_out(exp.name, args.controller)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise ConfigError("--out", str(out), "exists and is not an empty folder: a run "
-                          "folder is never overwritten")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ConfigError("--out", str(out), f"cannot create the run folder: {exc}") from None
+    out = claim_run_folder(Path(args.out) if args.out else _default_out(exp.name, args.controller),
+                           default=not args.out)
     return RunPlan(stage=stage, experiment=exp, controller=args.controller,
                    telemetry_names=tuple(ctrl.telemetry_names()), sim=args.sim,
                    lockstep=args.lockstep, duration_s=args.duration, out_dir=out,
@@ -266,9 +297,103 @@ def _make_way(cpu: int | None) -> tuple[set[int], int] | None:
     return cpus, nice
 
 
-def _say(msg: str, quiet: bool = False) -> None:
-    if not quiet:
-        print(msg, flush=True)
+# ---------------------------------------------------------------------------- signals, output
+
+#: The signals that stop a run safely, from the start of ``pumhil run`` to its last line.
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT)
+#: How long the loop gets for its stop sequence (0 V, disable, NMT stop) once asked, before
+#: it is sent SIGTERM, and SIGKILL only after that: a loop that ignores both is broken, and
+#: the drives' command watchdog is then the backstop.
+STOP_GRACE_S = 5.0
+
+
+class Interrupted(Exception):
+    """A stop signal while the inputs were being validated: nothing was started."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+class StopSignals:
+    """The stop signals' handlers of one ``pumhil run``. Until :meth:`arm` a signal raises
+    :class:`Interrupted` (validation only, nothing to stop). Armed, a signal is recorded and
+    passed to the loop through the parent link: a handler that raised could break off the
+    stop sequence itself."""
+
+    def __init__(self) -> None:
+        self.received: list[int] = []
+        self._link: ParentLink | None = None
+        self._armed = False
+        self._prev: dict[int, Any] = {}
+
+    def install(self) -> "StopSignals":
+        for sig in STOP_SIGNALS:
+            self._prev[sig] = signal.signal(sig, self._on_signal)
+        return self
+
+    def restore(self) -> None:
+        for sig, handler in self._prev.items():
+            signal.signal(sig, handler)
+        self._prev.clear()
+
+    def arm(self) -> None:
+        self._armed = True
+
+    def attach(self, link: ParentLink) -> None:
+        """From now on signals reach the loop; one received before is passed on at once."""
+        self._link = link
+        if self.received:
+            link.request_stop(encode_request(Reason.OPERATOR, self.received[0]))
+
+    def _on_signal(self, signum: int, frame: Any) -> None:
+        self.received.append(signum)
+        if not self._armed:
+            raise Interrupted(signum)
+        if self._link is not None:
+            self._link.request_stop(encode_request(Reason.OPERATOR, signum))
+
+
+class Output:
+    """The run's lines on stdout and stderr. A failed write to stdout (a closed pipe, a full
+    disk, a hung-up terminal) must not raise into the run: it is recorded in :attr:`failed`
+    and the run stops safely; stdout then goes to /dev/null so that the interpreter's last
+    flush cannot fail either."""
+
+    def __init__(self, quiet: bool = False):
+        self.quiet = quiet
+        self.failed: str | None = None
+
+    def say(self, msg: str) -> None:
+        if self.quiet or self.failed:
+            return
+        try:
+            print(msg, flush=True)
+        except (OSError, ValueError) as exc:
+            self.failed = f"stdout: {_os_error_text(exc)}"
+            _silence(sys.stdout)
+
+    @staticmethod
+    def warn(msg: str) -> None:
+        try:
+            print(f"pumhil: {msg}", file=sys.stderr, flush=True)
+        except (OSError, ValueError):
+            _silence(sys.stderr)
+
+
+def _os_error_text(exc: BaseException) -> str:
+    if isinstance(exc, OSError) and exc.strerror:
+        return f"{exc.strerror} (errno {exc.errno})"
+    return first_line(exc)
+
+
+def _silence(stream: Any) -> None:
+    try:
+        fd = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(fd, stream.fileno())
+        os.close(fd)
+    except (OSError, ValueError, AttributeError):
+        pass
 
 
 def _progress_line(s: dict, t_wall: float) -> str:
@@ -289,211 +414,351 @@ def _progress_line(s: dict, t_wall: float) -> str:
             f"missing {int(s['missing_samples'])}  dropped {int(s['records_dropped'])}")
 
 
-def execute(plan: RunPlan) -> int:
-    from pumhil import loop as loop_mod
-    from pumhil.recorder import (Recorder, RunningMetrics, TraceLogger, compute_metrics, summary_text,
-                                 write_json)
-    from pumhil.records import record_columns
-    from pumhil.ring import ShmRing
-    from pumhil.simproc import Simulator, SimulatorError
-    from pumhil.snapshot import FIELDS, SNAPSHOT_ROWS
-
-    stage, exp, out, q = plan.stage, plan.experiment, plan.out_dir, plan.quiet
-    lc = stage.loop
-    mode = "simulator, lockstep" if plan.lockstep else ("simulator" if plan.sim else "bus")
-    (out / "config.yaml").write_text(yaml.safe_dump(
-        {"mode": mode, "controller": plan.controller, "duration_s": plan.duration_s,
-         "experiment": {"name": exp.name, "source": exp.source, **to_plain(exp)},
-         "stage": to_plain(stage)}, sort_keys=False))
-
-    stop_signals: list[int] = []
-    proc = None
-    sim = None
-    rec_ring = snap_ring = None
-    recorder = None
-    trace = None
-    made_way = None  # this process's CPUs and nice value before it made way for the loop
-    dash = None  # the live dashboard (pumhil/dashboard.py), on a terminal only
-    result: dict | None = None
-    exit_code = EXIT_BUS_FAILURE
-    prev_handlers = {}
-
-    def on_signal(signum, frame):
-        stop_signals.append(signum)
-        if proc is not None and proc.pid is not None and proc.exitcode is None:
-            try:
-                os.kill(proc.pid, signal.SIGTERM)
-            except ProcessLookupError:
-                pass
-
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        prev_handlers[sig] = signal.signal(sig, on_signal)
+def execute(plan: RunPlan, signals: StopSignals | None = None) -> int:
+    """Run a validated plan; returns the exit code. Whatever ends it - the experiment, a
+    trip, a signal, an error of this process - the loop is asked to stop first and its stop
+    sequence runs before anything is torn down."""
+    own = signals is None
+    if signals is None:
+        signals = StopSignals().install()
+    signals.arm()
+    run = _Run(plan, signals)
     try:
-        bus_kwargs = plan.bus_kwargs
-        if plan.sim:
-            cpus = sorted(os.sched_getaffinity(0))
-            loop_cpu = lc.cpu if lc.cpu is not None else cpus[-1]
-            others = {c for c in cpus if c != loop_cpu} or None
-            sim = Simulator(lockstep=plan.lockstep, node_ids=(stage.axes.x.node_id,
-                                                              stage.axes.y.node_id),
-                            host_time_s=lc.host_time_s, log_path=out / "sim.log",
-                            config_dir=out,
-                            realtime_priority=(lc.priority - 1 if lc.sim_realtime and lc.realtime
-                                               and lc.priority > 1 else None),
-                            cpus=others if lc.realtime else None,
-                            seed=stage.simulation.seed,
-                            extra_args=(["--truth", stage.simulation.truth]
-                                        if stage.simulation.truth else [])
-                            + list(plan.sim_args))
-            try:
-                bus_kwargs = sim.start()
-            except SimulatorError as exc:
-                print(f"pumhil: error: {exc}", file=sys.stderr, flush=True)
-                result = {"exit_code": EXIT_BUS_FAILURE, "status": "fault",
-                          "stop": {"reason": "bus_lost", "text": str(exc)}}
-                raise _Abort from None
-            _say(f"pumhil: simulator pid {sim.pid} ({'lockstep' if plan.lockstep else 'real time'})"
-                 f", python-can: " + " ".join(f"{k}={v}" for k, v in bus_kwargs.items()), q)
-        if stop_signals:
+        run.start()
+        run.monitor()
+    except _Abort:
+        pass
+    except BaseException as exc:  # noqa: BLE001 - any failure of ours: stop the loop first
+        run.host_failure("pumhil run failed", exc)
+    finally:
+        try:
+            run.stop_loop()
+        finally:
+            code = run.finish()
+            if own:
+                signals.restore()
+    return code
+
+
+class _Abort(Exception):
+    """The run ends before the loop started (the simulator failed, a stop signal)."""
+
+
+class _Run:
+    """One run's processes and files, from start to the last line (see the module doc)."""
+
+    def __init__(self, plan: RunPlan, signals: StopSignals):
+        self.plan = plan
+        self.signals = signals
+        self.out = Output(plan.quiet)
+        self.mode = ("simulator, lockstep" if plan.lockstep
+                     else ("simulator" if plan.sim else "bus"))
+        self.proc: Any = None
+        self.conn: Any = None
+        self.link: ParentLink | None = None
+        self.sim: Any = None
+        self.rec_ring: Any = None
+        self.snap_ring: Any = None
+        self.recorder: Any = None
+        self.recorder_ok = True
+        self.trace: Any = None
+        self.made_way: tuple[set[int], int] | None = None
+        self.dash: Any = None
+        self.result: dict | None = None
+        self.host_error: str | None = None
+        self.log: list[str] = []     # the run folder's run.log: full error texts
+        self.t0 = time.monotonic()
+
+    # ------------------------------------------------------------------ failures
+    def host_failure(self, what: str, exc: BaseException | None = None) -> None:
+        """A failure on pumhil's side: recorded, and the loop asked to stop (exit 5)."""
+        import traceback
+
+        text = what if exc is None else f"{what}: {_os_error_text(exc)}"
+        if self.host_error is None:
+            self.host_error = text
+        if exc is not None:
+            self.log.append(f"{text}\n" + "".join(traceback.format_exception(exc)))
+        else:
+            self.log.append(text)
+        if self.link is not None:
+            self.link.request_stop(encode_request(Reason.HOST_FAILURE))
+
+    # ------------------------------------------------------------------ start
+    def start(self) -> None:
+        plan = self.plan
+        _write_config(plan, self.mode)
+        bus_kwargs = self._start_simulator() if plan.sim else plan.bus_kwargs
+        if self.signals.received:
             raise _Abort
         assert bus_kwargs is not None
-        columns = record_columns(plan.telemetry_names)
-        rec_ring = ShmRing.create(len(columns), lc.record_ring_rows)
-        snap_ring = ShmRing.create(len(FIELDS), SNAPSHOT_ROWS)
-        (out / "snapshot.json").write_text(json.dumps({"shm": snap_ring.name,
-                                                       "fields": list(FIELDS)}) + "\n")
-        recorder = Recorder(out / "records.csv", columns, rec_ring, lc.flush_interval_s,
-                            RunningMetrics(columns, exp.evaluation.start_s, exp.evaluation.end_s))
+        self._start_recording(bus_kwargs)
+        self._start_loop(bus_kwargs)
+
+    def _start_simulator(self) -> dict:
+        from pumhil.simproc import Simulator, SimulatorError
+
+        plan, lc = self.plan, self.plan.stage.loop
+        cpus = sorted(os.sched_getaffinity(0))
+        loop_cpu = lc.cpu if lc.cpu is not None else cpus[-1]
+        others = {c for c in cpus if c != loop_cpu} or None
+        truth = plan.stage.simulation.truth
+        self.sim = Simulator(lockstep=plan.lockstep,
+                             node_ids=(plan.stage.axes.x.node_id, plan.stage.axes.y.node_id),
+                             host_time_s=lc.host_time_s, log_path=plan.out_dir / "sim.log",
+                             config_dir=plan.out_dir,
+                             realtime_priority=(lc.priority - 1 if lc.sim_realtime and lc.realtime
+                                                and lc.priority > 1 else None),
+                             cpus=others if lc.realtime else None, seed=plan.stage.simulation.seed,
+                             extra_args=(["--truth", truth] if truth else []) + list(plan.sim_args))
         try:
-            trace = TraceLogger(bus_kwargs, out / "trace.log")
+            bus_kwargs = self.sim.start()
+        except SimulatorError as exc:
+            self.out.warn(f"error: {first_line(exc)}")
+            self.log.append(str(exc))
+            self.result = {"exit_code": EXIT_BUS_FAILURE, "status": "fault",
+                           "stop": {"reason": "bus_lost", "text": first_line(exc)}}
+            raise _Abort from None
+        self.out.say(f"pumhil: simulator pid {self.sim.pid} "
+                     f"({'lockstep' if plan.lockstep else 'real time'}), python-can: "
+                     + " ".join(f"{k}={v}" for k, v in bus_kwargs.items()))
+        return bus_kwargs
+
+    def _start_recording(self, bus_kwargs: dict) -> None:
+        from pumhil.recorder import Recorder, RunningMetrics, TraceLogger
+        from pumhil.records import record_columns
+        from pumhil.ring import ShmRing
+        from pumhil.snapshot import FIELDS, SNAPSHOT_ROWS
+
+        plan, lc, ev = self.plan, self.plan.stage.loop, self.plan.experiment.evaluation
+        columns = record_columns(plan.telemetry_names)
+        self.rec_ring = ShmRing.create(len(columns), lc.record_ring_rows)
+        self.snap_ring = ShmRing.create(len(FIELDS), SNAPSHOT_ROWS)
+        (plan.out_dir / "snapshot.json").write_text(json.dumps(
+            {"shm": self.snap_ring.name, "fields": list(FIELDS)}) + "\n")
+        self.recorder = Recorder(plan.out_dir / "records.csv", columns, self.rec_ring,
+                                 lc.flush_interval_s,
+                                 RunningMetrics(columns, ev.start_s, ev.end_s))
+        try:
+            self.trace = TraceLogger(bus_kwargs, plan.out_dir / "trace.log")
         except Exception as exc:  # noqa: BLE001 - the trace is a diagnostic, not the run
-            print(f"pumhil: warning: no trace.log ({exc})", file=sys.stderr, flush=True)
+            self.out.warn(f"warning: no trace.log ({first_line(exc)})")
+
+    def _start_loop(self, bus_kwargs: dict) -> None:
+
+        from pumhil import dashboard as dash_mod
+        from pumhil import loop as loop_mod
+
+        plan, lc = self.plan, self.plan.stage.loop
         loop_bus = bus_kwargs
         if plan.host_faults:
             from pumhil.faultbus import wrap_bus_kwargs
 
-            loop_bus = wrap_bus_kwargs(bus_kwargs, plan.host_faults, stage.simulation.seed)
-        spec = loop_mod.LoopSpec(stage=stage, experiment=exp, controller=plan.controller,
-                                 bus_kwargs=loop_bus, record_ring=rec_ring.name,
-                                 snapshot_ring=snap_ring.name, lockstep=plan.lockstep,
-                                 duration_s=plan.duration_s)
+            loop_bus = wrap_bus_kwargs(bus_kwargs, plan.host_faults, plan.stage.simulation.seed)
         ctx = mp.get_context("spawn")
+        self.link = ParentLink.create(ctx)
+        spec = loop_mod.LoopSpec(stage=plan.stage, experiment=plan.experiment,
+                                 controller=plan.controller, bus_kwargs=loop_bus,
+                                 record_ring=self.rec_ring.name, snapshot_ring=self.snap_ring.name,
+                                 lockstep=plan.lockstep, duration_s=plan.duration_s,
+                                 parent=self.link)
         r_conn, w_conn = ctx.Pipe(duplex=False)
-        proc = ctx.Process(target=loop_mod.process_main, args=(spec, w_conn), name="pumhil-loop")
-        t0 = time.monotonic()
-        proc.start()
+        self.conn = r_conn
+        self.proc = ctx.Process(target=loop_mod.process_main, args=(spec, w_conn),
+                                name="pumhil-loop")
+        self.t0 = time.monotonic()
+        self.proc.start()
+        self.signals.attach(self.link)  # a signal during the start is passed on now
         w_conn.close()
         if lc.realtime and not plan.lockstep:
-            made_way = _make_way(lc.cpu)
-        _say(f"pumhil: {exp.name} with {plan.controller} ({mode}), loop pid {proc.pid}, "
-             f"folder {out}", q)
-        from pumhil.snapshot import SnapshotReader  # noqa: F401 (the same layout)
-        from pumhil import dashboard as dash_mod
+            self.made_way = _make_way(lc.cpu)
+        self.out.say(f"pumhil: {plan.experiment.name} with {plan.controller} ({self.mode}), "
+                     f"loop pid {self.proc.pid}, folder {plan.out_dir}")
+        self.dash = dash_mod.maybe_start(plan, self.snap_ring.name, self.proc.pid)
 
-        dash = dash_mod.maybe_start(plan, snap_ring.name, proc.pid)  # None: progress lines
-
-        next_line = t0 + 1.0
-        while True:
-            recorder.poll()
-            if r_conn.poll(0):
-                try:
-                    result = r_conn.recv()
-                except (EOFError, OSError):
-                    pass
-            if proc.exitcode is not None:
-                break
-            now = time.monotonic()
-            if dash is None and now >= next_line:
-                row = snap_ring.latest()
-                if row is not None:
-                    _say(_progress_line(dict(zip(FIELDS, row.tolist())), now - t0), q)
-                next_line += 1.0
-                if next_line < now:
-                    next_line = now + 1.0
-            proc.join(0.02)
-        if result is None and r_conn.poll(0.5):
+    # ------------------------------------------------------------------ while it runs
+    def _tend(self) -> None:
+        """One beat of supervision: the link's heartbeat, the CSV, the loop's result."""
+        assert self.link is not None
+        self.link.beat()
+        if self.recorder_ok:
             try:
-                result = r_conn.recv()
+                self.recorder.poll()
+            except (OSError, ValueError) as exc:
+                self.recorder_ok = False
+                self.host_failure(f"cannot write {self.plan.out_dir / 'records.csv'}", exc)
+        if self.out.failed and self.host_error is None:
+            self.host_failure(self.out.failed)
+        if self.result is None and self.conn.poll(0):
+            try:
+                self.result = self.conn.recv()
             except (EOFError, OSError):
                 pass
-        if result is None:
-            code = proc.exitcode
-            result = {"exit_code": EXIT_OPERATOR_STOP if stop_signals else EXIT_BUS_FAILURE,
-                      "status": "stopped" if stop_signals else "fault",
-                      "stop": {"reason": "internal_error", "code": 17,
-                               "text": f"the loop process ended (exit {code}) without a result",
-                               "exit_code": EXIT_BUS_FAILURE}}
-        exit_code = int(result.get("exit_code", EXIT_BUS_FAILURE))
-    except _Abort:
-        if result is None:
-            result = {"exit_code": EXIT_OPERATOR_STOP, "status": "stopped",
-                      "stop": {"reason": "operator", "text": "stopped before the loop started"}}
-        exit_code = int(result["exit_code"])
-    finally:
-        if made_way is not None:
-            _set_threads(*made_way)
-        if proc is not None and proc.exitcode is None:
-            proc.join(3.0)
-            if proc.exitcode is None:
-                proc.kill()
-                proc.join(2.0)
-        if trace is not None:
+
+    def monitor(self) -> None:
+        from pumhil.snapshot import FIELDS
+
+        next_line = self.t0 + 1.0
+        while True:
+            self._tend()
+            if self.proc.exitcode is not None:
+                return
+            now = time.monotonic()
+            if self.dash is None and now >= next_line:
+                row = self.snap_ring.latest()
+                if row is not None:
+                    self.out.say(_progress_line(dict(zip(FIELDS, row.tolist())), now - self.t0))
+                next_line = max(next_line + 1.0, now)
+            self.proc.join(0.02)
+
+    def stop_loop(self) -> None:
+        """Make sure the loop has ended, by its own stop sequence whenever it can."""
+        proc = self.proc
+        if proc is None or proc.pid is None or proc.exitcode is not None:
+            return
+        assert self.link is not None
+        if self.host_error is None and not self.signals.received:
+            self.host_error = "pumhil run ended before its loop"
+        self.link.request_stop(encode_request(Reason.HOST_FAILURE))
+        end = time.monotonic() + STOP_GRACE_S
+        while proc.exitcode is None and time.monotonic() < end:
+            try:
+                self._tend()
+            except Exception as exc:  # noqa: BLE001 - keep waiting for the loop's stop
+                self.log.append(f"while stopping: {first_line(exc)}")
+            proc.join(0.02)
+        for sig, wait_s in ((signal.SIGTERM, 2.0), (signal.SIGKILL, 2.0)):
+            if proc.exitcode is not None:
+                return
+            self.log.append(f"the loop did not stop within {STOP_GRACE_S:g} s of the request: "
+                            f"{signal.Signals(sig).name}")
+            try:
+                os.kill(proc.pid, sig)
+            except ProcessLookupError:
+                return
+            proc.join(wait_s)
+
+    # ------------------------------------------------------------------ the end
+    def finish(self) -> int:
+        """Everything that can still be written is; returns the exit code."""
+        if self.made_way is not None:
+            _set_threads(*self.made_way)
+        self._collect_result()
+        self._stop_helpers()
+        doc = self._metrics()
+        self._write_files(doc)
+        exit_code = int(doc["exit_code"])
+        if self.signals.received and exit_code == EXIT_OK:
+            exit_code = EXIT_OPERATOR_STOP
+        return exit_code
+
+    def _collect_result(self) -> None:
+        if self.result is None and self.conn is not None and self.conn.poll(0.5):
+            try:
+                self.result = self.conn.recv()
+            except (EOFError, OSError):
+                pass
+        if self.result is None:
+            stopped = bool(self.signals.received)
+            if self.proc is None:
+                text = "stopped before the loop started" if stopped else (self.host_error or "")
+                reason = "operator" if stopped else "host_failure"
+            else:
+                text = f"the loop process ended (exit {self.proc.exitcode}) without a result"
+                reason = "internal_error"
+            code = (EXIT_OPERATOR_STOP if stopped
+                    else EXIT_HOST_FAILURE if self.host_error else EXIT_BUS_FAILURE)
+            self.result = {"exit_code": code, "status": "stopped" if stopped else "fault",
+                           "stop": {"reason": reason, "code": int(Reason[reason.upper()]),
+                                    "text": text, "exit_code": code}}
+        stop = self.result.get("stop") or {}
+        if stop.get("reason") == Reason.HOST_FAILURE.label and self.host_error:
+            stop["text"] = self.host_error  # the loop knows only that it was asked
+        for key in ("error", "error_detail"):
+            if self.result.get(key):
+                self.log.append(f"loop {key}: {self.result[key]}")
+
+    def _stop_helpers(self) -> None:
+        if self.trace is not None:
             time.sleep(0.05)  # the last frames of the loop reach the trace connection
             try:
-                trace.stop()
+                self.trace.stop()
             except Exception as exc:  # noqa: BLE001
-                print(f"pumhil: warning: trace.log: {exc}", file=sys.stderr, flush=True)
-        if sim is not None:
-            sim.stop()
-        try:
-            if recorder is not None:
-                recorder.close()
-                doc = compute_metrics(
-                    None, None, running=recorder.running, evaluation_start_s=exp.evaluation.start_s,
-                    evaluation_end_s=exp.evaluation.end_s, loop_result=result or {},
-                    records_written=recorder.written, records_dropped=recorder.dropped,
-                    lockstep=plan.lockstep, bitrate=plan.bitrate, period_s=lc.period_s,
-                    host_time_s=lc.host_time_s, exit_code=exit_code)
-            else:
-                doc = _metrics_without_records(result or {}, exit_code)
-            doc["mode"] = mode
-            doc["experiment"] = exp.name
-            doc["controller"] = plan.controller
-            if sim is not None and sim.stats_line:
-                doc["simulator"] = sim.stats_line
-            write_json(out / "metrics.json", doc)
-            if dash is not None:
-                dash.finish(doc)  # its final frame and state line, before the summary
-                dash = None
-            if recorder is not None:
-                text = summary_text(doc, experiment=exp.name, controller=plan.controller,
-                                    run_dir=out, mode=mode)
-                (out / "summary.txt").write_text(text)
-                _say(text.rstrip("\n"), q)
-                if doc["records"]["dropped"]:
-                    print(f"pumhil: warning: {doc['records']['dropped']} records dropped "
-                          f"(the CSV writer fell behind)", file=sys.stderr, flush=True)
-            else:
-                (out / "summary.txt").write_text(f"pumhil run: {exp.name} with "
-                                                 f"{plan.controller}: {doc.get('stop_reason')}\n")
-            if doc.get("stop_reason") and exit_code != EXIT_OK:
-                print(f"pumhil: {doc['status']}: {doc['stop_reason']}", file=sys.stderr,
-                      flush=True)
-        finally:
-            if dash is not None:
-                dash.close()
-            for r in (rec_ring, snap_ring):
-                if r is not None:
-                    r.close()
-            for sig, h in prev_handlers.items():
-                signal.signal(sig, h)
-    if stop_signals and exit_code == EXIT_OK:
-        exit_code = EXIT_OPERATOR_STOP
-    return exit_code
+                self.out.warn(f"warning: trace.log: {first_line(exc)}")
+        if self.sim is not None:
+            self.sim.stop()
+        if self.recorder is not None:
+            try:
+                if self.recorder_ok:
+                    self.recorder.close()
+            except (OSError, ValueError) as exc:
+                self.recorder_ok = False
+                self.host_failure(f"cannot write {self.plan.out_dir / 'records.csv'}", exc)
+
+    def _metrics(self) -> dict:
+        from pumhil.recorder import compute_metrics
+
+        plan, lc, ev = self.plan, self.plan.stage.loop, self.plan.experiment.evaluation
+        result = self.result or {}
+        exit_code = int(result.get("exit_code", EXIT_BUS_FAILURE))
+        if self.recorder is not None:
+            doc = compute_metrics(
+                None, None, running=self.recorder.running, evaluation_start_s=ev.start_s,
+                evaluation_end_s=ev.end_s, loop_result=result,
+                records_written=self.recorder.written, records_dropped=self.recorder.dropped,
+                lockstep=plan.lockstep, bitrate=plan.bitrate, period_s=lc.period_s,
+                host_time_s=lc.host_time_s, exit_code=exit_code)
+        else:
+            doc = _metrics_without_records(result, exit_code)
+        doc.update(mode=self.mode, experiment=plan.experiment.name, controller=plan.controller)
+        if self.host_error:
+            doc["host_error"] = self.host_error
+        if self.sim is not None and self.sim.stats_line:
+            doc["simulator"] = self.sim.stats_line
+        return doc
+
+    def _write_files(self, doc: dict) -> None:
+        from pumhil.recorder import summary_text, write_json
+
+        plan, out_dir = self.plan, self.plan.out_dir
+        name, ctrl = plan.experiment.name, plan.controller
+        text = (summary_text(doc, experiment=name, controller=ctrl, run_dir=out_dir,
+                             mode=self.mode) if self.recorder is not None
+                else f"pumhil run: {name} with {ctrl}: {doc.get('stop_reason')}\n")
+        failed = []
+        for fname, write in (("metrics.json", lambda p: write_json(p, doc)),
+                             ("summary.txt", lambda p: p.write_text(text)),
+                             ("run.log", lambda p: p.write_text("\n".join(self.log) + "\n")
+                              if self.log else None)):
+            try:
+                write(out_dir / fname)
+            except OSError as exc:
+                failed.append(f"{fname} ({_os_error_text(exc)})")
+        if self.dash is not None:
+            self.dash.finish(doc)  # its final frame and state line, before the summary
+        self._close_shared()
+        if self.recorder is not None:
+            self.out.say(text.rstrip("\n"))
+            if doc["records"]["dropped"]:
+                self.out.warn(f"warning: {doc['records']['dropped']} records dropped "
+                              f"(the CSV writer fell behind)")
+        if failed:
+            self.out.warn(f"error: could not write {', '.join(failed)} in {out_dir}")
+        if doc.get("stop_reason") and int(doc["exit_code"]) != EXIT_OK:
+            self.out.warn(f"{doc['status']}: {doc['stop_reason']}")
+
+    def _close_shared(self) -> None:
+        for ring in (self.rec_ring, self.snap_ring):
+            if ring is not None:
+                ring.close()
 
 
-class _Abort(Exception):
-    pass
+def _write_config(plan: RunPlan, mode: str) -> None:
+    exp = plan.experiment
+    (plan.out_dir / "config.yaml").write_text(yaml.safe_dump(
+        {"mode": mode, "controller": plan.controller, "duration_s": plan.duration_s,
+         "experiment": {"name": exp.name, "source": exp.source, **to_plain(exp)},
+         "stage": to_plain(plan.stage)}, sort_keys=False))
 
 
 def _metrics_without_records(result: dict, exit_code: int) -> dict:

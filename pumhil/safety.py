@@ -25,12 +25,17 @@ heartbeat loss         no heartbeat for ``heartbeat_loss_periods x heartbeat_per
                        heartbeat reporting a state other than operational (a node reset)
 overruns               more than ``max_consecutive_overruns`` consecutive late cycles
 bus lost               the connection closed or a send failed (reported by the loop)
-operator               SIGINT / SIGTERM (reported by the loop)
+operator               SIGINT / SIGTERM / SIGHUP / SIGQUIT, ``q`` (reported by the loop)
+parent lost            ``pumhil run`` died or went silent (reported by the loop)
+host failure           ``pumhil run`` could not write its files or stdout (its request)
+second master          an RPDO on the loop's own ids that the loop did not send
+bus overload           traffic above ``safety.bus_load_limit`` for ``bus_load_time_s``
 command                saturation ``±command_v`` and slew ``slew_v_per_s``; a non-finite
                        controller output trips
 =====================  ====================================================================
 
-Exit codes: :attr:`Reason.exit_code` - 3 safety stop, 4 bus or node failure, 130 operator.
+Exit codes: :attr:`Reason.exit_code` - 3 safety stop, 4 bus or node failure, 5 host failure,
+130 operator (pumhil/exitcodes.py).
 """
 
 from __future__ import annotations
@@ -40,15 +45,11 @@ import math
 from dataclasses import dataclass
 
 from pumhil.config import Limits, SafetyConfig
+from pumhil.exitcodes import EXIT_BUS_FAILURE, EXIT_HOST_FAILURE, EXIT_OPERATOR_STOP, EXIT_SAFETY_STOP
 from pumhil.protocol.definitions import SW, State
 
 __all__ = ["Reason", "Trip", "Supervisor", "EXIT_SAFETY_STOP", "EXIT_BUS_FAILURE",
            "EXIT_OPERATOR_STOP"]
-
-# Same values as pumhil.cli (which imports rich-free argparse only; kept here to stay pure).
-EXIT_SAFETY_STOP = 3
-EXIT_BUS_FAILURE = 4
-EXIT_OPERATOR_STOP = 130
 
 
 class Reason(enum.IntEnum):
@@ -73,6 +74,10 @@ class Reason(enum.IntEnum):
     ENABLE_TIMEOUT = 16
     INTERNAL_ERROR = 17
     OPERATOR = 18
+    PARENT_LOST = 19
+    HOST_FAILURE = 20
+    SECOND_MASTER = 21
+    BUS_OVERLOAD = 22
 
     @property
     def exit_code(self) -> int:
@@ -82,6 +87,8 @@ class Reason(enum.IntEnum):
             return EXIT_OPERATOR_STOP
         if self in _BUS_OR_NODE:
             return EXIT_BUS_FAILURE
+        if self in (Reason.PARENT_LOST, Reason.HOST_FAILURE):
+            return EXIT_HOST_FAILURE
         return EXIT_SAFETY_STOP
 
     @property
@@ -91,7 +98,7 @@ class Reason(enum.IntEnum):
 
 _BUS_OR_NODE = frozenset({Reason.MISSING_SAMPLES, Reason.STALE_SAMPLES, Reason.HEARTBEAT_LOSS,
                           Reason.NODE_STATE, Reason.BUS_LOST, Reason.NODE_MISSING,
-                          Reason.ENABLE_TIMEOUT})
+                          Reason.ENABLE_TIMEOUT, Reason.BUS_OVERLOAD})
 
 
 @dataclass(frozen=True, slots=True)

@@ -1,0 +1,124 @@
+"""The link between ``pumhil run`` (the parent) and its loop process, in shared memory.
+
+Signals alone cannot carry a stop request reliably: one that arrives before the loop process
+has installed its handlers is lost, and a parent that fails or is stopped (Ctrl-Z, SIGSTOP, a
+blocked write) sends nothing at all. So the parent also writes two words the loop reads every
+cycle: a stop request (a :class:`pumhil.safety.Reason` code, latched) and its own heartbeat
+(monotonic ns). The loop stops the drives on a request, on a parent whose heartbeat is older
+than ``safety.parent_timeout_s``, and on a parent that is gone (``getppid`` changed).
+
+Aligned 8-byte stores and loads are single instructions on x86-64: no lock is needed for two
+words with one writer each.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from multiprocessing.sharedctypes import RawArray
+from typing import Any
+
+__all__ = ["ParentLink", "StopWatch", "encode_request"]
+
+_STOP, _BEAT = 0, 1
+
+
+class ParentLink:
+    """Created by the parent (:meth:`create`), passed to the spawned loop process."""
+
+    def __init__(self, words: Any, parent_pid: int):
+        self._w = words
+        self.parent_pid = parent_pid
+
+    @classmethod
+    def create(cls, ctx: Any) -> "ParentLink":
+        words = ctx.RawArray("q", 2) if ctx is not None else RawArray("q", 2)
+        link = cls(words, os.getpid())
+        link.beat()
+        return link
+
+    # ---------------------------------------------------------------- the parent's side
+    def beat(self) -> None:
+        self._w[_BEAT] = time.monotonic_ns()
+
+    def request_stop(self, reason_code: int) -> None:
+        """Latch the first request (a later one does not change the recorded reason)."""
+        if self._w[_STOP] == 0:
+            self._w[_STOP] = int(reason_code)
+
+    # ---------------------------------------------------------------- the loop's side
+    @property
+    def stop_requested(self) -> int:
+        return int(self._w[_STOP])
+
+    def beat_age_ns(self, now_ns: int) -> int:
+        return now_ns - int(self._w[_BEAT])
+
+    def parent_alive(self) -> bool:
+        return os.getppid() == self.parent_pid
+
+    def __getstate__(self) -> dict:
+        return {"w": self._w, "pid": self.parent_pid}
+
+    def __setstate__(self, state: dict) -> None:
+        self._w, self.parent_pid = state["w"], state["pid"]
+
+
+def encode_request(reason_code: int, signum: int = 0) -> int:
+    """The stop word: the reason, and the signal that caused it (0: none)."""
+    return int(reason_code) << 8 | (int(signum) & 0xFF)
+
+
+class StopWatch:
+    """Everything outside the control path that stops the loop, checked once per cycle: its
+    own signals (``stop_flag[0]``: the signal's name), the parent's request, a parent that is
+    gone or silent. Returns the first cause as ``(reason code, text)``."""
+
+    #: getppid() is a system call: asked every this many checks (a few periods).
+    PPID_EVERY = 8
+
+    def __init__(self, stop_flag: list, link: ParentLink | None, timeout_s: float):
+        self.stop_flag = stop_flag
+        self.link = link
+        self.timeout_ns = int(timeout_s * 1e9)
+        self._n = 0
+
+    def cause(self, now_ns: int) -> tuple[int, str] | None:
+        from pumhil.safety import Reason
+
+        if self.stop_flag[0]:
+            return int(Reason.OPERATOR), f"operator stop ({self.stop_flag[0]})"
+        link = self.link
+        if link is None:
+            return None
+        word = link.stop_requested
+        if word:
+            return _requested(word)
+        self._n += 1
+        if self._n >= self.PPID_EVERY:
+            self._n = 0
+            if not link.parent_alive():
+                return int(Reason.PARENT_LOST), "pumhil run (the parent process) is gone"
+        age = link.beat_age_ns(now_ns)
+        if age > self.timeout_ns:
+            return int(Reason.PARENT_LOST), (f"pumhil run (the parent process) silent for "
+                                             f"{age / 1e6:.0f} ms (safety.parent_timeout_s "
+                                             f"{self.timeout_ns / 1e9:g} s): stopped, hung or "
+                                             f"overloaded")
+        return None
+
+
+def _requested(word: int) -> tuple[int, str]:
+    import signal
+
+    from pumhil.safety import Reason
+
+    code, signum = word >> 8, word & 0xFF
+    try:
+        reason = Reason(code)
+    except ValueError:
+        reason = Reason.INTERNAL_ERROR
+    if reason is Reason.OPERATOR:
+        name = signal.Signals(signum).name if signum else "stop request"
+        return int(reason), f"operator stop ({name})"
+    return int(reason), "stop requested by pumhil run (see its error in the run folder)"

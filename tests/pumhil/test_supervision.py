@@ -1,0 +1,337 @@
+"""Everything around the loop ends in a safe stop (issue 10): the parent's failures, stop
+signals at any moment, job control, a closed stdout, a full disk, shared run folders.
+
+Real processes: ``pumhil run`` with its loop process and the simulator, a separate socketcand
+client (:class:`procs.Listener`) that sees every frame, and the run folder's files."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import struct
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from procs import ROOT, Listener, env, no_leftover_processes  # noqa: F401
+
+pytestmark = [pytest.mark.timeout(120), pytest.mark.process,
+              pytest.mark.usefixtures("no_leftover_processes")]
+
+# A lockstep run long enough that nothing ends it before the test does (20 s experiment).
+LONG = ["circle-10hz", "--sim", "--lockstep", "--no-dashboard", "--no-report"]
+
+
+class Proc:
+    """``pumhil run ...`` in a session of its own (as a terminal's foreground job is a process
+    group of its own), with a listener attached to the simulator's bus once it is up."""
+
+    def __init__(self, out: Path, *args: str, stdout=subprocess.PIPE):
+        self.out = out
+        self.p = subprocess.Popen([sys.executable, "-m", "pumhil", "run", *args, "--out", str(out)],
+                                  cwd=ROOT, env=env(), stdout=stdout, stderr=subprocess.PIPE,
+                                  text=True, start_new_session=True)
+        self.listener: Listener | None = None
+        self.lines: list[str] = []
+
+    def read_until(self, needle: str, timeout_s: float = 30.0) -> str:
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            line = self.p.stdout.readline()
+            if not line:
+                break
+            self.lines.append(line)
+            if self.listener is None and "python-can:" in line:
+                m = re.search(r"port=(\d+)", line)
+                if m:
+                    self.listener = Listener(int(m.group(1)))
+            if needle in line:
+                return line
+        raise AssertionError(f"no line with {needle!r}: {self.lines} {self.p.poll()}")
+
+    def signal_group(self, sig: int) -> None:
+        os.killpg(self.p.pid, sig)
+
+    def wait(self, timeout_s: float = 60.0) -> tuple[int, str]:
+        _, err = self.p.communicate(timeout=timeout_s)
+        time.sleep(0.05)
+        if self.listener is not None:
+            self.listener.close()
+        return self.p.returncode, err
+
+    def metrics(self) -> dict:
+        return json.loads((self.out / "metrics.json").read_text())
+
+    def records(self) -> tuple[dict[str, int], np.ndarray]:
+        from pumhil.recorder import load_records
+
+        cols, d = load_records(self.out / "records.csv")
+        return {n: i for i, n in enumerate(cols)}, d
+
+
+def experiment_started(folder: Path, timeout_s: float = 30.0) -> None:
+    """Wait until records.csv has a row of the experiment phase (phase 2)."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        try:
+            for line in (folder / "records.csv").read_text().splitlines()[1:]:
+                if line.split(",")[1] == "2":
+                    return
+        except (OSError, IndexError):
+            pass
+        time.sleep(0.02)
+    raise AssertionError("the experiment did not start")
+
+
+def last_rpdos_disable(listener: Listener) -> None:
+    """Each drive's last RPDO on the bus is 0 V with the disable controlword."""
+    for node in (1, 2):
+        rp = [struct.unpack("<Hh", d) for _, cid, d in listener.frames if cid == 0x200 + node]
+        assert rp, f"node {node}: no RPDO seen"
+        assert rp[-1] == (0, 0), f"node {node}: last RPDOs {rp[-3:]}"
+
+
+def check_safe_stop(run: Proc, reason: str, *, records: bool = True) -> dict:
+    """The loop's own stop sequence ran: 0 V and disable from the stop on, confirmed by the
+    drives, the frames on the bus say the same, every cycle recorded."""
+    m = run.metrics()
+    assert m["stop"]["reason"] == reason, m["stop_reason"]
+    assert m["drives_disabled_confirmed"] is True, m
+    if records:
+        c, d = run.records()
+        assert (np.diff(d[:, c["cycle"]]) == 1).all() and d[0, c["cycle"]] == 0
+        assert len(d) == m["records"]["written"] == m["timing"]["cycles"]
+        trip = np.nonzero(d[:, c["safety"]] != 0)[0]
+        assert len(trip), "no cycle carries the stop's code"
+        after = d[trip[0]:]
+        assert (after[:, c["u_x_v"]] == 0).all() and (after[:, c["u_y_v"]] == 0).all()
+        assert (after[:, c["cw_x"]] == 0).all() and (after[:, c["cw_y"]] == 0).all()
+    assert run.listener is not None
+    last_rpdos_disable(run.listener)
+    return m
+
+
+# ---------------------------------------------------------------------------- stop signals
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT])
+def test_a_stop_signal_during_the_experiment_is_a_safe_stop(tmp_path, sig):
+    run = Proc(tmp_path / "run", *LONG)
+    run.read_until("loop pid")
+    experiment_started(run.out)
+    run.signal_group(sig)
+    code, err = run.wait()
+    assert code == 130, err
+    m = check_safe_stop(run, "operator")
+    assert m["status"] == "stopped"
+    assert signal.Signals(sig).name in m["stop_reason"]
+    assert "Traceback" not in err
+    assert (run.out / "summary.txt").exists()
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGHUP])
+def test_a_stop_signal_as_the_loop_starts_is_never_lost(tmp_path, sig):
+    """The window of the issue: a signal right after the simulator is up, while the loop
+    process is being spawned. The run must stop, never run its whole experiment."""
+    run = Proc(tmp_path / "run", *LONG)
+    run.read_until("simulator pid")
+    run.signal_group(sig)
+    code, err = run.wait()
+    assert code == 130, err
+    m = run.metrics()
+    assert m["status"] == "stopped" and m["exit_code"] == 130, m
+    assert m["timing"].get("experiment_cycles", 0) < 1000, "the experiment ran on"
+    assert "Traceback" not in err
+    for node in (1, 2):  # nothing on the bus ever enabled a drive after the signal, or a disable followed
+        rp = [struct.unpack("<Hh", d) for _, cid, d in (run.listener.frames if run.listener else [])
+              if cid == 0x200 + node]
+        assert not rp or rp[-1] == (0, 0), rp[-3:]
+
+
+def test_a_signal_while_validating_exits_130_without_a_traceback(tmp_path):
+    # SIGINT lands in the validation of the fault spec (a subprocess of ~0.5 s)
+    p = subprocess.Popen([sys.executable, "-m", "pumhil", "run", *LONG, "--sim-fault",
+                          "drop:frame=tpdo,axis=x,at=1.0", "--out", str(tmp_path / "run")],
+                         cwd=ROOT, env=env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True, start_new_session=True)
+    time.sleep(0.6)
+    os.killpg(p.pid, signal.SIGINT)
+    out, err = p.communicate(timeout=60)
+    assert p.returncode == 130, (out, err)
+    assert "Traceback" not in err
+
+
+# ---------------------------------------------------------------------------- the parent
+
+
+def test_job_control_stops_the_parent_and_the_loop_stops_the_stage(tmp_path):
+    """Ctrl-Z stops the foreground group: pumhil run, not its loop (a session of its own),
+    which sees its parent silent and stops the stage itself."""
+    run = Proc(tmp_path / "run", *LONG)
+    line = run.read_until("loop pid")
+    loop_pid = int(re.search(r"loop pid (\d+)", line).group(1))
+    assert os.getsid(loop_pid) == loop_pid != os.getsid(run.p.pid)
+    experiment_started(run.out)
+    run.signal_group(signal.SIGTSTP)
+    end = time.monotonic() + 20
+    while time.monotonic() < end and _alive(loop_pid):
+        time.sleep(0.05)
+    assert not _alive(loop_pid), "the loop ran on behind a stopped parent"
+    run.signal_group(signal.SIGCONT)
+    code, err = run.wait()
+    assert code == 5, err
+    m = check_safe_stop(run, "parent_lost")
+    assert "silent" in m["stop_reason"]
+
+
+def _alive(pid: int) -> bool:
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat.split(") ", 1)[1][0] != "Z"
+
+
+def test_a_killed_parent_leaves_the_stage_stopped(tmp_path):
+    run = Proc(tmp_path / "run", *LONG)
+    line = run.read_until("loop pid")
+    loop_pid = int(re.search(r"loop pid (\d+)", line).group(1))
+    experiment_started(run.out)
+    os.kill(run.p.pid, signal.SIGKILL)
+    run.wait()
+    end = time.monotonic() + 10
+    while time.monotonic() < end and _alive(loop_pid):
+        time.sleep(0.05)
+    assert not _alive(loop_pid)
+    last_rpdos_disable(run.listener)
+
+
+def test_a_closed_stdout_is_a_safe_stop_with_exit_5(tmp_path):
+    """``pumhil run ... | head -3``: the reader goes away, the run stops safely."""
+    run = Proc(tmp_path / "run", *LONG)
+    run.read_until("loop pid")
+    experiment_started(run.out)
+    run.p.stdout.close()  # the next progress line fails with EPIPE
+    code, err = run.wait()
+    assert code == 5, err
+    m = check_safe_stop(run, "host_failure")
+    assert "stdout" in m["stop_reason"] and "Broken pipe" in m["stop_reason"]
+    assert "Traceback" not in err
+    assert err.count("\n") <= 3, err
+
+
+def test_dev_full_as_stdout_is_a_safe_stop(tmp_path):
+    with open("/dev/full", "w") as full:
+        run = Proc(tmp_path / "run", *LONG, "--duration", "3", stdout=full)
+        # no stdout to read the port from: the stop shows in the folder
+        code, err = run.wait()
+    assert code == 5, err
+    m = run.metrics()
+    assert m["stop"]["reason"] == "host_failure" and m["drives_disabled_confirmed"] is True
+    assert "No space left" in m["stop_reason"]
+    assert "Traceback" not in err
+
+
+@pytest.fixture
+def small_tmpfs(tmp_path):
+    d = tmp_path / "small"
+    d.mkdir()
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=200k", "tmpfs", str(d)],
+                       capture_output=True, text=True)
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {r.stderr.strip()}")
+    yield d
+    subprocess.run(["umount", "-l", str(d)], check=False)
+
+
+def test_a_full_disk_is_a_safe_stop_with_one_clear_line(small_tmpfs):
+    run = Proc(small_tmpfs / "run", "circle-10hz", "--sim", "--duration", "4", "--no-dashboard",
+               "--no-report")
+    run.read_until("loop pid")
+    code, err = run.wait()
+    assert code == 5, err
+    assert "Traceback" not in err
+    assert "No space left on device" in err
+    assert "records.csv" in err
+    last_rpdos_disable(run.listener)
+
+
+def test_an_error_in_the_parent_stops_the_loop_first(tmp_path, monkeypatch):
+    """Any exception in pumhil run's own supervision: the loop is asked to stop and its stop
+    sequence runs (no SIGKILL of a loop that commands), the reason is recorded."""
+    import argparse
+
+    from pumhil import recorder, run as run_mod
+
+    calls = [0]
+    real_poll = recorder.Recorder.poll
+
+    def failing_poll(self):
+        calls[0] += 1
+        if calls[0] == 40:  # ~0.8 s in: the experiment is running
+            raise RuntimeError("a bug in the parent")
+        return real_poll(self)
+
+    monkeypatch.setattr(recorder.Recorder, "poll", failing_poll)
+    args = argparse.Namespace(stage=None, overrides=[], experiment="circle-10hz",
+                              controller="asmc", sim=True, lockstep=True, duration=None,
+                              out=str(tmp_path / "run"), no_dashboard=True, quiet=True,
+                              sim_fault=[], sim_faults=None, host_fault=[])
+    plan = run_mod.prepare(args)
+    code = run_mod.execute(plan)
+    assert code == 5
+    m = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert m["stop"]["reason"] == "host_failure" and m["drives_disabled_confirmed"] is True
+    assert "a bug in the parent" in m["stop_reason"]
+    assert "Traceback" in (tmp_path / "run" / "run.log").read_text()  # the full text, there
+
+
+# ---------------------------------------------------------------------------- run folders
+
+
+def test_two_runs_never_share_a_folder(tmp_path):
+    out = tmp_path / "same"
+    procs = [subprocess.Popen([sys.executable, "-m", "pumhil", "run", *LONG, "--duration", "0.2",
+                               "--out", str(out)], cwd=ROOT, env=env(), stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    results = [p.communicate(timeout=60) + (p.returncode,) for p in procs]
+    codes = sorted(r[2] for r in results)
+    assert codes == [0, 2], results
+    refused = next(r for r in results if r[2] == 2)
+    assert "--out" in refused[1] and str(out) in refused[1]
+
+
+def test_default_folder_names_are_unique(tmp_path):
+    from pumhil.run import claim_run_folder
+
+    base = tmp_path / "runs" / "20261216T000000Z-circle-10hz-asmc"
+    got: list[Path] = []
+
+    def claim():
+        got.append(claim_run_folder(base, default=True))
+
+    threads = [threading.Thread(target=claim) for _ in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(set(got)) == 8
+    assert all((p / "config.yaml").exists() for p in got)
+
+
+def test_an_empty_folder_given_is_claimed_once(tmp_path):
+    from pumhil.run import claim_run_folder
+    from pumhil.schema import ConfigError
+
+    out = tmp_path / "mine"
+    out.mkdir()
+    assert claim_run_folder(out, default=False) == out
+    with pytest.raises(ConfigError, match="never overwritten or shared"):
+        claim_run_folder(out, default=False)
