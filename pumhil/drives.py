@@ -37,6 +37,7 @@ from pumhil.protocol.codec import (
 )
 from pumhil.protocol.cobid import cob_id
 from pumhil.protocol.definitions import Function, NmtCommand
+from pumhil.protocol.timing import frame_bits
 
 __all__ = ["BusLost", "first_line", "Drives", "open_bus", "quiet_python_can", "transient_send_error", "TPDO",
            "EMCY", "HEARTBEAT"]
@@ -50,6 +51,9 @@ _RECV_SLICE_S = 0.005
 #: A TPDO whose sample time is behind the last one taken (mod 65.536 ms) is a delayed one, if
 #: that last one came less than this ago (beyond, the u16 clock can no longer tell).
 _OLDER_WITHIN_NS = 30_000_000
+
+
+_BITS = tuple(int(frame_bits(n)) for n in range(9))
 
 
 class BusLost(Exception):
@@ -119,6 +123,12 @@ class Drives:
             self._kind[cob_id(Function.TPDO1, n)] = (TPDO, axis)
             self._kind[cob_id(Function.EMCY, n)] = (EMCY, axis)
             self._kind[cob_id(Function.HEARTBEAT, n)] = (HEARTBEAT, axis)
+        # frames only this host may send: one on these ids that arrives was sent by another
+        # master (the loop never receives its own frames: socketcand and SocketCAN send a
+        # client's frames to the others only)
+        self._own_ids = {cob_id(Function.SYNC): "SYNC",
+                         **{cob_id(Function.RPDO1, n): f"RPDO1 of node {n}" for n in node_ids}}
+        self.on_foreign: Callable[[int, int, str], Any] | None = None
         self.fresh = [False, False]
         self.counts = [0, 0]
         self.status = [0, 0]
@@ -131,6 +141,12 @@ class Drives:
         self.frames_sent = 0
         self.frames_received = 0
         self.frames_other = 0       # frames of no configured node (other nodes, our echo...)
+        self.other_ids: dict[int, int] = {}  # those frames by id
+        self.foreign_own_id_frames = 0  # frames on our own ids that we did not send
+        # worst-case bits of the traffic (pumhil.protocol.timing.frame_bits): the bus load
+        # from what was seen on the bus, every id, not from the budget
+        self.bits_sent = 0
+        self.bits_received = 0
         self.malformed = 0
         self.late_tpdos = 0         # TPDOs that arrived after their cycle's sample window
         self.duplicate_tpdos = 0
@@ -160,6 +176,7 @@ class Drives:
             raise BusLost(self.last_error) from None
         self._send_error_run = 0
         self.frames_sent += 1
+        self.bits_sent += _BITS[msg.dlc]
 
     def send_sync(self, counter: int) -> None:
         self._sync.data[0] = counter
@@ -194,9 +211,10 @@ class Drives:
     def _dispatch(self, msg: can.Message, t_ns: int) -> int:
         """Handle one frame; returns the axis+1 of a TPDO (0 otherwise)."""
         self.frames_received += 1
+        self.bits_received += _BITS[msg.dlc if 0 <= msg.dlc <= 8 else 8]
         k = self._kind.get(msg.arbitration_id)
         if k is None or msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
-            self.frames_other += 1
+            self._other(msg, t_ns)
             return 0
         kind, axis = k
         data = msg.data
@@ -231,6 +249,18 @@ class Drives:
         except FrameError:
             self.malformed += 1
         return 0
+
+    def _other(self, msg: can.Message, t_ns: int) -> None:
+        cid = msg.arbitration_id
+        self.frames_other += 1
+        self.other_ids[cid] = self.other_ids.get(cid, 0) + 1
+        what = self._own_ids.get(cid)
+        if what is not None and not msg.is_extended_id and not msg.is_error_frame:
+            self.foreign_own_id_frames += 1
+            if self.on_foreign is not None:
+                if self.event_clock is not None:
+                    t_ns = self.event_clock()
+                self.on_foreign(t_ns, cid, what)
 
     def drain(self) -> None:
         """Handle everything that arrived since the last cycle (heartbeats, EMCYs). A TPDO
@@ -319,6 +349,9 @@ class Drives:
                 "frames_other": self.frames_other, "malformed": self.malformed,
                 "late_tpdos": self.late_tpdos, "duplicate_tpdos": self.duplicate_tpdos,
                 "send_errors": self.send_errors, "frames_dropped": self.frames_dropped,
+                "bits_sent": self.bits_sent, "bits_received": self.bits_received,
+                "foreign_own_id_frames": self.foreign_own_id_frames,
+                "other_ids": {f"0x{k:03X}": v for k, v in sorted(self.other_ids.items())[:64]},
                 "last_error": self.last_error}
 
 

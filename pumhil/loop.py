@@ -65,6 +65,8 @@ STARTUP_SAMPLES = 3
 
 _mono = time.monotonic_ns
 _NAN = float("nan")
+#: The bus load is measured over windows of this many cycles (50 ms at 1 kHz).
+LOAD_WINDOW_CYCLES = 50
 _CW_DISABLE = int(Controlword.DISABLE_VOLTAGE)
 _CW_ENABLED = int(Controlword.ENABLE_OPERATION)
 _SOD_MASK, _SOD_VALUE = State.SWITCH_ON_DISABLED.value
@@ -270,6 +272,7 @@ def run_loop(spec: LoopSpec, stop_flag: list) -> LoopResult:
 
     drives.on_emcy = on_emcy
     drives.on_heartbeat = sup.on_heartbeat
+    drives.on_foreign = sup.on_foreign_frame
 
     try:
         # -------------------------------------------------------------- heartbeats, NMT
@@ -447,6 +450,10 @@ def _cycles(spec, res, sup, drives, ctrl, vel, traj, tel_names, duration, dist_x
     tel = tel_nan
     tel_due = False
     cycle_entry_done = False
+    # bus load from the traffic, every id, over windows of LOAD_WINDOW_CYCLES
+    bitrate = float(spec.bus_kwargs.get("bitrate") or spec.stage.bus.bitrate or 1_000_000)
+    load_bits = 0
+    load_t = sim0
 
     while True:
         # ---------------------------------------------------------- 1. the deadline
@@ -496,6 +503,10 @@ def _cycles(spec, res, sup, drives, ctrl, vel, traj, tel_names, duration, dist_x
         if phase != ENABLE:
             check_samples(t_now, fx, fy, stale_x, stale_y)
         check_hb(t_now)
+        if cycle % LOAD_WINDOW_CYCLES == 0 and t_now > load_t:
+            bits = drives.bits_sent + drives.bits_received
+            sup.check_bus_load(t_now, (bits - load_bits) / (bitrate * (t_now - load_t) * 1e-9))
+            load_bits, load_t = bits, t_now
         sw_x, sw_y = status[0], status[1]
 
         # ---------------------------------------------------------- 4. positions, dt

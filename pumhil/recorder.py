@@ -32,6 +32,8 @@ from __future__ import annotations
 
 import json
 import math
+import socket
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -275,7 +277,6 @@ def compute_metrics(columns: tuple[str, ...] | None, data: np.ndarray | None, *,
     errors = sum(int(bus.get(k, 0)) for k in ("malformed", "send_errors"))
     sent = int(bus.get("frames_sent", 0))
     received = int(bus.get("frames_received", 0))
-    wall = doc["timing"]["wall_s"]
     bus_doc = {
         "frames_sent": sent, "frames_received": received, "errors": errors,
         "late_tpdos": int(bus.get("late_tpdos", 0)),
@@ -288,10 +289,19 @@ def compute_metrics(columns: tuple[str, ...] | None, data: np.ndarray | None, *,
                               "(pumhil.protocol.timing.cycle_budget)",
         "last_error": bus.get("last_error", ""),
     }
-    if not lockstep and wall > 0 and cycles:
-        # frames actually exchanged, at the worst-case bits per frame of their kind
-        bits = cycles * budget.cycle_bits
-        bus_doc["load_measured"] = round(bits / (bitrate * wall), 4)
+    # the traffic actually seen (sent + received, every id) over the cycles' time: simulated
+    # time in lockstep (one period per cycle), wall time in real time
+    span_s = cycles * period_s if lockstep else t_cyc
+    bits = int(bus.get("bits_sent", 0)) + int(bus.get("bits_received", 0))
+    if span_s > 0 and bits:
+        bus_doc["frames_per_s"] = round((sent + received) / span_s, 1)
+        bus_doc["bits_per_s"] = round(bits / span_s, 1)
+        bus_doc["load_measured"] = round(bits / (bitrate * span_s), 4)
+        bus_doc["load_measured_note"] = ("worst-case bits of every frame sent and seen / "
+                                         "bit rate, over the cycles' time")
+    bus_doc["foreign_own_id_frames"] = int(bus.get("foreign_own_id_frames", 0))
+    if bus.get("other_ids"):
+        bus_doc["other_ids"] = dict(bus["other_ids"])
     doc["bus"] = bus_doc
     doc["records"] = {"written": records_written, "dropped": records_dropped}
     doc["status"] = loop_result.get("status", "fault")
@@ -356,23 +366,179 @@ def summary_text(doc: dict, *, experiment: str, controller: str, run_dir: Path,
     return "\n".join(lines) + "\n"
 
 
+#: TraceLogger.stop waits at most this long for the trace to catch up with the bus...
+TRACE_DRAIN_TIMEOUT_S = 60.0
+#: ... and gives up sooner if nothing arrives for this long (a frozen or vanished bus).
+TRACE_STALL_S = 2.0
+#: Without socketcand's echo (SocketCAN): the trace is complete once a frame stamped after
+#: the stop has arrived, or the bus has been quiet this long.
+TRACE_QUIET_S = 0.25
+
+
+class TraceIncomplete(RuntimeError):
+    """TraceLogger.stop gave up before it had every frame the bus carried before the stop."""
+
+
 class TraceLogger:
     """The raw CAN trace, off the hot path: a second bus connection in this (the parent)
-    process with python-can's own writer, ``can.Notifier(bus, [can.Logger(path)])``; a
-    ``.log`` path gives candump's log format. On socketcand every client sees every frame the
-    others send; on SocketCAN a second socket sees all too."""
+    process, read by a thread of its own, written in candump's log format as python-can's
+    ``can.Logger`` writes a ``.log`` (``(time) channel ID#DATA R``). On socketcand every
+    client sees every frame the others send; on SocketCAN a second socket sees all too.
 
-    def __init__(self, bus_kwargs: dict, path: Path):
+    :meth:`stop` drains: everything the bus carried before the call is in the file when it
+    returns (or it raises :class:`TraceIncomplete`, the file complete up to where it got)."""
+
+    def __init__(self, bus_kwargs: dict, path: Path,
+                 drain_timeout_s: float = TRACE_DRAIN_TIMEOUT_S):
+        self.path = Path(path)
+        self.drain_timeout_s = drain_timeout_s
+        if bus_kwargs.get("interface") == "socketcand":
+            self._trace: _SocketcandTrace | _NotifierTrace = _SocketcandTrace(bus_kwargs,
+                                                                              self.path)
+        else:
+            self._trace = _NotifierTrace(bus_kwargs, self.path)
+
+    @property
+    def frames(self) -> int:
+        """Frames written so far."""
+        return self._trace.frames
+
+    def stop(self) -> None:
+        self._trace.stop(self.drain_timeout_s)
+
+
+class _SocketcandTrace:
+    """A socketcand client of its own: python-can's reads 1 kB at a time and takes some 4 us
+    a frame, too slow for a lockstep bus; this one reads 256 kB and writes a line in 1 us.
+
+    The drain: ``< echo >`` is answered after every frame queued for this connection
+    (firmware_sim's hub, socketcand), so the frames up to the echo are all there were."""
+
+    def __init__(self, kwargs: dict, path: Path):
+        self.channel = str(kwargs["channel"]).encode("ascii")
+        self.sock = socket.create_connection((kwargs["host"], int(kwargs["port"])), timeout=10)
+        self._rest = b""
+        try:
+            self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            self._expect(b"< hi >")
+            self.sock.sendall(b"< open %s >" % self.channel)
+            self._expect(b"< ok >")
+            self.sock.sendall(b"< rawmode >")
+            self._expect(b"< ok >")
+            self.sock.settimeout(None)
+            self.file = open(path, "wb")  # noqa: SIM115 - the reader thread writes it
+        except BaseException:
+            self.sock.close()
+            raise
+        self.frames = 0
+        self.end = ""  # why the reader ended: "echo", "eof" or the error
+        self.done = threading.Event()
+        self.t_last_rx = time.monotonic()
+        self.thread = threading.Thread(target=self._read, name="pumhil-trace", daemon=True)
+        self.thread.start()
+
+    def _expect(self, want: bytes) -> None:
+        """The server's next message must be ``want`` (its error line otherwise)."""
+        while b">" not in self._rest:
+            data = self.sock.recv(4096)
+            if not data:
+                raise ConnectionError(f"socketcand closed the connection (expected "
+                                      f"{want.decode()})")
+            self._rest += data
+        end = self._rest.index(b">") + 1
+        got, self._rest = self._rest[:end].strip(), self._rest[end:]
+        if got != want:
+            raise ConnectionError(f"socketcand: expected {want.decode()}, got "
+                                  f"{got.decode('ascii', 'replace')}")
+
+    def _read(self) -> None:
+        try:
+            rest = self._write_lines(self._rest)
+            while not self.done.is_set():
+                data = self.sock.recv(1 << 18)
+                self.t_last_rx = time.monotonic()
+                if not data:
+                    self.end = "eof"
+                    break
+                rest = self._write_lines(rest + data)
+        except (OSError, ValueError) as exc:  # the connection, or the file after a timeout
+            self.end = self.end or f"receive failed: {exc}"
+        finally:
+            try:
+                self.file.flush()
+            except (OSError, ValueError):
+                pass
+            self.done.set()
+
+    def _write_lines(self, buf: bytes) -> bytes:
+        """Write the complete messages in ``buf`` as candump lines; returns the rest."""
+        msgs = buf.split(b">")
+        rest = msgs.pop()
+        ch = self.channel
+        lines = []
+        for m in msgs:
+            f = m.split()  # [b"<", b"frame", id, time, data]
+            kind = f[1] if len(f) > 1 else b""
+            if kind == b"frame" and len(f) >= 4:
+                data = f[4].upper() if len(f) > 4 else b""
+                lines.append(b"(%s) %s %s#%s R\n" % (f[3], ch, f[2].upper(), data))
+            elif kind == b"error" and len(f) >= 4:  # as python-can writes an error frame
+                lines.append(b"(%s) %s 20000080#\n" % (f[3], ch))
+            elif kind == b"echo":
+                self.end = "echo"
+                self.done.set()
+                break
+        self.file.write(b"".join(lines))
+        self.frames += len(lines)
+        return rest
+
+    def stop(self, timeout_s: float) -> None:
+        try:
+            self.sock.sendall(b"< echo >")
+        except OSError:
+            pass  # the bus is gone: the reader has seen its EOF, or will
+        complete = _wait_draining(self.done, lambda: self.t_last_rx, timeout_s)
+        if not complete:
+            try:
+                self.sock.shutdown(socket.SHUT_RDWR)  # wakes the reader
+            except OSError:
+                pass
+        self.thread.join(5.0)
+        self.sock.close()
+        self.file.close()
+        if not complete:
+            raise TraceIncomplete(f"the bus did not hand over every frame within "
+                                  f"{timeout_s:g} s; {self.frames} frames written")
+
+
+class _NotifierTrace:
+    """Any other python-can bus (SocketCAN): ``can.Notifier(bus, [can.Logger(path)])``."""
+
+    def __init__(self, kwargs: dict, path: Path):
         from pumhil.drives import open_bus
 
         import can
 
-        self.path = Path(path)
-        self.bus = open_bus(bus_kwargs)
-        self.logger = can.Logger(str(self.path))
-        self.notifier = can.Notifier(self.bus, [self.logger], timeout=0.05)
+        self.frames = 0
+        self.t_last_rx = time.monotonic()
+        self._last_stamp = 0.0
+        self._stop_stamp = math.inf
+        self.done = threading.Event()
+        self.bus = open_bus(kwargs)
+        self.logger = can.Logger(str(path))
+        self.notifier = can.Notifier(self.bus, [self.logger, self._seen], timeout=0.05)
 
-    def stop(self) -> None:
+    def _seen(self, msg) -> None:
+        self.frames += 1
+        self.t_last_rx = time.monotonic()
+        if (msg.timestamp or 0.0) >= self._stop_stamp:
+            self.done.set()
+
+    def stop(self, timeout_s: float) -> None:
+        self._stop_stamp = time.time()  # SocketCAN stamps frames with the wall clock
+        # A quiet bus has nothing left to hand over.
+        complete = _wait_draining(self.done, lambda: self.t_last_rx, timeout_s,
+                                  stall_s=TRACE_QUIET_S, stall_is_end=True)
         try:
             self.notifier.stop(timeout=1.0)
         finally:
@@ -383,3 +549,22 @@ class TraceLogger:
                     self.bus.shutdown()
                 except Exception:  # noqa: BLE001 - a dead connection may fail to close
                     pass
+        if not complete:
+            raise TraceIncomplete(f"frames kept coming for {timeout_s:g} s after the stop; "
+                                  f"{self.frames} frames written")
+
+
+def _wait_draining(done: threading.Event, last_rx, timeout_s: float, *,
+                   stall_s: float = TRACE_STALL_S, stall_is_end: bool = False) -> bool:
+    """Wait for ``done`` while frames keep arriving (``last_rx()``: monotonic time of the last
+    read), at most ``timeout_s``; nothing for ``stall_s`` ends the wait, complete only if
+    ``stall_is_end``. Returns whether the trace is complete."""
+    t_end = time.monotonic() + timeout_s
+    t_quiet_from = time.monotonic()
+    while not done.wait(0.02):
+        now = time.monotonic()
+        if now - max(last_rx(), t_quiet_from) >= stall_s:
+            return stall_is_end
+        if now >= t_end:
+            return False
+    return True

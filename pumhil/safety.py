@@ -144,6 +144,9 @@ class Supervisor:
         self._umax = limits.command_v
         self._slew = limits.slew_v_per_s
         self._hb_timeout_ns = int(safety.heartbeat_loss_periods * safety.heartbeat_period_s * 1e9)
+        self._load_limit = safety.bus_load_limit
+        self._load_time_ns = int(safety.bus_load_time_s * 1e9)
+        self._load_since: int | None = None
         self._missing_limit = safety.missing_samples_limit
         self._overrun_limit = safety.max_consecutive_overruns
         self.trip: Trip | None = None
@@ -309,6 +312,33 @@ class Supervisor:
                                  f"{self.AXES[i]}: no heartbeat for {age / 1e6:.0f} ms "
                                  f"(limit {self._hb_timeout_ns / 1e6:.0f} ms)", t_ns, i,
                                  age / 1e9)
+        return None
+
+    # ------------------------------------------------------------------ the bus
+    def on_foreign_frame(self, t_ns: int, can_id: int, what: str) -> Trip | None:
+        """A frame on an id only this host sends (SYNC, its RPDOs): another master."""
+        if self.trip is not None:
+            return self.trip
+        return self._set(Reason.SECOND_MASTER, f"second master on the bus: a {what} "
+                         f"(id 0x{can_id:03X}) that pumhil did not send", t_ns, None,
+                         float(can_id))
+
+    def check_bus_load(self, t_ns: int, load: float) -> Trip | None:
+        """``load``: the share of the bit rate the traffic took over the last window. Above
+        ``bus_load_limit``: a warning event at once, a stop once it lasted ``bus_load_time_s``."""
+        if self.trip is not None:
+            return self.trip
+        if load <= self._load_limit:
+            self._load_since = None
+            return None
+        if self._load_since is None:
+            self._load_since = t_ns
+            self.events.append((t_ns, f"warning: bus load {load * 100:.0f} % above "
+                                      f"{self._load_limit * 100:.0f} %"))
+        elif t_ns - self._load_since >= self._load_time_ns:
+            return self._set(Reason.BUS_OVERLOAD, f"bus load {load * 100:.0f} % above "
+                             f"{self._load_limit * 100:.0f} % for "
+                             f"{(t_ns - self._load_since) / 1e6:.0f} ms", t_ns, None, load)
         return None
 
     # ------------------------------------------------------------------ timing

@@ -173,13 +173,15 @@ def test_a_signal_while_validating_exits_130_without_a_traceback(tmp_path):
 
 def test_job_control_stops_the_parent_and_the_loop_stops_the_stage(tmp_path):
     """Ctrl-Z stops the foreground group: pumhil run, not its loop (a session of its own),
-    which sees its parent silent and stops the stage itself."""
+    which sees its parent silent and stops the stage itself. SIGSTOP stands for the terminal's
+    SIGTSTP here: the kernel discards SIGTSTP for a group that no shell controls, as in a
+    test."""
     run = Proc(tmp_path / "run", *LONG)
     line = run.read_until("loop pid")
     loop_pid = int(re.search(r"loop pid (\d+)", line).group(1))
     assert os.getsid(loop_pid) == loop_pid != os.getsid(run.p.pid)
     experiment_started(run.out)
-    run.signal_group(signal.SIGTSTP)
+    run.signal_group(signal.SIGSTOP)
     end = time.monotonic() + 20
     while time.monotonic() < end and _alive(loop_pid):
         time.sleep(0.05)
@@ -335,3 +337,81 @@ def test_an_empty_folder_given_is_claimed_once(tmp_path):
     assert claim_run_folder(out, default=False) == out
     with pytest.raises(ConfigError, match="never overwritten or shared"):
         claim_run_folder(out, default=False)
+
+
+# ---------------------------------------------------------------------------- the bus
+
+
+def _send_frames(port: int, can_id: int, rate_hz: float, duration_s: float) -> int:
+    """Another client on the bus sending ``can_id`` at ``rate_hz`` (8 data bytes)."""
+    import can
+
+    bus = can.Bus(interface="socketcand", host="127.0.0.1", port=port, channel="vcan0",
+                  tcp_tune=True)
+    msg = can.Message(arbitration_id=can_id, data=bytes(8), is_extended_id=False)
+    n, t = 0, time.monotonic()
+    end = t + duration_s
+    try:
+        while time.monotonic() < end:
+            bus.send(msg)
+            n += 1
+            t += 1.0 / rate_hz
+            while time.monotonic() < t:
+                pass
+    except (can.CanError, OSError):
+        pass  # the run ended and its simulator closed the bus
+    finally:
+        bus.shutdown()
+    return n
+
+
+def _port(run: Proc) -> int:
+    return int(re.search(r"port=(\d+)", "".join(run.lines)).group(1))
+
+
+def test_a_second_master_is_a_safety_stop(tmp_path):
+    run = Proc(tmp_path / "run", *LONG)
+    run.read_until("loop pid")
+    experiment_started(run.out)
+    _send_frames(_port(run), 0x201, 100.0, 0.05)  # RPDO1 of X, not pumhil's
+    code, err = run.wait()
+    assert code == 3, err
+    m = check_safe_stop(run, "second_master")
+    assert "0x201" in m["stop_reason"]
+    assert m["bus"]["foreign_own_id_frames"] >= 1
+
+
+def test_a_flood_is_counted_and_an_overload_stops_the_run(tmp_path):
+    """A 20 kHz flood of id 0x001 (a 1 Mbit/s bus carries about 7400 such frames a second):
+    the load measured from the traffic passes the limit, a warning, then a stop."""
+    run = Proc(tmp_path / "run", "circle-10hz", "--sim", "--lockstep", "--no-dashboard",
+               "--no-report")
+    run.read_until("loop pid")
+    experiment_started(run.out)
+    flood = threading.Thread(target=_send_frames, args=(_port(run), 0x001, 20000.0, 15.0),
+                             daemon=True)
+    flood.start()
+    code, err = run.wait()
+    flood.join(20)
+    assert code == 4, err
+    m = check_safe_stop(run, "bus_overload")
+    assert m["bus"]["other_ids"]["0x001"] > 100
+    assert any("bus load" in e and "warning" in e for e in m["events"])
+
+
+def test_the_bus_figures_come_from_the_traffic(tmp_path):
+    run = Proc(tmp_path / "run", "circle-10hz", "--sim", "--lockstep", "--duration", "1",
+               "--no-dashboard", "--no-report")
+    run.read_until("loop pid")
+    code, err = run.wait()
+    assert code == 0, err
+    bus = run.metrics()["bus"]
+    frames = run.listener.frames
+    # the listener joined after the first frames: the host's count is at least what it saw
+    assert bus["frames_sent"] + bus["frames_received"] >= 0.95 * len(frames)
+    from pumhil.protocol.timing import frame_bits
+
+    seen_bits = sum(int(frame_bits(len(d))) for _, _, d in frames)
+    cycles = run.metrics()["timing"]["cycles"]
+    assert bus["load_measured"] == pytest.approx(seen_bits / (1e6 * cycles * 1e-3), rel=0.05)
+    assert bus["foreign_own_id_frames"] == 0
