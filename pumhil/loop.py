@@ -723,6 +723,8 @@ def process_main(spec: LoopSpec, conn) -> None:
 
     for sig in _STOP_SIGNALS:
         signal.signal(sig, on_signal)
+    # pumhil run starts this process with them ignored and blocked (run.StopSignals.spawning)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, _STOP_SIGNALS)
     # Job control must never freeze a loop that commands the drives: a session of its own
     # takes it out of the terminal's process group (Ctrl-C, Ctrl-Z, a hang-up reach only
     # pumhil run, which asks it to stop through the parent link), and the stop signals of

@@ -18,6 +18,7 @@ summary.txt, the simulator stopped. The exit code is the loop's (0, 3, 4, 130).
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import json
 import multiprocessing as mp
@@ -27,7 +28,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import yaml
 
@@ -169,7 +170,7 @@ def prepare(args: Any) -> RunPlan:
         bus_kwargs = resolve_bus_kwargs(stage, args)
         if bus_kwargs.get("bitrate"):
             bitrate = float(bus_kwargs["bitrate"])
-    sim_args = sim_fault_args(args)
+    sim_args = sim_fault_args(args, stage.simulation.truth)
     host_faults = tuple(getattr(args, "host_fault", None) or ())
     if host_faults:
         from pumhil.faultbus import HostFaultError, parse_host_faults
@@ -202,31 +203,29 @@ def bus_source(stage: StageConfig, args: Any) -> str:
     return "python-can config (~/.canrc, CAN_INTERFACE, CAN_CHANNEL)"
 
 
-def sim_fault_args(args: Any) -> tuple[str, ...]:
+def sim_fault_args(args: Any, truth: str | None = None) -> tuple[str, ...]:
     """``--sim-fault``/``--sim-faults`` as flags of ``python -m firmware_sim``, validated by the
-    simulator itself (``--check``: it parses them and exits) - pumhil never imports it."""
+    simulator itself with the ``truth`` file (``--check``: it parses them and exits) - pumhil
+    never imports it. A bad truth file is blamed on ``simulation.truth``."""
+    from pumhil.simproc import SimulatorError, check_sim_inputs, input_error
+
     faults = list(getattr(args, "sim_fault", None) or ())
     ffile = getattr(args, "sim_faults", None)
-    if not faults and not ffile:
-        return ()
     key = "--sim-fault" if faults else "--sim-faults"
-    if not args.sim:
+    if (faults or ffile) and not args.sim:
         raise ConfigError(key, faults[0] if faults else ffile,
                           "fault injection is the simulator's: add --sim")
     out: list[str] = []
-    if ffile:
-        if not Path(ffile).is_file():
-            raise ConfigError("--sim-faults", ffile, "file not found")
+    if ffile:  # the simulator reads it (a missing file, a FIFO...: its message)
         out += ["--faults", str(Path(ffile).resolve())]
     for f in faults:
         out += ["--fault", f]
-    import subprocess
-
-    r = subprocess.run([sys.executable, "-m", "firmware_sim", "--check", *out],
-                       capture_output=True, text=True, timeout=60)
-    if r.returncode != 0:
-        msg = (r.stderr.strip() or r.stdout.strip()).removeprefix("firmware_sim: ")
-        raise ConfigError(key, "", msg)
+    if not args.sim or not (out or truth):
+        return ()
+    try:
+        check_sim_inputs(out + (["--truth", truth] if truth else []))
+    except SimulatorError as exc:
+        raise input_error(exc, key) from None
     return tuple(out)
 
 
@@ -339,6 +338,22 @@ class StopSignals:
 
     def arm(self) -> None:
         self._armed = True
+
+    @contextlib.contextmanager
+    def spawning(self) -> Iterator[None]:
+        """Around the start of a child process: the child inherits the stop signals ignored
+        (until it installs its own handlers, a Ctrl-C to the terminal's group would kill its
+        interpreter start-up with a traceback), while here they are blocked, not lost: Linux
+        keeps a blocked signal pending even when ignored, and it is delivered to this run's
+        handler once the block ends."""
+        old_mask = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+        saved = {sig: signal.signal(sig, signal.SIG_IGN) for sig in STOP_SIGNALS}
+        try:
+            yield
+        finally:
+            for sig, handler in saved.items():
+                signal.signal(sig, handler)
+            signal.pthread_sigmask(signal.SIG_SETMASK, old_mask)
 
     def attach(self, link: ParentLink) -> None:
         """From now on signals reach the loop; one received before is passed on at once."""
@@ -491,6 +506,9 @@ class _Run:
         bus_kwargs = self._start_simulator() if plan.sim else plan.bus_kwargs
         if self.signals.received:
             raise _Abort
+        if self.out.failed:  # nobody could see this run: it does not start
+            self.host_failure(self.out.failed)
+            raise _Abort
         assert bus_kwargs is not None
         self._start_recording(bus_kwargs)
         self._start_loop(bus_kwargs)
@@ -567,8 +585,9 @@ class _Run:
         self.proc = ctx.Process(target=loop_mod.process_main, args=(spec, w_conn),
                                 name="pumhil-loop")
         self.t0 = time.monotonic()
-        self.proc.start()
-        self.signals.attach(self.link)  # a signal during the start is passed on now
+        with self.signals.spawning():
+            self.proc.start()
+            self.signals.attach(self.link)
         w_conn.close()
         if lc.realtime and not plan.lockstep:
             self.made_way = _make_way(lc.cpu)
@@ -665,7 +684,7 @@ class _Run:
                 reason = "operator" if stopped else "host_failure"
             else:
                 text = f"the loop process ended (exit {self.proc.exitcode}) without a result"
-                reason = "internal_error"
+                reason = "operator" if stopped else "internal_error"
             code = (EXIT_OPERATOR_STOP if stopped
                     else EXIT_HOST_FAILURE if self.host_error else EXIT_BUS_FAILURE)
             self.result = {"exit_code": code, "status": "stopped" if stopped else "fault",
@@ -767,4 +786,4 @@ def _metrics_without_records(result: dict, exit_code: int) -> dict:
             "ae_um": None, "timing": {}, "bus": {}, "records": {"written": 0, "dropped": 0},
             "status": result.get("status", "fault"),
             "stop_reason": None if not stop else f"{stop.get('reason')}: {stop.get('text')}",
-            "exit_code": exit_code}
+            "stop": stop, "drives_disabled_confirmed": False, "exit_code": exit_code}

@@ -20,13 +20,34 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from procs import ROOT, Listener, env, no_leftover_processes  # noqa: F401
+from procs import ROOT, Listener, SimServer, env, no_leftover_processes  # noqa: F401
+
+# as tests/pumhil/test_run_cli.py: real-time runs that are not about timing
+TOLERANT = ["--set", "loop.sample_timeout_s=0.0009", "--set", "safety.missing_samples_limit=4"]
 
 pytestmark = [pytest.mark.timeout(120), pytest.mark.process,
               pytest.mark.usefixtures("no_leftover_processes")]
 
-# A lockstep run long enough that nothing ends it before the test does (20 s experiment).
-LONG = ["circle-10hz", "--sim", "--lockstep", "--no-dashboard", "--no-report"]
+_LONG: list[str] = []
+
+
+@pytest.fixture(autouse=True)
+def long_experiment(tmp_path_factory):
+    """A lockstep run long enough that nothing ends it before the test does: the 10 Hz
+    circle for 60 s (minutes of wall time even at 10x real time)."""
+    if not _LONG:
+        src = (ROOT / "configs/experiments/circle-10hz.yaml").read_text()
+        f = tmp_path_factory.mktemp("exp") / "circle-10hz-60s.yaml"
+        f.write_text(re.sub(r"(?m)^duration_s: .*$", "duration_s: 60.0", src))
+        _LONG[:] = [str(f), "--sim", "--lockstep", "--no-dashboard", "--no-report"]
+
+
+class _Long:
+    def __iter__(self):
+        return iter(_LONG)
+
+
+LONG = _Long()
 
 
 class Proc:
@@ -93,7 +114,8 @@ def experiment_started(folder: Path, timeout_s: float = 30.0) -> None:
 def last_rpdos_disable(listener: Listener) -> None:
     """Each drive's last RPDO on the bus is 0 V with the disable controlword."""
     for node in (1, 2):
-        rp = [struct.unpack("<Hh", d) for _, cid, d in listener.frames if cid == 0x200 + node]
+        rp = [struct.unpack("<Hh", d) for _, cid, d in listener.frames
+              if cid == 0x200 + node and len(d) == 4]  # a test's foreign frames have 8 bytes
         assert rp, f"node {node}: no RPDO seen"
         assert rp[-1] == (0, 0), f"node {node}: last RPDOs {rp[-3:]}"
 
@@ -179,8 +201,8 @@ def test_job_control_stops_the_parent_and_the_loop_stops_the_stage(tmp_path):
     run = Proc(tmp_path / "run", *LONG)
     line = run.read_until("loop pid")
     loop_pid = int(re.search(r"loop pid (\d+)", line).group(1))
+    experiment_started(run.out)  # the loop process has set itself up by now
     assert os.getsid(loop_pid) == loop_pid != os.getsid(run.p.pid)
-    experiment_started(run.out)
     run.signal_group(signal.SIGSTOP)
     end = time.monotonic() + 20
     while time.monotonic() < end and _alive(loop_pid):
@@ -202,17 +224,29 @@ def _alive(pid: int) -> bool:
 
 
 def test_a_killed_parent_leaves_the_stage_stopped(tmp_path):
-    run = Proc(tmp_path / "run", *LONG)
-    line = run.read_until("loop pid")
-    loop_pid = int(re.search(r"loop pid (\d+)", line).group(1))
-    experiment_started(run.out)
-    os.kill(run.p.pid, signal.SIGKILL)
-    run.wait()
-    end = time.monotonic() + 10
-    while time.monotonic() < end and _alive(loop_pid):
-        time.sleep(0.05)
-    assert not _alive(loop_pid)
-    last_rpdos_disable(run.listener)
+    """kill -9 of pumhil run: its loop gets SIGTERM from the kernel (PR_SET_PDEATHSIG) and runs
+    its stop sequence. The simulator is the test's own here, so that it outlives the parent,
+    as drives do."""
+    sim = SimServer()
+    listener = Listener(sim.port)
+    try:
+        exp = _LONG[0]
+        run = Proc(tmp_path / "run", exp, "--no-dashboard", "--no-report", *sim.bus_args(),
+                   *TOLERANT)
+        line = run.read_until("loop pid")
+        loop_pid = int(re.search(r"loop pid (\d+)", line).group(1))
+        experiment_started(run.out)
+        os.kill(run.p.pid, signal.SIGKILL)
+        run.wait()
+        end = time.monotonic() + 10
+        while time.monotonic() < end and _alive(loop_pid):
+            time.sleep(0.05)
+        assert not _alive(loop_pid)
+        time.sleep(0.1)
+        last_rpdos_disable(listener)
+    finally:
+        listener.close()
+        sim.close()
 
 
 def test_a_closed_stdout_is_a_safe_stop_with_exit_5(tmp_path):
@@ -229,16 +263,17 @@ def test_a_closed_stdout_is_a_safe_stop_with_exit_5(tmp_path):
     assert err.count("\n") <= 3, err
 
 
-def test_dev_full_as_stdout_is_a_safe_stop(tmp_path):
+def test_dev_full_as_stdout_stops_before_anything_moves(tmp_path):
+    """Its first line (the simulator's pid) fails: the loop is never started."""
     with open("/dev/full", "w") as full:
         run = Proc(tmp_path / "run", *LONG, "--duration", "3", stdout=full)
-        # no stdout to read the port from: the stop shows in the folder
         code, err = run.wait()
     assert code == 5, err
     m = run.metrics()
-    assert m["stop"]["reason"] == "host_failure" and m["drives_disabled_confirmed"] is True
+    assert m["stop"]["reason"] == "host_failure" and m["exit_code"] == 5
     assert "No space left" in m["stop_reason"]
-    assert "Traceback" not in err
+    assert not (run.out / "records.csv").exists()  # no loop, no cycle, no RPDO
+    assert "Traceback" not in err and "No space left" in err
 
 
 @pytest.fixture
@@ -382,20 +417,26 @@ def test_a_second_master_is_a_safety_stop(tmp_path):
 
 
 def test_a_flood_is_counted_and_an_overload_stops_the_run(tmp_path):
-    """A 20 kHz flood of id 0x001 (a 1 Mbit/s bus carries about 7400 such frames a second):
-    the load measured from the traffic passes the limit, a warning, then a stop."""
-    run = Proc(tmp_path / "run", "circle-10hz", "--sim", "--lockstep", "--no-dashboard",
-               "--no-report")
-    run.read_until("loop pid")
-    experiment_started(run.out)
-    flood = threading.Thread(target=_send_frames, args=(_port(run), 0x001, 20000.0, 15.0),
-                             daemon=True)
-    flood.start()
-    code, err = run.wait()
-    flood.join(20)
+    """A 10 kHz flood of id 0x001 in real time (135 worst-case bits each: 1.35 Mbit/s on a
+    1 Mbit/s bus): the load measured from the traffic passes the limit, a warning, then a
+    stop after safety.bus_load_time_s. (In lockstep the load is over simulated time, so the
+    same flood weighs less the faster the stepping runs.) A run that this shared machine
+    stalls before the flood (missing samples) is run again."""
+    for attempt in range(3):
+        run = Proc(tmp_path / f"run-{attempt}", _LONG[0], "--sim", "--no-dashboard",
+                   "--no-report", *TOLERANT)
+        run.read_until("loop pid")
+        experiment_started(run.out)
+        flood = threading.Thread(target=_send_frames, args=(_port(run), 0x001, 10000.0, 15.0),
+                                 daemon=True)
+        flood.start()
+        code, err = run.wait()
+        flood.join(20)
+        if run.metrics()["stop"]["reason"] not in ("missing_samples", "stale_samples"):
+            break
     assert code == 4, err
     m = check_safe_stop(run, "bus_overload")
-    assert m["bus"]["other_ids"]["0x001"] > 100
+    assert m["bus"]["other_ids"]["0x001"] > 1000
     assert any("bus load" in e and "warning" in e for e in m["events"])
 
 
