@@ -42,6 +42,8 @@ adopted them (its section numbers in brackets where it adds rules):
   the wrong DLC, a SYNC counter outside 1..240.
 * EMCY is not sent in NMT stopped (CiA 301); heartbeats are. Once in FAULT, further fault
   conditions are latched without an EMCY [6.5].
+* Heartbeats run on the wall clock; on the lockstep clock they move to the SYNCs' clock at
+  the first SYNC (:meth:`DriveNode.on_clock`): a lockstep run is a pure simulation.
 * A persisting (injected) hardware fault faults again right after a fault reset (EMCY 0x0000
   then 0x5000) and after RESET_NODE [6.3, 3.1]; other faults are cleared by either.
 """
@@ -221,6 +223,11 @@ class DriveNode:
         self._io_send = io.send
         self._io_tpdo_sent = io.tpdo_sent
         self._hb_period_s = params.heartbeat_ms / 1000.0
+        self._hb_period_us = params.heartbeat_ms * 1000
+        #: Lockstep: once SYNCs flow, the heartbeat runs on their clock (:meth:`on_clock`);
+        #: a property of the world, not of the drive's RAM, so it outlasts a reset.
+        self._hb_on_sync_clock = False
+        self._hb_next_us = 0
         # diagnostics (kept across resets: they belong to the simulator, not the drive's RAM)
         self.counters = {"malformed": 0, "unknown": 0, "foreign": 0, "ignored_state": 0,
                          "sync": 0, "tpdo": 0, "rpdo": 0, "emcy": 0, "heartbeat": 0,
@@ -267,28 +274,53 @@ class DriveNode:
         self.counters["boot"] += 1
         self.io.send(self.hb_id, b"\x00")  # boot-up
         self.nmt = Nmt.PRE_OPERATIONAL
-        if self._hb_timer is not None:
-            self._hb_timer.cancel()
-            self._hb_timer = None
-        if self._hb_period_s > 0:
+        self._cancel_hb_timer()
+        if self._hb_period_s <= 0:
+            return
+        if self._hb_on_sync_clock:
+            self._hb_next_us = self.io.now_us() + self._hb_period_us
+        else:
             self._hb_next = self.io.wall() + self._hb_period_s
             self._hb_timer = self.io.call_at(self._hb_next, self._heartbeat)
 
     def _heartbeat(self) -> None:
+        """The wall-clock heartbeat timer (real time; lockstep before the first SYNC)."""
         now = self.io.wall()
-        self.io.send(self.hb_id, bytes((int(self.nmt),)))
-        self.counters["heartbeat"] += 1
+        self._send_heartbeat()
         self._hb_next += self._hb_period_s
         if self._hb_next <= now:  # fell behind (a stall): keep the period from now
             self._hb_next = now + self._hb_period_s
         self._hb_timer = self.io.call_at(self._hb_next, self._heartbeat)
 
+    def on_clock(self, t_us: int) -> None:
+        """Lockstep: the SYNC clock has reached ``t_us`` (called after each SYNC, once every
+        node has seen it). From the first call the heartbeat runs on this clock, one per
+        heartbeat period of plant time, so a slow machine changes nothing; before it, the
+        wall-clock heartbeat lets the host find the node."""
+        if self._hb_period_us <= 0 or not self.powered:
+            return
+        if not self._hb_on_sync_clock:
+            self._hb_on_sync_clock = True
+            self._cancel_hb_timer()
+            self._hb_next_us = t_us + self._hb_period_us
+        elif t_us >= self._hb_next_us:
+            self._hb_next_us += self._hb_period_us
+            self._send_heartbeat()
+
+    def _send_heartbeat(self) -> None:
+        self.io.send(self.hb_id, bytes((int(self.nmt),)))
+        self.counters["heartbeat"] += 1
+
+    def _cancel_hb_timer(self) -> None:
+        if self._hb_timer is not None:
+            self._hb_timer.cancel()
+            self._hb_timer = None
+
     def shutdown(self) -> None:
         """Stop the node's timers (process exit)."""
-        for t in (self._hb_timer, self._wd_timer):
-            if t is not None:
-                t.cancel()
-        self._hb_timer = self._wd_timer = None
+        self._cancel_hb_timer()
+        self._cancel_wd_timer()
+        self.powered = False
 
     # ------------------------------------------------------------------ status
     @property

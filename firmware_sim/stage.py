@@ -22,8 +22,11 @@ Lockstep clock (``clock.mode: lockstep``)
     Only SYNCs move time: each valid SYNC advances the plant exactly ``period_s`` and samples.
     RPDOs act at sample time + the modelled latency with the *configured* ``host_time_s``
     (within one cycle the RPDOs are serialised by arbitration, independent of the order they
-    arrived in). Heartbeats still run on the wall clock (they never touch the plant) and the
-    watchdog counts SYNCs only, so the same frames give identical samples on every run.
+    arrived in). The watchdog counts SYNCs only, and from the first SYNC on the heartbeats
+    count plant time too (before it they run on the wall clock, so that the host finds the
+    nodes): after the drives have seen a SYNC, each sends its heartbeat when one is due. So
+    the same frames give identical samples and the same frames back, in the same order,
+    on every run: SYNC, the TPDOs in id order, then any heartbeats in id order.
     Look-ahead: once a SYNC's TPDOs are out, nothing the host sends in reply can act before
     the earliest modelled RPDO end (TPDO bus time + host time + one RPDO). The plant is
     stepped up to the last sub-step grid point before that while the host computes, instead
@@ -204,6 +207,8 @@ class SimulatedStage:
         self._switch = [0, 0]
         self._cycle: _Cycle | None = None
         self._last_sync_seq = -1
+        self._ticked_seq = -1
+        self._nodes_by_id = sorted(self.nodes, key=lambda n: n.node_id)
         self._lookahead_seq = -1
         self._ends_memo: dict[tuple, dict[int, int]] = {}
         self._t_rpdo_us = self.timing.frame_time_s(RPDO_BYTES) * 1e6
@@ -252,7 +257,7 @@ class SimulatedStage:
         # to the sample instant once per SYNC, whatever the drives' NMT states.
         self._clock_att = self.hub.attach("stage-clock", self._on_clock_frame,
                                           accept=frozenset((0x080,)))
-        for node in sorted(self.nodes, key=lambda n: n.node_id):
+        for node in self._nodes_by_id:
             io = self._ios[node.axis]
             # The acceptance filter drops what the sibling drive produces (its TPDO, EMCY and
             # heartbeat) and the host's RPDO to it: nothing for this node, and half the frames
@@ -262,12 +267,16 @@ class SimulatedStage:
                                      node.on_frame,
                                      reject=frozenset((0x180 + sib, 0x080 + sib,
                                                        0x700 + sib, 0x200 + sib)))
-        for node in sorted(self.nodes, key=lambda n: n.node_id):
+        for node in self._nodes_by_id:
             # The 1 kHz path calls these straight, without the _NodeIO forwarding layer.
             node._io_send = self._ios[node.axis].att.send
             node._io_sample = self._sample
             node._io_tpdo_sent = self._tpdo_sent
-        for node in sorted(self.nodes, key=lambda n: n.node_id):
+        if self.lockstep:
+            # Attached after the drives: called once they have answered a SYNC.
+            self._clock_tail_att = self.hub.attach("stage-clock-tail", self._after_sync,
+                                                   accept=frozenset((0x080,)))
+        for node in self._nodes_by_id:
             node.power_on()
         if not self.lockstep:
             self._tick = self.reactor.call_later(_TICK_S, self._on_tick)
@@ -291,9 +300,11 @@ class SimulatedStage:
             if io.att is not None:
                 io.att.detach()
                 io.att = None
-        if getattr(self, "_clock_att", None) is not None:
-            self._clock_att.detach()
-            self._clock_att = None
+        for name in ("_clock_att", "_clock_tail_att"):
+            att = getattr(self, name, None)
+            if att is not None:
+                att.detach()
+                setattr(self, name, None)
 
     # ------------------------------------------------------------------ time
     def wall_us(self, t_wall: float) -> int:
@@ -490,6 +501,16 @@ class SimulatedStage:
         if len(d) == 1 and 0 < d[0] <= 240 and f.seq != self._last_sync_seq:
             self._last_sync_seq = f.seq
             self._on_sync(f)
+
+    def _after_sync(self, f: Frame) -> None:
+        """Lockstep: the drives have seen the SYNC that set the clock; their heartbeats, in
+        id order (after their TPDOs on the bus)."""
+        c = self._cycle
+        if c is None or c.sync_seq != f.seq or self._ticked_seq == f.seq:
+            return
+        self._ticked_seq = f.seq
+        for node in self._nodes_by_id:
+            node.on_clock(c.t_sample_us)
 
     def _on_sync(self, f: Frame) -> None:
         self.n_syncs += 1

@@ -7,6 +7,7 @@ EMCY codes) and from the choices documented in firmware_sim/drive.py.
 
 from __future__ import annotations
 
+import io
 import time
 
 import pytest
@@ -881,4 +882,77 @@ def test_stage_real_time_watchdog_acts_on_time_through_a_stalled_simulator():
     wd_s = node_x._wd_timeout_s
     assert wd_s <= 0.01
     assert abs(x1 - x0) < 0.5, (x0, x1)
+    st.stop()
+
+
+# ============================================================================ lockstep heartbeats
+
+def _lockstep_heartbeats(st, tester, got, r, n_syncs: int, at_sync=None):
+    """Run ``n_syncs`` lockstep cycles; returns the frames after each SYNC (a list per SYNC,
+    the SYNC first) and calls ``at_sync(k)`` after SYNC k's cycle."""
+    cycles = []
+    for k in range(1, n_syncs + 1):
+        n0 = len(got)
+        tester.send(0x080, bytes([(k - 1) % 240 + 1]))
+        cycles.append([0x080] + [f.can_id for f in got[n0:]])
+        tester.send(0x201, encode_rpdo(0x0F, 0))
+        tester.send(0x202, encode_rpdo(0x0F, 0))
+        if at_sync is not None:
+            at_sync(k)
+    return cycles
+
+
+def _beats(cycles, node_id: int) -> list[int]:
+    return [k for k, ids in enumerate(cycles, 1) if 0x700 + node_id in ids]
+
+
+def test_stage_lockstep_heartbeats_count_syncs_not_wall_time():
+    st, tester, got, r = make_stage()
+    r.run(until=time.perf_counter() + 0.25)            # before the first SYNC: wall clock
+    assert [f.data for f in got if f.can_id == 0x701] == [b"\x00", b"\x7f", b"\x7f"]
+    enable_stage(tester)
+
+    def stall(k):
+        if k == 150:                                   # wall time passes, plant time does not
+            r.run(until=time.perf_counter() + 0.3)
+
+    n_before = len(got)
+    cycles = _lockstep_heartbeats(st, tester, got, r, 450, stall)
+    assert _beats(cycles, 1) == _beats(cycles, 2) == [101, 201, 301, 401]
+    # the order within a cycle: SYNC, the TPDOs and the heartbeats, each in id order
+    assert cycles[100] == [0x080, 0x181, 0x182, 0x701, 0x702]
+    assert all(ids == [0x080, 0x181, 0x182] for k, ids in enumerate(cycles, 1)
+               if k not in (101, 201, 301, 401))
+    assert len(got) - n_before == sum(len(c) - 1 for c in cycles)  # nothing in between
+    st.stop()
+
+
+def test_stage_lockstep_heartbeat_restarts_with_a_node_reset():
+    st, tester, got, r = make_stage()
+    enable_stage(tester)
+
+    def reset_y(k):
+        if k == 150:
+            tester.send(0x000, bytes([0x81, 2]))       # boot-up now, pre-operational
+
+    cycles = _lockstep_heartbeats(st, tester, got, r, 400, reset_y)
+    assert _beats(cycles, 1) == [101, 201, 301]
+    assert _beats(cycles, 2) == [101, 250, 350]        # a period of SYNCs after the reset
+    hb_y = [f.data for f in got if f.can_id == 0x702]
+    assert hb_y[-3:] == [b"\x00", b"\x7f", b"\x7f"]    # boot-up, then pre-operational
+    st.stop()
+
+
+def test_stage_lockstep_heartbeat_stop_on_the_fault_clock():
+    from firmware_sim.faults import FaultInjector, parse_cli
+
+    st, tester, got, r = make_stage()
+    inj = FaultInjector([parse_cli("heartbeat_stop:axis=x,at=0.25,for=0.3")], hub=st.hub,
+                        stage=st, log=io.StringIO()).install()
+    enable_stage(tester)
+    cycles = _lockstep_heartbeats(st, tester, got, r, 700)
+    # SYNC n is at (n - 1) ms on the fault clock: the window holds SYNCs 251..550
+    assert _beats(cycles, 1) == [101, 201, 601]
+    assert _beats(cycles, 2) == [101, 201, 301, 401, 501, 601]
+    assert inj.counts["heartbeats_suppressed"] == 3
     st.stop()
