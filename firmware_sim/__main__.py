@@ -119,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if interface == "hub":
             hub = Hub(reactor, channel=cfg.bus.channel, timing=timing, host=cfg.bus.host,
-                      port=cfg.bus.port)
+                      port=cfg.bus.port, max_clients=cfg.bus.max_clients)
             ready = (f"python-can: interface=socketcand host={cfg.bus.host} port={hub.port} "
                      f"channel={cfg.bus.channel}")
         else:

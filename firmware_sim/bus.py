@@ -24,10 +24,18 @@ into one TCP write (both TPDOs of a SYNC arrive in one segment). A client that h
 a frame only listens (a trace logger, candump): its frames are formatted and written in
 batches at most :data:`LISTENER_BATCH_S` apart, after the pass's other work, each line with
 its own bus timestamp - so a trace costs the 1 kHz cycle nothing but a write every 5 ms.
+The hub never waits for a client: what its socket does not take is kept in memory, up to
+:data:`MAX_BACKLOG_BYTES` for a client that sends and :data:`MAX_LISTENER_BACKLOG_BYTES` for
+a listener (a trace that reads slower than a lockstep bus runs catches up at the end); beyond
+that the client is dropped with a log line. ``< echo >`` is answered after every frame queued
+for the client: a trace reads up to the echo to know it has all (pumhil.recorder.TraceLogger).
+At exit the backlogs go out (for up to :data:`EXIT_DRAIN_S`), then each connection is closed
+gracefully: the client reads to the end, then EOF.
 
-Single-threaded: one selector loop (:class:`Reactor`), non-blocking sockets, TCP_NODELAY. A
-client that disconnects is dropped, a malformed line is counted and ignored, and the others
-keep running.
+Single-threaded: one selector loop (:class:`Reactor`, epoll), non-blocking sockets,
+TCP_NODELAY. At most ``max_clients`` TCP clients (64): one more gets a socketcand error line
+instead of ``< hi >`` and is closed. A client that disconnects is dropped, a malformed line is
+counted and ignored, and the others keep running.
 """
 
 from __future__ import annotations
@@ -37,6 +45,7 @@ import heapq
 import itertools
 import logging
 import os
+import select
 import selectors
 import signal
 import socket
@@ -73,10 +82,30 @@ RAWMODE_GRACE_S = 0.02
 #: per loop pass - a syscall on the simulator's critical path, and a wake-up of the listening
 #: process competing for the CPU with the loop. Frame lines carry their own timestamps.
 LISTENER_BATCH_S = 0.005
-#: A client whose unsent backlog exceeds this is too slow for the bus: it is dropped.
+#: A client that sends frames (the host) and leaves more than this unread is too slow for
+#: the bus: it is dropped.
 MAX_BACKLOG_BYTES = 4 << 20
+#: A listener may fall much further behind: a trace logger reads slower than a lockstep bus
+#: runs, and catches up when the run ends. Its backlog is kept in memory up to this, never
+#: waited for; beyond it the listener is dropped, with a log line.
+MAX_LISTENER_BACKLOG_BYTES = 64 << 20
+#: At exit, how long the clients' backlogs may take to go out (python -m firmware_sim's
+#: parent, pumhil, waits 2 s after SIGTERM).
+EXIT_DRAIN_S = 1.0
+#: TCP clients served at once unless the hub is told otherwise (``bus.max_clients``).
+DEFAULT_MAX_CLIENTS = 64
+#: Refused clients logged one by one; later ones are only counted (a connection flood must
+#: not flood the log too).
+MAX_REFUSALS_LOGGED = 10
+#: How long accepting pauses when the process is out of file descriptors.
+ACCEPT_PAUSE_S = 0.1
+#: Clients whose end is kept for :meth:`Hub.stats`.
+MAX_CLIENT_LOG = 100
 #: A line longer than this without ``>`` is garbage.
 MAX_LINE = 512
+
+#: select()'s limit: descriptors from here on need epoll.
+_FD_SETSIZE = 1024
 
 _now = time.perf_counter
 _wall = time.time
@@ -157,10 +186,13 @@ class Reactor:
     """
 
     def __init__(self) -> None:
-        # select(), not epoll: epoll's timeout is rounded up to whole milliseconds, and the
-        # stage needs sub-millisecond timers (its catch-up between SYNCs). With a handful of
-        # sockets select() costs the same.
-        self.sel = selectors.SelectSelector()
+        # epoll (DefaultSelector): select() fails on a descriptor >= 1024. But epoll rounds its
+        # timeout up to whole milliseconds, and the stage needs sub-millisecond timers (its
+        # catch-up between SYNCs), so a timed wait is a select() on the epoll fd alone
+        # (readable when one of its fds is), then a poll of the events (_select).
+        self.sel = selectors.DefaultSelector()
+        fd = getattr(self.sel, "fileno", lambda: -1)()
+        self._timed_fds = [fd] if 0 <= fd < _FD_SETSIZE else None
         self._timers: list[tuple[float, int, _Timer]] = []
         self._seq = itertools.count()
         self._after: list[Callable[[], None]] = []
@@ -224,7 +256,6 @@ class Reactor:
         """Serve until :meth:`stop` (or until ``perf_counter() >= until``). A stop requested
         before ``run`` (a signal during start-up) is kept: ``run`` then returns at once."""
         self._running = True
-        sel = self.sel
         timers = self._timers
         after = self._after
         try:
@@ -247,7 +278,7 @@ class Reactor:
                         spinning = True
                     elif timeout is None or timeout > self._spin_from - now:
                         timeout = self._spin_from - now
-                events = sel.select(timeout)
+                events = self._select(timeout)
                 for key, mask in events:
                     self._call(key.data, mask)
                 if spinning and not events and self.on_spin is not None:
@@ -262,6 +293,13 @@ class Reactor:
                     self._call(fn)
         finally:
             self._running = False
+
+    def _select(self, timeout: float | None) -> list:
+        """The selector's events, waiting at most ``timeout`` s to the microsecond."""
+        if timeout and self._timed_fds is not None:
+            select.select(self._timed_fds, (), (), timeout)
+            timeout = 0.0
+        return self.sel.select(timeout)
 
     def _call(self, fn: Callable[..., Any], *args: Any) -> None:
         try:
@@ -308,16 +346,19 @@ class Attachment:
 
 
 class _Client:
-    __slots__ = ("sock", "addr", "state", "rbuf", "wbuf", "wlen", "hold_until", "name",
-                 "frames_in", "frames_out", "errors", "write_registered", "lazy")
+    __slots__ = ("sock", "addr", "state", "rbuf", "wbuf", "out", "out_bytes", "hold_until",
+                 "name", "frames_in", "frames_out", "errors", "write_registered", "lazy")
 
     def __init__(self, sock: socket.socket, addr: Any):
         self.sock = sock
         self.addr = addr
         self.state = "hello"  # hello -> open (bcm mode) -> raw
         self.rbuf = b""
-        self.wbuf: list[bytes] = []
-        self.wlen = 0
+        #: Frames queued since the last write (lines, or a listener's Frame objects)...
+        self.wbuf: list[bytes | Frame] = []
+        #: ... and formatted bytes the socket has not taken yet, oldest first.
+        self.out: deque[bytes | memoryview] = deque()
+        self.out_bytes = 0
         self.hold_until = 0.0
         self.name = f"{addr[0]}:{addr[1]}" if isinstance(addr, tuple) else str(addr)
         self.frames_in = 0
@@ -335,12 +376,24 @@ def _format_frame(f: Frame) -> bytes:
         f.can_id, f.wall, f.data.hex().upper().encode("ascii"))
 
 
-#: What a queued, not yet formatted frame counts towards a client's backlog.
-_LINE_BYTES = 40
-
-
 def _materialise(wbuf: list) -> bytes:
     return b"".join(x if x.__class__ is bytes else _format_frame(x) for x in wbuf)
+
+
+def _end_gracefully(sock: socket.socket) -> None:
+    """Read away what the peer sent and half-close: a socket closed with unread input sends
+    a reset, and the frames still in its send queue would be lost."""
+    try:
+        sock.setblocking(False)
+        for _ in range(64):
+            if not sock.recv(65536):
+                break
+    except OSError:  # nothing more to read (EAGAIN), or the peer is gone
+        pass
+    try:
+        sock.shutdown(socket.SHUT_WR)
+    except OSError:
+        pass
 
 
 class Hub:
@@ -353,7 +406,8 @@ class Hub:
 
     def __init__(self, reactor: Reactor, *, channel: str = DEFAULT_CHANNEL,
                  timing: BusTiming | None = None, host: str = "127.0.0.1",
-                 port: int | None = DEFAULT_PORT, rawmode_grace_s: float = RAWMODE_GRACE_S):
+                 port: int | None = DEFAULT_PORT, rawmode_grace_s: float = RAWMODE_GRACE_S,
+                 max_clients: int = DEFAULT_MAX_CLIENTS):
         self.reactor = reactor
         self.channel = channel
         self.timing = timing or BusTiming()
@@ -377,7 +431,13 @@ class Hub:
         self.n_clients_total = 0
         self.n_clients_dropped = 0
         self.n_delivery_errors = 0
+        #: TCP clients served at once; one more is refused (socketcand error line, log line).
+        self.max_clients = max_clients
+        self.n_clients_refused = 0
+        #: How each TCP client ended (the first MAX_CLIENT_LOG): frames in and out, why.
+        self.client_log: list[dict[str, Any]] = []
         self._listener: socket.socket | None = None
+        self._accept_paused = False
         self.port: int | None = None
         self._hold_timer = None
         #: Fault injection (firmware_sim/faults.py): ``fault_filter(frame, src)`` is called for
@@ -421,8 +481,13 @@ class Hub:
                 return
             except OSError as exc:
                 self.n_errors += 1
-                log.warning("accept failed: %s", exc)
+                log.warning("firmware_sim: accept failed: %s", exc)
+                if exc.errno in (errno.EMFILE, errno.ENFILE):
+                    self._pause_accepting()  # else the pending connection spins the loop
                 return
+            if len(self._clients) >= self.max_clients:
+                self._refuse(sock, addr)
+                continue
             sock.setblocking(False)
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             c = _Client(sock, addr)
@@ -432,21 +497,54 @@ class Hub:
                                       lambda m, c=c: self._on_client(c, m))
             self._send_now(c, b"< hi >")
 
+    def _refuse(self, sock: socket.socket, addr: Any) -> None:
+        """One client too many: a socketcand error line instead of ``< hi >``, then close."""
+        self.n_clients_refused += 1
+        name = f"{addr[0]}:{addr[1]}" if isinstance(addr, tuple) else str(addr)
+        if self.n_clients_refused <= MAX_REFUSALS_LOGGED:
+            more = ("; further refusals are only counted"
+                    if self.n_clients_refused == MAX_REFUSALS_LOGGED else "")
+            log.warning("firmware_sim: client %s refused: this bus serves at most %d clients "
+                        "(bus.max_clients)%s", name, self.max_clients, more)
+        try:
+            sock.setblocking(False)
+            sock.send(b"< error too many clients: this bus serves at most %d >"
+                      % self.max_clients)
+        except OSError:
+            pass
+        sock.close()
+
+    def _pause_accepting(self) -> None:
+        """Out of file descriptors: stop accepting for a while (the backlog waits)."""
+        if self._accept_paused or self._listener is None:
+            return
+        self._accept_paused = True
+        self.reactor.sel.unregister(self._listener)
+        self.reactor.call_later(ACCEPT_PAUSE_S, self._resume_accepting)
+
+    def _resume_accepting(self) -> None:
+        self._accept_paused = False
+        if self._listener is not None:
+            self.reactor.sel.register(self._listener, selectors.EVENT_READ, self._on_accept)
+
     # ------------------------------------------------------------------ client I/O
     def _send_now(self, c: _Client, data: bytes) -> None:
-        """A protocol reply: alone in its write (the client compares whole reads)."""
-        if c.wbuf:
+        """A protocol reply: alone in its write (the client compares whole reads), after
+        every frame queued for the client."""
+        if c.wbuf or c.out:
             self._write(c)
-        if c.wbuf:  # still backlogged: keep the order
-            c.wbuf.append(data)
-            c.wlen += len(data)
+            if c.sock.fileno() < 0:
+                return
+        if c.out:  # still backlogged: keep the order
+            c.out.append(data)
+            c.out_bytes += len(data)
             return
         n = self._try_send(c, data)
         if n is None:
             return
         if n < len(data):
-            c.wbuf.append(data[n:])
-            c.wlen += len(data) - n
+            c.out.append(memoryview(data)[n:])
+            c.out_bytes += len(data) - n
             self._want_write(c, True)
 
     def _try_send(self, c: _Client, data: bytes) -> int | None:
@@ -604,33 +702,51 @@ class Hub:
             pass
 
     def _write(self, c: _Client) -> None:
-        if not c.wbuf:
-            self._want_write(c, False)
-            return
-        if c.lazy:
-            data = _materialise(c.wbuf)
-            c.lazy = False
-        else:
-            data = c.wbuf[0] if len(c.wbuf) == 1 else b"".join(c.wbuf)
-        n = self._try_send(c, data)
-        if n is None:
-            return
-        if n == len(data):
+        """Format what was queued, then hand the socket as much of the backlog as it takes;
+        the rest waits (for the socket to be writable), up to the client's limit."""
+        if c.wbuf:
+            data = _materialise(c.wbuf) if c.lazy else (
+                c.wbuf[0] if len(c.wbuf) == 1 else b"".join(c.wbuf))
             c.wbuf = []
-            c.wlen = 0
-            self._want_write(c, False)
-        else:
-            c.wbuf = [data[n:]]
-            c.wlen = len(data) - n
-            if c.wlen > MAX_BACKLOG_BYTES:
-                self._drop(c, "too slow: backlog over 4 MiB")
+            c.lazy = False
+            c.out.append(data)
+            c.out_bytes += len(data)
+        out = c.out
+        while out:
+            chunk = out[0]
+            n = self._try_send(c, chunk)
+            if n is None:
                 return
+            c.out_bytes -= n
+            if n < len(chunk):  # the socket is full: the rest stays, without a copy
+                out[0] = memoryview(chunk)[n:]
+                break
+            out.popleft()
+        if not out:
+            self._want_write(c, False)
+        elif not self._over_limit(c):
             self._want_write(c, True)
 
-    def _drop(self, c: _Client, why: str | None) -> None:
+    def _over_limit(self, c: _Client) -> bool:
+        """Drop ``c`` (and say so) if its backlog is over its limit."""
+        limit = MAX_BACKLOG_BYTES if c.frames_in else MAX_LISTENER_BACKLOG_BYTES
+        if c.out_bytes <= limit:
+            return False
+        who = "a client that sends" if c.frames_in else "a listener"
+        self._drop(c, f"too slow: {c.out_bytes >> 20} MiB of frames not read ({who}; "
+                      f"the limit is {limit >> 20} MiB)", warn=True)
+        return True
+
+    def _drop(self, c: _Client, why: str | None, warn: bool = False) -> None:
+        """Close ``c``; ``why`` (None: it left) is counted and logged, on stderr if ``warn``."""
+        if c.state == "closed":
+            return
         if why is not None:
             self.n_clients_dropped += 1
-            log.info("client %s dropped: %s", c.name, why)
+            (log.warning if warn else log.info)("firmware_sim: client %s dropped: %s",
+                                                c.name, why)
+        self._note_closed(c, why)
+        c.state = "closed"
         fd = c.sock.fileno()
         if fd >= 0:
             try:
@@ -645,6 +761,11 @@ class Hub:
         if c in self._raw:
             self._raw.remove(c)
         self._dirty.discard(c)
+
+    def _note_closed(self, c: _Client, why: str | None) -> None:
+        if len(self.client_log) < MAX_CLIENT_LOG:
+            self.client_log.append({"client": c.name, "frames_in": c.frames_in,
+                                    "frames_out": c.frames_out, "end": why or "closed"})
 
     def _arm_hold_timer(self, t: float) -> None:
         if self._hold_timer is not None and not self._hold_timer.cancelled \
@@ -722,13 +843,10 @@ class Hub:
                     if line is None:
                         line = _format_frame(f)
                     c.wbuf.append(line)
-                    c.wlen += len(line)
                 elif line is not None:
                     c.wbuf.append(line)
-                    c.wlen += len(line)
                 else:  # a listener: formatted with its batch, off the cycle's path
                     c.wbuf.append(f)
-                    c.wlen += _LINE_BYTES
                     c.lazy = True
                 c.frames_out += 1
                 self._dirty.add(c)
@@ -808,13 +926,34 @@ class Hub:
                 c.hold_until = now + LISTENER_BATCH_S
                 self._arm_hold_timer(c.hold_until)
 
-    def flush_all(self) -> None:
+    def flush_all(self, drain_s: float = EXIT_DRAIN_S) -> None:
         """At exit: every client's queued frames now, held (rawmode grace, a listener's batch)
-        or not."""
+        or not, and the backlog of a listener that reads slowly, waiting up to ``drain_s``."""
         for c in list(self._dirty):
             c.hold_until = 0.0
         self.flush()
         self.flush_listeners()
+        deadline = _now() + drain_s
+        for c in [c for c in self._clients.values() if c.out]:
+            self._drain(c, deadline)
+
+    def _drain(self, c: _Client, deadline: float) -> None:
+        """Block until ``c``'s backlog is in its socket, or ``deadline`` (then say so)."""
+        try:
+            while c.out:
+                left = deadline - _now()
+                if left <= 0:
+                    raise TimeoutError
+                c.sock.settimeout(left)
+                chunk = c.out.popleft()
+                c.sock.sendall(chunk)
+                c.out_bytes -= len(chunk)
+        except OSError:  # a timeout, or the client is gone
+            log.warning("firmware_sim: client %s: %d kB of frames not read before exit",
+                        c.name, (c.out_bytes + 1023) >> 10)
+        finally:
+            if c.sock.fileno() >= 0:
+                c.sock.setblocking(False)
 
     def _flush_listeners_hook(self) -> None:
         if not self._dirty:
@@ -844,12 +983,16 @@ class Hub:
             "clients": len(self._clients),
             "clients_total": self.n_clients_total,
             "clients_dropped": self.n_clients_dropped,
+            "clients_refused": self.n_clients_refused,
             "delivery_errors": self.n_delivery_errors,
             "bitrate": self.timing.bitrate,
+            "client_log": self.client_log,
         }
 
     def close(self) -> None:
+        """Close every connection gracefully (what was sent still arrives, then EOF)."""
         for c in list(self._clients.values()):
+            _end_gracefully(c.sock)
             self._drop(c, None)
         if self._listener is not None:
             try:

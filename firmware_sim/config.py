@@ -51,6 +51,8 @@ class BusConfig:
     bitrate: int = 1_000_000
     fd: bool = False
     data_bitrate: int | None = None
+    #: The hub's TCP clients at once; one more is refused with a socketcand error line.
+    max_clients: int = 64
 
 
 @dataclass(frozen=True)
@@ -174,6 +176,7 @@ def validate(cfg: SimConfig) -> SimConfig:
         if b.data_bitrate < b.bitrate:
             raise _err(s, "bus.data_bitrate", b.data_bitrate,
                        f"must be >= bus.bitrate ({b.bitrate})")
+    _check_int(s, "bus.max_clients", b.max_clients, 1, 10_000)
     d = cfg.drives
     nx = _check_int(s, "drives.node_ids.x", d.node_ids.x)
     ny = _check_int(s, "drives.node_ids.y", d.node_ids.y)

@@ -13,6 +13,7 @@ bus:
   bitrate: 1000000         # nominal bit rate of the timing model (bit/s)
   fd: false                # CAN FD timing model (frames still travel as classic)
   data_bitrate: null       # CAN FD data-phase bit rate (null: no bit rate switch)
+  max_clients: 64          # the hub's TCP clients at once; one more is refused
 
 drives:
   node_ids:

@@ -5,6 +5,7 @@ the same exchange over kernel SocketCAN where the kernel has it (skipped otherwi
 
 from __future__ import annotations
 
+import os
 import re
 import signal
 import socket
@@ -410,3 +411,163 @@ def test_listener_gets_batches_a_sender_gets_each_frame_at_once():
         r.s.close()
     hub.close()
     reactor.close()
+
+
+# ============================================================================ limits
+
+def _in_process_client(reactor: Reactor, port: int, rcvbuf: int | None = None) -> Raw:
+    """A rawmode client of an in-process hub (the reactor runs between the steps)."""
+    r = Raw.__new__(Raw)
+    r.s = socket.socket()
+    if rcvbuf:
+        r.s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
+    r.s.connect(("127.0.0.1", port))
+    r.buf = b""
+    for cmd in (None, b"< open vcan0 >", b"< rawmode >"):
+        if cmd:
+            r.s.sendall(cmd)
+        reactor.run(until=time.perf_counter() + 0.02)
+        r.s.recv(256)
+    return r
+
+
+def _read_until_echo(r: Raw, reactor: Reactor) -> bytes:
+    """Ask for an echo and read up to it, letting the reactor serve meanwhile."""
+    r.s.sendall(b"< echo >")
+    r.s.setblocking(False)
+    chunks = [b""]
+    end = time.monotonic() + 20
+    while not chunks[-1].endswith(b"< echo >") and time.monotonic() < end:
+        try:
+            chunks.append(r.s.recv(1 << 20))
+        except BlockingIOError:
+            reactor.run(until=time.perf_counter() + 0.0005)
+    assert chunks[-1].endswith(b"< echo >")
+    return b"".join(chunks)
+
+
+@pytest.mark.timeout(60)
+def test_a_listener_that_reads_late_is_kept_and_gets_every_frame():
+    """A listener reading nothing while 16 MB of frames pass (4 MiB was the old limit) stays
+    connected; the bus never waits for it, and the echo comes after its last frame."""
+    reactor = Reactor()
+    hub = Hub(reactor, port=0, rawmode_grace_s=0.0)
+    node = hub.attach("node", lambda f: None)
+    lazy = _in_process_client(reactor, hub.port, rcvbuf=4096)
+    n = 300_000
+    t0 = time.perf_counter()
+    slowest = 0.0
+    for i in range(0, n, 1000):             # a pass per 1000 frames, the reactor in between
+        for k in range(i, i + 1000):
+            node.send(0x181, k.to_bytes(4, "little"))
+        t = time.perf_counter()
+        reactor.run(until=t + 0.0002)
+        slowest = max(slowest, time.perf_counter() - t)
+    assert time.perf_counter() - t0 < 30
+    assert slowest < 0.5                    # no pass re-copies the whole backlog
+    assert hub.stats()["clients_dropped"] == 0
+    got = _read_until_echo(lazy, reactor)
+    seen = [int.from_bytes(bytes.fromhex(m.group(4).decode()), "little")
+            for m in FRAME_RE.finditer(got)]
+    assert seen == list(range(n))
+    lazy.s.close()
+    hub.close()
+    reactor.close()
+
+
+@pytest.mark.timeout(30)
+def test_a_listener_over_its_limit_is_dropped_with_a_log_line(monkeypatch, caplog):
+    from firmware_sim import bus
+
+    monkeypatch.setattr(bus, "MAX_LISTENER_BACKLOG_BYTES", 1 << 20)
+    reactor = Reactor()
+    hub = Hub(reactor, port=0, rawmode_grace_s=0.0)
+    node = hub.attach("node", lambda f: None)
+    lazy = _in_process_client(reactor, hub.port, rcvbuf=4096)
+    other = _in_process_client(reactor, hub.port)
+    got = b""
+    other.s.setblocking(False)
+    for _ in range(120):                    # 5 MB
+        for _ in range(1000):
+            node.send(0x181, bytes(8))
+        reactor.run(until=time.perf_counter() + 0.006)
+        try:
+            got += other.s.recv(1 << 20)    # a listener that reads keeps getting them all
+        except BlockingIOError:
+            pass
+    assert "too slow" in caplog.text and "a listener" in caplog.text
+    s = hub.stats()
+    assert s["clients_dropped"] == 1 and s["clients"] == 1
+    assert [c["end"][:8] for c in s["client_log"]] == ["too slow"]
+    got += _read_until_echo(other, reactor)
+    assert len(FRAME_RE.findall(got)) == 120 * 1000
+    for r in (lazy, other):
+        r.s.close()
+    hub.close()
+    reactor.close()
+
+
+@pytest.mark.timeout(30)
+def test_clients_on_descriptors_beyond_1024_are_served():
+    """select() cannot watch a descriptor >= 1024 (it crashed the hub at ~1015 clients)."""
+    import resource
+
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if hard != resource.RLIM_INFINITY and hard < 1100:
+        pytest.skip(f"RLIMIT_NOFILE hard limit {hard}")
+    resource.setrlimit(resource.RLIMIT_NOFILE, (max(soft, 1100), hard))
+    reactor = Reactor()
+    hub = Hub(reactor, port=0, rawmode_grace_s=0.0)
+    node = hub.attach("node", lambda f: None)
+    filler = []
+    try:
+        while not filler or filler[-1] < 1030:
+            filler.append(os.open("/dev/null", os.O_RDONLY))
+        r = _in_process_client(reactor, hub.port)
+        assert max(hub._clients) > 1024
+        node.send(0x181, b"\x01")
+        reactor.run(until=time.perf_counter() + 0.02)
+        assert r.frames(0.2) == [(0x181, b"\x01")]
+        r.s.close()
+    finally:
+        for fd in filler:
+            os.close(fd)
+        hub.close()
+        reactor.close()
+        resource.setrlimit(resource.RLIMIT_NOFILE, (soft, hard))
+
+
+def test_reactor_timers_are_sub_millisecond_on_epoll():
+    """epoll rounds its timeout up to whole ms; the stage's timers need better."""
+    reactor = Reactor()
+    late = []
+    for _ in range(30):
+        t = time.perf_counter() + 0.0003
+        reactor.call_at(t, lambda t=t: late.append(time.perf_counter() - t))
+        reactor.run(until=t + 0.002)
+    reactor.close()
+    late.sort()
+    assert late[len(late) // 2] < 0.0004, late
+
+
+@pytest.mark.timeout(30)
+def test_clients_beyond_the_cap_are_refused_and_the_hub_serves_on(sim_factory, sim_yaml):
+    sim = sim_factory("--config", sim_yaml({"bus": {"max_clients": 4}}))
+    host = sim.host_helper()                     # client 1
+    raws = [Raw(sim.port) for _ in range(3)]     # clients 2..4
+    extra = socket.create_connection(("127.0.0.1", sim.port), timeout=2)
+    line = extra.recv(256)
+    assert line == b"< error too many clients: this bus serves at most 4 >"
+    assert extra.recv(256) == b""                # then closed
+    extra.close()
+    host.nmt(0x01)
+    assert set(host.cycle()) == {1, 2}           # the bus serves on
+    assert {cid for cid, _ in raws[0].frames(0.2)} >= {0x080, 0x181, 0x182}
+    raws.pop().close()                           # a place is free again
+    time.sleep(0.1)
+    raws.append(Raw(sim.port))
+    sim.stop()
+    assert "refused: this bus serves at most 4 clients" in sim.stderr_text()
+    assert sim.stats["bus"]["clients_refused"] == 1
+    for r in raws:
+        r.close()
