@@ -15,6 +15,12 @@ Layout of the ``multiprocessing.shared_memory`` block::
     offset 40  int64 closed       (the writer is done)
     offset 64  capacity x width float64
 
+Names and clean-up: a block is ``pumhil-<pid>-<purpose>-<random>`` (in /dev/shm), with the
+pid of the process that created it, its owner. The owner unlinks it on :meth:`ShmRing.close`
+and, failing that, when it exits; a block whose owner was killed (SIGKILL, a crash: no exit
+handler runs) is removed by the next :meth:`ShmRing.create`, which unlinks every
+``pumhil-<pid>-*`` whose pid is no longer running.
+
 Ordering: the writer stores the row, then the write index; the reader loads the write index,
 then the rows. On x86-64 (TSO) stores are not reordered with older stores and loads not with
 older loads, and an aligned 8-byte store is a single instruction, so the reader never sees a
@@ -23,8 +29,13 @@ write index ahead of its row. (On a weakly ordered CPU this would need a fence.)
 
 from __future__ import annotations
 
+import atexit
+import os
+import re
+import secrets
 import struct
 from multiprocessing import shared_memory
+from pathlib import Path
 
 import numpy as np
 
@@ -33,6 +44,12 @@ __all__ = ["ShmRing"]
 _HEADER = 64
 _I64 = struct.Struct("<q")
 _W, _R, _DROP, _WIDTH, _CAP, _CLOSED = 0, 8, 16, 24, 32, 40
+#: Where POSIX shared memory lives on Linux (one file per block).
+SHM_DIR = Path("/dev/shm")
+_PREFIX = "pumhil"
+_NAME = re.compile(rf"{_PREFIX}-(\d+)-[a-z0-9]+-[0-9a-f]+")
+#: Blocks this process created and has not unlinked yet (unlinked at exit).
+_owned: set[str] = set()
 
 
 class ShmRing:
@@ -56,12 +73,18 @@ class ShmRing:
 
     # ------------------------------------------------------------------ set-up
     @classmethod
-    def create(cls, width: int, capacity: int, name: str | None = None) -> "ShmRing":
+    def create(cls, width: int, capacity: int, purpose: str = "ring") -> "ShmRing":
+        """A new ring owned by this process; first removes dead runs' blocks."""
         if width < 1 or capacity < 2:
             raise ValueError(f"width >= 1 and capacity >= 2 needed, got {width}, {capacity}")
+        if not re.fullmatch(r"[a-z0-9]+", purpose):
+            raise ValueError(f"purpose must be lower-case letters and digits, got {purpose!r}")
+        remove_dead_blocks()
+        name = f"{_PREFIX}-{os.getpid()}-{purpose}-{secrets.token_hex(4)}"
         shm = shared_memory.SharedMemory(create=True, size=_HEADER + 8 * width * capacity,
                                          name=name)
         _untrack(shm)  # the owner unlinks in close(); see _untrack
+        _owned.add(shm.name)
         shm.buf[:_HEADER] = bytes(_HEADER)
         _I64.pack_into(shm.buf, _WIDTH, width)
         _I64.pack_into(shm.buf, _CAP, capacity)
@@ -85,7 +108,8 @@ class ShmRing:
         except BufferError:
             pass
         if self.owner:
-            _unlink(self.shm)
+            _unlink(self.shm._name)  # type: ignore[attr-defined]
+            _owned.discard(self.shm.name)
 
     # ------------------------------------------------------------------ writer
     def push(self, values) -> bool:
@@ -168,12 +192,52 @@ def _untrack(shm: shared_memory.SharedMemory) -> None:
         pass
 
 
-def _unlink(shm: shared_memory.SharedMemory) -> None:
-    try:
-        import _posixshmem
+def _unlink(name: str) -> None:
+    """shm_unlink (not SharedMemory.unlink: that would ask the resource tracker too)."""
+    import _posixshmem
 
-        _posixshmem.shm_unlink(shm._name)  # type: ignore[attr-defined]
+    try:
+        _posixshmem.shm_unlink(name)
     except FileNotFoundError:
         pass
-    except ImportError:  # pragma: no cover - not POSIX
-        shm.unlink()
+
+
+def remove_dead_blocks() -> list[str]:
+    """Unlink every ``pumhil-<pid>-*`` block whose creator is no longer running (killed
+    before it could clean up); returns their names. Other users' blocks are left alone."""
+    try:
+        names = [p.name for p in SHM_DIR.iterdir()]
+    except OSError:  # no /dev/shm (not Linux)
+        return []
+    removed = []
+    for name in names:
+        m = _NAME.fullmatch(name)
+        if m is None or _running(int(m.group(1))):
+            continue
+        try:
+            _unlink("/" + name)
+        except PermissionError:
+            continue
+        removed.append(name)
+    return removed
+
+
+def _running(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
+@atexit.register
+def _unlink_owned() -> None:
+    """At exit, the blocks this process created and did not close. (A forked child inherits
+    the set but not the ownership: the pid in the name tells.)"""
+    mine = f"{_PREFIX}-{os.getpid()}-"
+    for name in list(_owned):
+        if name.startswith(mine):
+            _unlink("/" + name)
+    _owned.clear()
