@@ -20,6 +20,7 @@ from .bus import BusError, Hub, Reactor, SocketCanLink, install_signal_handlers,
 from .bustime import BusTiming
 from .config import SimConfigError, load_sim_config, with_overrides
 from .faults import FaultSpecError, load_faults_file, parse_cli
+from .truth import TruthConfigError, load_truth
 
 EXIT_USAGE = 2
 
@@ -51,7 +52,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--faults", metavar="FILE", help="a YAML file with a list of faults "
                    "(added to the config's faults: list)")
     p.add_argument("--check", action="store_true",
-                   help="only validate the configuration and the faults, print them, exit 0")
+                   help="only validate the configuration, the truth and the faults, print "
+                        "them, exit 0")
     return p
 
 
@@ -92,8 +94,12 @@ def main(argv: list[str] | None = None) -> int:
         faults += [parse_cli(text) for text in args.fault]
     except (SimConfigError, FaultSpecError) as exc:
         return _fail(str(exc))
+    try:
+        truth = load_truth(args.truth)
+    except TruthConfigError as exc:
+        return _fail(f"truth config: {exc}")
     if args.check:
-        print(f"firmware_sim: configuration ok ({cfg.source}); faults: "
+        print(f"firmware_sim: configuration ok ({cfg.source}); truth ok ({truth.source}); faults: "
               + (json.dumps([f.as_dict() for f in faults]) if faults else "none"), flush=True)
         return 0
 
@@ -104,12 +110,6 @@ def main(argv: list[str] | None = None) -> int:
             interface = "hub"
         else:
             interface = "socketcan" if socketcan_available(cfg.bus.channel)[0] else "hub"
-
-    try:
-        from .truth import load_truth
-        truth = load_truth(args.truth) if args.truth else load_truth()
-    except (ValueError, OSError) as exc:
-        return _fail(f"truth config: {exc}")
 
     from .stage import SimulatedStage
 

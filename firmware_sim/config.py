@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import yaml
+from .inputs import InputError, load_yaml_file
 
 __all__ = [
     "DEFAULT_SIM_PATH",
@@ -254,13 +254,9 @@ def load_sim_config(path: str | Path | None = None) -> SimConfig:
     p = DEFAULT_SIM_PATH if path is None else Path(path)
     source = str(p) if path is not None else "sim.yaml"
     try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise SimConfigError(f"{source}: cannot read: {exc.strerror or exc}") from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise SimConfigError(f"{source}: not valid YAML: {exc}") from None
+        data = load_yaml_file(p)
+    except InputError as exc:
+        raise SimConfigError(exc.where(source)) from None
     return from_dict(data, source)
 
 

@@ -280,15 +280,13 @@ def parse_specs(items: Any, source: str) -> tuple[FaultSpec, ...]:
 
 
 def load_faults_file(path: str | Path) -> tuple[FaultSpec, ...]:
-    import yaml
+    from .inputs import InputError, load_yaml_file
 
     p = Path(path)
     try:
-        data = yaml.safe_load(p.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise FaultSpecError(f"{p}: cannot read: {exc.strerror or exc}") from None
-    except yaml.YAMLError as exc:
-        raise FaultSpecError(f"{p}: not valid YAML: {exc}") from None
+        data = load_yaml_file(p)
+    except InputError as exc:
+        raise FaultSpecError(exc.where(str(p))) from None
     if isinstance(data, dict):
         unknown = set(data) - {"faults"}
         if unknown:

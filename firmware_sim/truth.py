@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import yaml
+from .inputs import InputError, load_yaml_file
 
 __all__ = [
     "AxisTruth",
@@ -53,6 +53,9 @@ class TruthConfigError(ValueError):
     def __init__(self, errors: list[str]):
         self.errors = list(errors)
         super().__init__("\n".join(self.errors))
+
+    def __reduce__(self):  # across a process pool: rebuilt from the list, not the joined text
+        return type(self), (self.errors,)
 
 
 # --------------------------------------------------------------------------------------------
@@ -274,7 +277,7 @@ def _convert(tp: Any, value: Any, dotted: str, meta: Any, ctx: _Ctx) -> Any:
                 or not math.isfinite(value):
             hint = ""
             if _float_like_string(value) and math.isfinite(float(value)):
-                hint = " (YAML 1.1 reads exponents without a dot as text: write 1.0e-3, not 1e-3)"
+                hint = " (a number in quotes is text: remove the quotes)"
             ctx.error(dotted, "expected a finite number" + hint, value)
             return _MISSING
         value = float(value)
@@ -393,13 +396,9 @@ def load_truth(path: str | Path | None = None, overrides: dict | None = None) ->
         p = Path(path)
         source = str(path)
     try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise TruthConfigError([f"{source}: cannot read: {exc}"]) from exc
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise TruthConfigError([f"{source}: not valid YAML: {exc}"]) from exc
+        data = load_yaml_file(p)
+    except InputError as exc:
+        raise TruthConfigError([exc.where(source)]) from None
     if data is None:
         data = {}
     touched: set[str] = set()

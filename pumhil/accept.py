@@ -56,6 +56,7 @@ from typing import Any, Callable
 
 import yaml
 
+from pumhil.inputs import InputError, StrictLoader, load_yaml, read_text
 from pumhil.schema import ConfigError
 
 __all__ = ["ScriptError", "Script", "Step", "Check", "load_script", "run_script", "main",
@@ -146,28 +147,14 @@ class LList(list):
     lines: list
 
 
-class _Loader(yaml.SafeLoader):
-    pass
+class _Loader(StrictLoader):
+    """pumhil's strict YAML (pumhil/inputs.py), keeping the line of every key and item."""
 
 
 def _construct_mapping(loader: _Loader, node: yaml.MappingNode) -> LDict:
-    loader.flatten_mapping(node)
-    d = LDict()
+    d = LDict(loader.construct_mapping(node, deep=True))  # duplicates refused, merges done
     d.line = node.start_mark.line + 1
-    d.lines = {}
-    for k_node, v_node in node.value:
-        key = loader.construct_object(k_node, deep=True)
-        try:
-            hash(key)
-        except TypeError:
-            raise yaml.constructor.ConstructorError(None, None, "a mapping key must be a "
-                                                    "scalar", k_node.start_mark) from None
-        if key in d:
-            raise yaml.constructor.ConstructorError(
-                None, None, f"duplicate key {key!r} (first at line {d.lines[key]})",
-                k_node.start_mark)
-        d[key] = loader.construct_object(v_node, deep=True)
-        d.lines[key] = k_node.start_mark.line + 1
+    d.lines = {loader.construct_object(k): k.start_mark.line + 1 for k, _ in node.value}
     return d
 
 
@@ -402,15 +389,9 @@ def load_script(path: str | Path, *, sim: bool, stage_path: str | None = None,
     p = Path(path)
     src = str(p)
     try:
-        text = p.read_text()
-    except OSError as exc:
-        raise ScriptError(src, [(0, f"cannot read: {exc.strerror or exc}")]) from None
-    try:
-        data = yaml.load(text, Loader=_Loader)  # noqa: S506 - a SafeLoader subclass
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        problem = getattr(exc, "problem", None) or str(exc)
-        raise ScriptError(src, [((mark.line + 1) if mark else 0, f"malformed YAML: {problem}")]) from None
+        data = load_yaml(read_text(p), _Loader)
+    except InputError as exc:
+        raise ScriptError(src, [(exc.line, exc.message)]) from None
     v = _V(src)
     if not isinstance(data, dict):
         raise ScriptError(src, [(0, "expected a mapping with steps: at the top level")])

@@ -729,16 +729,27 @@ def main(args) -> int:
     stage = load_stage(args.stage, args.overrides)
     sim = None
     sim_note = ""
+    sim_inputs = ""
     bus_error = ""
     tmp = None
     try:
         if args.sim:
-            from pumhil.simproc import Simulator, SimulatorError
+            from pumhil.simproc import (
+                Simulator,
+                SimulatorError,
+                check_sim_inputs,
+                input_error,
+            )
 
+            truth = ["--truth", stage.simulation.truth] if stage.simulation.truth else []
+            try:  # the simulator's own inputs, validated by it: a bad truth file is exit 2
+                sim_inputs = check_sim_inputs(truth)
+            except SimulatorError as exc:
+                raise input_error(exc, "simulation") from None
             tmp = tempfile.TemporaryDirectory(prefix="pumhil-check-")
             sim = Simulator(lockstep=False, node_ids=(stage.axes.x.node_id, stage.axes.y.node_id),
                             host_time_s=stage.loop.host_time_s, log_path=Path(tmp.name) / "sim.log",
-                            config_dir=Path(tmp.name))
+                            config_dir=Path(tmp.name), extra_args=truth)
             try:
                 bus_kwargs = sim.start()
             except SimulatorError as exc:
@@ -758,6 +769,8 @@ def main(args) -> int:
                           passive=args.passive, fd=bool(getattr(args, "fd", False)),
                           data_bitrate=getattr(args, "data_bitrate", None), sim_note=sim_note)
         checker.bus_error = bus_error
+        if sim_inputs:
+            checker.add("simulator", OK, sim_inputs.removesuffix("; faults: none"), kind="config")
         checker.run(bus=not args.no_bus)
     finally:
         if sim is not None:

@@ -30,9 +30,10 @@ from pumhil.config import Experiment, StageConfig, load_experiment, list_experim
 from pumhil.metrics import windowed_metrics
 from pumhil.paper import CONTROLLER_NAMES, COUPLING_VARIANT, paper_cell
 from pumhil.protocol.codec import command_mv
+from pumhil.schema import ConfigError
 
 from firmware_sim.plant import StagePlant
-from firmware_sim.truth import load_truth
+from firmware_sim.truth import TruthConfigError, load_truth
 
 PERIOD_S = 0.001
 
@@ -143,6 +144,15 @@ def _lead_in(plant, stepper, ctrl, vel, traj, stage, bus, q0, first, res, off, T
     return None
 
 
+def stage_truth(stage: StageConfig, overrides: dict | None = None):
+    """The simulator truth the stage names (``simulation.truth``); a bad one is a
+    :class:`ConfigError` (exit 2) whose message names the truth file, key and value."""
+    try:
+        return load_truth(stage.simulation.truth, overrides=overrides or None)
+    except TruthConfigError as exc:
+        raise ConfigError("--truth-set" if overrides else "simulation.truth", "", str(exc)) from None
+
+
 def controllers_for(exp: Experiment) -> list[str]:
     return list(CONTROLLER_NAMES) + list(exp.variants)
 
@@ -164,7 +174,7 @@ def simulate(exp: Experiment, controller: str, stage: StageConfig, *,
         if not 0.0 <= lat <= PERIOD_S:
             raise ValueError(f"latency_s must be in [0, {PERIOD_S}] s, got {latency!r}")
     lat_lo, lat_hi = min(lat_x, lat_y), max(lat_x, lat_y)
-    truth = truth if truth is not None else load_truth(stage.simulation.truth)
+    truth = truth if truth is not None else stage_truth(stage)
     plant = StagePlant(truth, seed=stage.simulation.seed if seed is None else seed)
     traj = exp.make_trajectory()
     ctrl = build_controller(controller, stage, delay_compensation_s=delay_compensation_s)
@@ -284,6 +294,7 @@ def compare(experiments: list[str] | None = None, stage_path: str | None = None,
     Experiments are validated (limits included) before any simulation starts.
     """
     stage = load_stage(stage_path, overrides)
+    stage_truth(stage)  # a bad truth file: one clear error here, not one per worker
     if experiments:
         exps = [load_experiment(n, stage.limits) for n in experiments]
     else:

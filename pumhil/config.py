@@ -14,12 +14,19 @@ for section 5.4), and which cell of the paper's tables it reproduces. The file n
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-from pumhil.schema import ConfigError, FieldError, apply_overrides, build, read_yaml, spec
 from pumhil import trajectories as tr
+from pumhil.schema import (
+    ConfigError,
+    FieldError,
+    build,
+    build_with_overrides,
+    read_yaml,
+    spec,
+)
 
 PACKAGE_ROOT = Path(__file__).resolve().parent
 REPO_CONFIGS = PACKAGE_ROOT.parent / "configs"
@@ -229,10 +236,7 @@ DEFAULT_STAGE = REPO_CONFIGS / "stage.yaml"
 def load_stage(path: str | Path | None = None, overrides: list[str] | None = None) -> StageConfig:
     """Load and validate the stage config; ``overrides`` are ``key=value`` strings."""
     p = Path(path) if path is not None else DEFAULT_STAGE
-    raw = read_yaml(p)
-    if overrides:
-        raw = apply_overrides(StageConfig, raw, overrides, str(p))
-    return build(StageConfig, raw, str(p))
+    return build_with_overrides(StageConfig, read_yaml(p), overrides, str(p))
 
 
 # --------------------------------------------------------------------------- experiments
@@ -356,7 +360,7 @@ class Experiment:
 @dataclass(frozen=True, kw_only=True)
 class _ExperimentFile:
     description: str = spec("", doc="one line shown in reports")
-    duration_s: float = spec(doc="run time, s", min=0, exclusive_min=True)
+    duration_s: float = spec(doc="run time, s", min=0, exclusive_min=True, max=tr.MAX_DURATION_S)
     trajectory: dict[str, Any] = spec(doc="the reference; `kind` selects circle, sine, triangle, point_to_point or csv")
     evaluation: Evaluation = spec(doc="window of eq (33)")
     disturbance: Disturbances = spec(default_factory=Disturbances, doc="input disturbance added by the host, V")
@@ -379,10 +383,7 @@ def load_experiment(path: str | Path, limits: Limits | None = None, overrides: l
     """Load an experiment and, given ``limits``, refuse a trajectory that leaves them."""
     p = experiment_path(path)
     source = str(p)
-    raw = read_yaml(p)
-    if overrides:
-        raw = apply_overrides(_ExperimentFile, raw, overrides, source)
-    f = build(_ExperimentFile, raw, source)
+    f = build_with_overrides(_ExperimentFile, read_yaml(p), overrides, source)
     kind = f.trajectory.get("kind")
     if kind not in TRAJECTORY_KINDS:
         import difflib

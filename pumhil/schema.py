@@ -21,7 +21,7 @@ from dataclasses import MISSING, dataclass, field
 from pathlib import Path
 from typing import Any, Literal, get_args, get_origin
 
-import yaml
+from pumhil.inputs import InputError, load_yaml, load_yaml_file
 
 
 class FieldError(ValueError):
@@ -170,26 +170,34 @@ def build(cls: type, data: Any, source: str, path: str = "") -> Any:
 
 
 def read_yaml(path: str | Path) -> dict:
-    """Read a YAML mapping; a missing file or broken YAML is a :class:`ConfigError`."""
+    """Read a YAML mapping strictly (pumhil/inputs.py); any flaw is a :class:`ConfigError`."""
     p = Path(path)
     try:
-        text = p.read_text()
-    except FileNotFoundError:
-        raise ConfigError(str(p), "", "file not found") from None
-    except OSError as exc:
-        raise ConfigError(str(p), "", f"cannot read: {exc.strerror}") from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
-        problem = getattr(exc, "problem", None) or str(exc)
-        raise ConfigError(str(p), "", f"malformed YAML{where}: {problem}") from None
+        data = load_yaml_file(p)
+    except InputError as exc:
+        raise ConfigError(_at(str(p), exc.line), "", exc.message) from None
     if data is None:
         data = {}
     if not isinstance(data, dict):
         raise ConfigError(str(p), "", f"expected a mapping at the top level, got {type(data).__name__}")
     return data
+
+
+def _at(source: str, line: int) -> str:
+    return f"{source}:{line}" if line else source
+
+
+def _set_source(item: str) -> str:
+    """``--set key=value`` as a message names it (a long value shortened)."""
+    return f"--set {item}" if len(item) <= 80 else f"--set {item[:77]}..."
+
+
+def _set_value(item: str, raw: str) -> Any:
+    """A ``--set`` value, read by the same loader as the files (YAML 1.2 numbers, bounds)."""
+    try:
+        return load_yaml(raw)
+    except InputError as exc:
+        raise ConfigError(_set_source(item), "", exc.message) from None
 
 
 def apply_overrides(cls: type, data: dict, overrides: typing.Iterable[str], source: str) -> dict:
@@ -201,13 +209,10 @@ def apply_overrides(cls: type, data: dict, overrides: typing.Iterable[str], sour
     out = _deepcopy(data)
     for item in overrides:
         if "=" not in item:
-            raise ConfigError("--set", item, "expected key=value")
+            raise ConfigError(_set_source(item), "", "expected key=value")
         key, raw = item.split("=", 1)
         key = key.strip()
-        try:
-            value = yaml.safe_load(raw)
-        except yaml.YAMLError:
-            value = raw
+        value = _set_value(item, raw)
         parts = key.split(".")
         tp: Any = cls
         node = out
@@ -216,12 +221,13 @@ def apply_overrides(cls: type, data: dict, overrides: typing.Iterable[str], sour
             if dataclasses.is_dataclass(tp):
                 names = {f.name: f for f in dataclasses.fields(tp)}
                 if part not in names:
-                    raise ConfigError("--set", key, f"unknown key '{part}'{_did_you_mean(part, names)}")
+                    raise ConfigError(_set_source(item), key,
+                                      f"unknown key '{part}'{_did_you_mean(part, names)}")
                 tp = typing.get_type_hints(tp)[part]
             elif get_origin(tp) is dict:
                 tp = get_args(tp)[1]
             else:
-                raise ConfigError("--set", key, f"'{'.'.join(parts[:i])}' has no sub-keys")
+                raise ConfigError(_set_source(item), key, f"'{'.'.join(parts[:i])}' has no sub-keys")
             if i == len(parts) - 1:
                 node[part] = value
             else:
@@ -231,6 +237,30 @@ def apply_overrides(cls: type, data: dict, overrides: typing.Iterable[str], sour
                     node[part] = nxt
                 node = nxt
     return out
+
+
+def build_with_overrides(cls: type, data: dict, overrides: typing.Iterable[str] | None,
+                         source: str) -> Any:
+    """:func:`apply_overrides` then :func:`build`; an error in a ``--set`` value blames it."""
+    overrides = list(overrides or ())
+    if not overrides:
+        return build(cls, data, source)
+    merged = apply_overrides(cls, data, overrides, source)
+    try:
+        return build(cls, merged, source)
+    except ConfigError as exc:
+        raise _blame_override(exc, overrides) from None
+
+
+def _blame_override(exc: ConfigError, overrides: list[str]) -> ConfigError:
+    """The ``--set`` that set the faulty key (the last one wins, as when applied), else the
+    file's error with the overrides in effect named: a limit may clash with an overridden one."""
+    for item in reversed(overrides):
+        key = item.split("=", 1)[0].strip()
+        if exc.key == key or exc.key.startswith((key + ".", key + "[")):
+            return ConfigError(_set_source(item), exc.key, exc.detail)
+    named = ", ".join(_set_source(item) for item in overrides)
+    return ConfigError(exc.source, exc.key, f"{exc.detail} (with {named})")
 
 
 def _strip_optional(tp: Any) -> Any:
@@ -298,5 +328,5 @@ def _type_name(tp: Any) -> str:
     return getattr(tp, "__name__", str(tp))
 
 
-__all__ = ["ConfigError", "FieldError", "spec", "build", "read_yaml", "apply_overrides", "to_plain",
-           "reference_rows", "dataclass"]
+__all__ = ["ConfigError", "FieldError", "apply_overrides", "build", "build_with_overrides",
+           "dataclass", "read_yaml", "reference_rows", "spec", "to_plain"]

@@ -33,11 +33,40 @@ from pathlib import Path
 
 import yaml
 
-__all__ = ["Simulator", "SimulatorError", "sim_yaml_path"]
+from pumhil.schema import ConfigError
+
+__all__ = ["Simulator", "SimulatorError", "check_sim_inputs", "input_error", "sim_yaml_path"]
 
 
 class SimulatorError(RuntimeError):
     pass
+
+
+def check_sim_inputs(flags: list[str]) -> str:
+    """``python -m firmware_sim --check FLAGS``: the simulator validates its own inputs (truth
+    file, fault specs) and exits. Returns its ok line; :class:`SimulatorError` holds its error
+    (one line of it: the last, should it ever print a traceback)."""
+    r = subprocess.run([sys.executable, "-m", "firmware_sim", "--check", *flags],
+                       stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=60,
+                       check=False)
+    if r.returncode != 0:
+        msg = r.stderr.strip() or r.stdout.strip() or f"exit {r.returncode}"
+        if "Traceback (most recent call last)" in msg:
+            msg = msg.splitlines()[-1]
+        raise SimulatorError(msg.removeprefix("firmware_sim: "))
+    return r.stdout.strip().removeprefix("firmware_sim: ")
+
+
+_TRUTH_PREFIX = "truth config: "  # how firmware_sim/__main__.py starts a truth file's error
+
+
+def input_error(exc: SimulatorError, key: str) -> ConfigError:
+    """A refusal of :func:`check_sim_inputs` as a bad input (exit 2): blamed on
+    ``simulation.truth`` when it is the truth file's, else on ``key``."""
+    msg = str(exc)
+    if msg.startswith(_TRUTH_PREFIX):
+        return ConfigError("simulation.truth", "", msg.removeprefix(_TRUTH_PREFIX))
+    return ConfigError(key, "", msg)
 
 
 def sim_yaml_path() -> Path | None:

@@ -20,12 +20,11 @@ from pumhil.paper import CONTROLLER_NAMES
 
 def _one(args):
     exp_name, controller, stage_path, overrides, latency_s, comp, truth_overrides = args
-    from pumhil.compare import simulate
-    from firmware_sim.truth import load_truth
+    from pumhil.compare import simulate, stage_truth
 
     stage = load_stage(stage_path, overrides)
     exp = load_experiment(exp_name, stage.limits)
-    truth = load_truth(stage.simulation.truth, overrides=truth_overrides or None)
+    truth = stage_truth(stage, truth_overrides)
     run = simulate(exp, controller, stage, latency_s=latency_s, truth=truth,
                    delay_compensation_s=latency_s if comp else None)
     return controller, comp, latency_s, run.metrics["x"]["rms_um"], run.metrics["y"]["rms_um"], run.diverged
@@ -38,6 +37,9 @@ def sweep(exp_name: str, latencies_s: list[float], stage_path=None, overrides=No
     ``truth_overrides`` changes the simulated stage (dotted keys of firmware_sim's truth), e.g.
     ``{"plant.x.b0_factor": 1.0}`` to sweep on a stage that is exactly the nominal model.
     """
+    from pumhil.compare import stage_truth
+
+    stage_truth(load_stage(stage_path, overrides), truth_overrides)  # bad inputs: exit 2 first
     work = [(exp_name, c, stage_path, overrides, L, comp, truth_overrides)
             for comp in compensation for c in CONTROLLER_NAMES for L in latencies_s]
     if jobs > 1:
@@ -110,12 +112,16 @@ def main(args) -> int:
     lat = list(np.arange(args.from_us, args.to_us + 1e-9, args.step_us) * 1e-6)
     lat = [round(L, 9) for L in lat]
     comp = (False, True) if args.delay_compensation else (False,)
-    import yaml
+    from pumhil.inputs import InputError, load_yaml
+    from pumhil.schema import ConfigError
 
     truth_ov = {}
     for item in args.truth_set:
         key, _, raw = item.partition("=")
-        truth_ov[key.strip()] = yaml.safe_load(raw)
+        try:
+            truth_ov[key.strip()] = load_yaml(raw)  # as --set: YAML 1.2 numbers, bounded
+        except InputError as exc:
+            raise ConfigError(f"--truth-set {item}", "", exc.message) from None
     rows = sweep(args.experiment, lat, args.stage, args.overrides, comp, args.jobs, truth_ov)
     text = markdown(rows, args.experiment)
     if truth_ov:

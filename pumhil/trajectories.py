@@ -16,15 +16,22 @@ from __future__ import annotations
 import bisect
 import csv
 import math
+import os
+import typing
 from abc import ABC, abstractmethod
+from array import array
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from pumhil.controllers.base import Reference
+from pumhil.inputs import InputError, decode, open_regular
 
 TWO_PI = 2.0 * math.pi
+MAX_DURATION_S = 3600.0     # the longest experiment, and the longest span of a CSV path
+MAX_CSV_ROWS = 1_000_000    # samples of a CSV path: 1000 s at 1 kHz
+MAX_CSV_BYTES = 100_000_000  # 1e6 rows of seven columns at full float precision fit
 
 
 def smootherstep(tau: float) -> tuple[float, float, float]:
@@ -237,25 +244,34 @@ class Tabulated(Trajectory):
         else:
             self.acc = np.gradient(self.vel, t, axis=0, edge_order=2) if len(t) > 2 else np.zeros_like(self.pos)
         self.duration_s = float(t[-1])
-        self._tl = t.tolist()
-        self._rows = [(tuple(p), tuple(v), tuple(a)) for p, v, a in
-                      zip(self.pos.tolist(), self.vel.tolist(), self.acc.tolist())]
+        # at() runs in the 1 kHz loop: arrays of C doubles give Python floats quickly (no numpy
+        # scalars) at 8 bytes a value (a million rows of tuples would take ~400 MB)
+        self._tl = array("d", t.tobytes())
+        self._flat = array("d", np.hstack([self.pos, self.vel, self.acc]).tobytes())
 
     def at(self, t_s: float) -> Reference:
-        tl = self._tl
+        tl, f = self._tl, self._flat
         if t_s <= tl[0]:
-            p, v, a = self._rows[0]
-            return Reference(p, v, a)
+            x, y, vx, vy, ax, ay = f[0:6]
+            return Reference((x, y), (vx, vy), (ax, ay))
         if t_s >= tl[-1]:
-            return Reference(self._rows[-1][0], (0.0, 0.0), (0.0, 0.0))
+            return Reference(tuple(f[-6:-4]), (0.0, 0.0), (0.0, 0.0))
         i = bisect.bisect_right(tl, t_s) - 1
         w = (t_s - tl[i]) / (tl[i + 1] - tl[i])
-        (p0, v0, a0), (p1, v1, a1) = self._rows[i], self._rows[i + 1]
+        x, y, vx, vy, ax, ay, x1, y1, vx1, vy1, ax1, ay1 = f[6 * i:6 * i + 12]
+        return Reference((x + w * (x1 - x), y + w * (y1 - y)), (vx + w * (vx1 - vx), vy + w * (vy1 - vy)),
+                         (ax + w * (ax1 - ax), ay + w * (ay1 - ay)))
 
-        def lerp(u, v):
-            return (u[0] + w * (v[0] - u[0]), u[1] + w * (v[1] - u[1]))
-
-        return Reference(lerp(p0, p1), lerp(v0, v1), lerp(a0, a1))
+    def table(self, period_s: float = 0.001) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """As :meth:`Trajectory.table`, vectorised (a long CSV path has millions of points)."""
+        n = round(self.duration_s / period_s) + 1
+        t = np.arange(n) * period_s
+        pos, vel, acc = (np.stack([np.interp(t, self.t, a[:, j]) for j in (0, 1)], axis=1)
+                         for a in (self.pos, self.vel, self.acc))
+        after = t >= self.duration_s  # at(): at rest after the last sample
+        vel[after] = 0.0
+        acc[after] = 0.0
+        return t, pos, vel, acc
 
 
 class CsvTrajectoryError(ValueError):
@@ -263,38 +279,79 @@ class CsvTrajectoryError(ValueError):
 
 
 def _read_csv(path: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """The columns of a CSV path, bounded in size, rows and time span while reading."""
     try:
-        with path.open(newline="") as fh:
-            rows = list(csv.reader(row for row in fh if row.strip() and not row.startswith("#")))
-    except FileNotFoundError:
-        raise CsvTrajectoryError(f"{path}: file not found") from None
-    if not rows:
+        fh = open_regular(path)
+    except InputError as exc:
+        raise CsvTrajectoryError(f"{path}: {exc.message}") from None
+    with fh:
+        size = os.fstat(fh.fileno()).st_size
+        if size > MAX_CSV_BYTES:
+            raise CsvTrajectoryError(f"{path}: {size} bytes, larger than the limit of "
+                                     f"{MAX_CSV_BYTES / 1e6:g} MB for a CSV path")
+        where = [0]
+        try:
+            cols = _parse_csv(path, csv.reader(_data_lines(path, fh, where)), where)
+        except csv.Error as exc:
+            raise CsvTrajectoryError(f"{path}: line {where[0]}: {exc}") from None
+    t = np.frombuffer(cols["t_s"])
+    if len(t) < 2:
+        raise CsvTrajectoryError(f"{path}: needs at least two samples")
+    return t, {h: np.frombuffer(v) for h, v in cols.items()}
+
+
+def _data_lines(path: Path, fh: typing.BinaryIO, where: list[int]) -> typing.Iterator[str]:
+    """Non-blank, non-comment lines as text; ``where[0]`` is the file line of the last one."""
+    for lineno, raw in enumerate(fh, start=1):
+        where[0] = lineno
+        try:
+            line = decode(raw)  # line by line, so that an error names its line
+        except InputError as exc:
+            raise CsvTrajectoryError(f"{path}: line {lineno}: {exc.message}") from None
+        if line.strip() and not line.startswith("#"):
+            yield line
+
+
+def _parse_csv(path: Path, rows: typing.Iterator[list[str]], where: list[int]) -> dict[str, array]:
+    header = [h.strip() for h in next(rows, [])]
+    if not header:
         raise CsvTrajectoryError(f"{path}: empty file")
-    header = [h.strip() for h in rows[0]]
     for need in ("t_s", "x_mm", "y_mm"):
         if need not in header:
             raise CsvTrajectoryError(f"{path}: header: missing column '{need}' (have {', '.join(header)})")
-    data: dict[str, list[float]] = {h: [] for h in header}
-    for lineno, row in enumerate(rows[1:], start=2):
+    cols = {h: array("d") for h in header}
+    t_col = cols["t_s"]
+    for row in rows:
+        at = f"{path}: line {where[0]}"
+        if len(t_col) >= MAX_CSV_ROWS:
+            raise CsvTrajectoryError(f"{at}: more than {MAX_CSV_ROWS} samples (the limit of a CSV path)")
         if len(row) != len(header):
-            raise CsvTrajectoryError(f"{path}: line {lineno}: expected {len(header)} values, got {len(row)}")
-        for h, cell in zip(header, row):
-            try:
-                v = float(cell)
-            except ValueError:
-                raise CsvTrajectoryError(f"{path}: line {lineno}: {h}: not a number: {cell!r}") from None
-            if not math.isfinite(v):
-                raise CsvTrajectoryError(f"{path}: line {lineno}: {h}: not finite: {cell!r}")
-            data[h].append(v)
-    t = np.asarray(data["t_s"])
-    if len(t) < 2:
-        raise CsvTrajectoryError(f"{path}: needs at least two samples")
-    if t[0] != 0.0:
-        raise CsvTrajectoryError(f"{path}: line 2: t_s must start at 0, got {t[0]!r}")
-    bad = np.nonzero(np.diff(t) <= 0)[0]
-    if len(bad):
-        raise CsvTrajectoryError(f"{path}: line {bad[0] + 3}: t_s must increase, got {t[bad[0] + 1]!r} after {t[bad[0]]!r}")
-    return t, {h: np.asarray(v) for h, v in data.items()}
+            raise CsvTrajectoryError(f"{at}: expected {len(header)} values, got {len(row)}")
+        values = [_number(at, h, cell) for h, cell in zip(header, row)]
+        _check_time(at, values[header.index("t_s")], t_col[-1] if t_col else None)
+        for h, v in zip(header, values):
+            cols[h].append(v)
+    return cols
+
+
+def _number(at: str, column: str, cell: str) -> float:
+    try:
+        v = float(cell)
+    except ValueError:
+        raise CsvTrajectoryError(f"{at}: {column}: not a number: {cell!r}") from None
+    if not math.isfinite(v):
+        raise CsvTrajectoryError(f"{at}: {column}: not finite: {cell!r}")
+    return v
+
+
+def _check_time(at: str, t: float, previous: float | None) -> None:
+    if previous is None and t != 0.0:
+        raise CsvTrajectoryError(f"{at}: t_s must start at 0, got {t!r}")
+    if previous is not None and not t > previous:
+        raise CsvTrajectoryError(f"{at}: t_s must increase, got {t!r} after {previous!r}")
+    if t > MAX_DURATION_S:
+        raise CsvTrajectoryError(f"{at}: t_s {t:g} s is beyond the limit of {MAX_DURATION_S:g} s "
+                                 f"(the longest run)")
 
 
 @dataclass(frozen=True)

@@ -158,12 +158,12 @@ def test_did_you_mean_for_unknown_keys():
 def test_yaml_errors(tmp_path):
     p = tmp_path / "s.yaml"
     p.write_text("bus: [unclosed\n")
-    with pytest.raises(SimConfigError, match="not valid YAML"):
+    with pytest.raises(SimConfigError, match=r"s.yaml:\d+: malformed YAML"):
         load_sim_config(p)
     p.write_text("clock:\n  period_s: .nan\n")
     with pytest.raises(SimConfigError, match=r"clock.period_s = nan"):
         load_sim_config(p)
-    with pytest.raises(SimConfigError, match="cannot read"):
+    with pytest.raises(SimConfigError, match="missing.yaml: file not found"):
         load_sim_config(tmp_path / "missing.yaml")
 
 

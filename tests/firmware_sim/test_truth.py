@@ -204,13 +204,20 @@ def test_wrong_types(key, value, fragment):
     assert f"{key}: {fragment}" in str(ei.value)
 
 
-def test_exponent_without_dot_gets_a_hint(tmp_path):
-    text = _default_text_with("zero_velocity_band_mm_s", "1e-3")
+@pytest.mark.parametrize("text, value", [("1e-3", 1e-3), ("1E-3", 1e-3), (".5e-2", 0.005),
+                                         ("+2.0e-3", 2e-3)])
+def test_numbers_are_yaml_1_2_an_exponent_without_dot_is_a_float(tmp_path, text, value):
     p = tmp_path / "truth.yaml"
-    p.write_text(text)
+    p.write_text(_default_text_with("zero_velocity_band_mm_s", text))
+    assert load_truth(p).plant.zero_velocity_band_mm_s == value
+
+
+def test_a_quoted_number_gets_a_hint(tmp_path):
+    p = tmp_path / "truth.yaml"
+    p.write_text(_default_text_with("zero_velocity_band_mm_s", "'1e-3'"))
     msg = _error_for(p)
     assert "plant.zero_velocity_band_mm_s: expected a finite number" in msg
-    assert "1.0e-3" in msg and "got '1e-3'" in msg
+    assert "in quotes" in msg and "got '1e-3'" in msg
 
 
 def test_missing_key(tmp_path):
@@ -296,11 +303,11 @@ def test_all_errors_are_reported_together():
 
 def test_unreadable_and_invalid_yaml(tmp_path):
     missing = tmp_path / "nope.yaml"
-    with pytest.raises(TruthConfigError, match="nope.yaml: cannot read"):
+    with pytest.raises(TruthConfigError, match="nope.yaml: file not found"):
         load_truth(missing)
     bad = tmp_path / "bad.yaml"
     bad.write_text("plant: [unclosed\n")
-    with pytest.raises(TruthConfigError, match="bad.yaml: not valid YAML"):
+    with pytest.raises(TruthConfigError, match=r"bad.yaml:\d+: malformed YAML"):
         load_truth(bad)
     empty = tmp_path / "empty.yaml"
     empty.write_text("")

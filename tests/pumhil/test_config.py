@@ -60,7 +60,7 @@ def test_bad_stage_values_name_file_key_and_value(tmp_path, mutate, key, fragmen
 def test_malformed_yaml_names_line(tmp_path):
     p = tmp_path / "stage.yaml"
     p.write_text("axes:\n  x: {node_id: 1\n  y: 2\n")
-    with pytest.raises(ConfigError, match=r"stage.yaml: malformed YAML at line \d+"):
+    with pytest.raises(ConfigError, match=r"stage.yaml:\d+: malformed YAML"):
         load_stage(p)
 
 
@@ -122,3 +122,56 @@ def test_trajectory_beyond_limits_is_refused_naming_axis_time_value(tmp_path, tr
         load_experiment(p, load_stage().limits)
     msg = str(exc.value)
     assert str(p) in msg and f": {fragment} " in msg and "axis " in msg and "at t = " in msg
+
+
+# ---------------------------------------------------------------------------- strict YAML
+# (the whole command line, with real files of every kind: test_bad_inputs.py)
+
+def test_yaml_1_2_numbers_in_the_stage_file_and_in_set(tmp_path):
+    p = tmp_path / "stage.yaml"
+    p.write_text(DEFAULT_STAGE.read_text().replace("  slew_v_per_s: 20000.0\n", "  slew_v_per_s: 3E4\n", 1))
+    assert load_stage(p).limits.slew_v_per_s == 30000.0
+    s = load_stage(None, ["controllers.asmc.boundary_layer=1e-3", "limits.braking_mm_s2=+2.5e+3"])
+    assert s.controllers.asmc.boundary_layer == 1e-3 and s.limits.braking_mm_s2 == 2500.0
+
+
+def test_a_duplicate_key_names_both_lines(tmp_path):
+    text = DEFAULT_STAGE.read_text() + "\nlimits:\n  velocity_mm_s: 50.0\n"
+    lines = [i + 1 for i, ln in enumerate(text.splitlines()) if ln == "limits:"]
+    p = tmp_path / "stage.yaml"
+    p.write_text(text)
+    with pytest.raises(ConfigError) as exc:
+        load_stage(p)
+    assert str(exc.value) == f"{p}:{lines[1]}: duplicate key 'limits' (first at line {lines[0]})"
+
+
+@pytest.mark.parametrize("item, message", [
+    ("limits.velocity_mm_s=fast",
+     "--set limits.velocity_mm_s=fast: limits.velocity_mm_s: expected a finite number, got 'fast'"),
+    ("limits.nope=1", "--set limits.nope=1: limits.nope: unknown key 'nope'"),
+    ("limits.velocity_mm_s", "--set limits.velocity_mm_s: expected key=value"),
+    ("limits.velocity_mm_s=[1,", "--set limits.velocity_mm_s=[1,: malformed YAML"),
+    ("bus.kwargs=" + "x" * 100, "--set bus.kwargs=" + "x" * 66 + "...: bus.kwargs: expected a mapping"),
+])
+def test_a_bad_set_value_blames_the_set(item, message):
+    with pytest.raises(ConfigError) as exc:
+        load_stage(None, [item])
+    assert str(exc.value).startswith(message) and "stage.yaml" not in str(exc.value)
+
+
+def test_a_clash_with_an_overridden_value_names_the_file_and_the_set():
+    with pytest.raises(ConfigError) as exc:
+        load_stage(None, ["limits.hard_stroke_mm=5"])
+    msg = str(exc.value)
+    assert msg.startswith(f"{DEFAULT_STAGE}: limits.soft_stroke_mm: must be inside the hard stroke")
+    assert msg.endswith("(with --set limits.hard_stroke_mm=5)")
+
+
+def test_the_acceptance_loader_is_strict_and_keeps_lines():
+    from pumhil.accept import _Loader
+    from pumhil.inputs import InputError, load_yaml
+
+    d = load_yaml("a: &a {x: 1, y: 2e-3}\nb:\n  <<: *a\n  x: 3\n", _Loader)
+    assert d["b"] == {"x": 3, "y": 0.002} and d["b"].line_of("x") == 4 and d.line_of("b") == 2
+    with pytest.raises(InputError, match=r"duplicate key 'a' \(first at line 1\)"):
+        load_yaml("a: 1\na: 2\n", _Loader)

@@ -100,3 +100,30 @@ def test_check_limits_names_axis_time_and_value():
     assert f"axis {v.axis} at t = {v.t_s:.3f} s: velocity" in v.describe()
     assert tr.check_limits(c, 9.5, 100.0, 5000.0) is None
     assert tr.check_limits(tr.Circle(6.0, 0.1, 20.0, 0.5), 9.5, 100.0, 5000.0).quantity == "position"
+
+
+def test_csv_bounds_are_checked_while_reading(tmp_path, monkeypatch):
+    monkeypatch.setattr(tr, "MAX_CSV_ROWS", 100)
+    f = tmp_path / "long.csv"
+    f.write_text("# a comment\nt_s,x_mm,y_mm\n" + "".join(f"{i / 1000},0,0\n" for i in range(10_000)))
+    with pytest.raises(tr.CsvTrajectoryError, match=r"long.csv: line 103: more than 100 samples"):
+        tr.Tabulated(f)  # line 103: the 101st sample, not the end of the file
+    f.write_text("t_s,x_mm,y_mm\n0,0,0\n1e9,0,0\n")
+    with pytest.raises(tr.CsvTrajectoryError, match=r"line 3: t_s 1e\+09 s is beyond the limit of 3600 s"):
+        tr.Tabulated(f)
+    monkeypatch.setattr(tr, "MAX_CSV_BYTES", 1000)
+    f.write_text("t_s,x_mm,y_mm\n" + "0,0,0\n" * 200)
+    with pytest.raises(tr.CsvTrajectoryError, match=r"larger than the limit of 0.001 MB"):
+        tr.Tabulated(f)
+
+
+def test_a_tabulated_path_samples_as_its_at(tmp_path):
+    """table() is vectorised for long paths: the same values as at() on the grid."""
+    f = tmp_path / "p.csv"
+    t = np.linspace(0, 0.5, 37)
+    f.write_text("t_s,x_mm,y_mm\n" + "".join(f"{a},{np.sin(7 * a)},{a * a}\n" for a in t))
+    traj = tr.Tabulated(f)
+    tg, pos, vel, acc = traj.table(0.001)
+    tg2, pos2, vel2, acc2 = tr.Trajectory.table(traj, 0.001)
+    for a, b in ((tg, tg2), (pos, pos2), (vel, vel2), (acc, acc2)):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
