@@ -46,9 +46,12 @@ def check_sim_inputs(flags: list[str]) -> str:
     """``python -m firmware_sim --check FLAGS``: the simulator validates its own inputs (truth
     file, fault specs) and exits. Returns its ok line; :class:`SimulatorError` holds its error
     (one line of it: the last, should it ever print a traceback)."""
-    r = subprocess.run([sys.executable, "-m", "firmware_sim", "--check", *flags],
-                       stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=60,
-                       check=False)
+    try:
+        r = subprocess.run([sys.executable, "-m", "firmware_sim", "--check", *flags],
+                           stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=60,
+                           check=False)
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        raise SimulatorError(f"python -m firmware_sim --check failed: {exc}") from None
     if r.returncode != 0:
         msg = r.stderr.strip() or r.stdout.strip() or f"exit {r.returncode}"
         if "Traceback (most recent call last)" in msg:
