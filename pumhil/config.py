@@ -217,6 +217,9 @@ class SafetyConfig:
     max_consecutive_overruns: int = spec(5, doc="more consecutive late cycles than this: safety stop", min=0, max=100000)
     late_threshold_s: float = spec(500e-6, doc="a cycle whose SYNC goes out later than this after its deadline is late (an overrun)", min=0, max=0.01)
     reset_faults_on_start: bool = spec(True, doc="at start-up, reset a latched drive fault (e.g. the watchdog of an aborted run) once, with a warning")
+    bus_load_limit: float = spec(0.9, doc="bus load (from the traffic seen, every id) above this share of the bit rate: a warning, and a stop if it lasts bus_load_time_s", min=0.05, max=10.0)
+    bus_load_time_s: float = spec(0.2, doc="bus load above bus_load_limit for this long: safety stop, s", min=0.01, max=60.0)
+    parent_timeout_s: float = spec(0.25, doc="the loop stops the drives when pumhil run's heartbeat is older than this, s (a stopped or hung parent; a dead one is seen within a period)", min=0.01, max=10.0)
 
 
 @dataclass(frozen=True, kw_only=True)

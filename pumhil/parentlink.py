@@ -18,7 +18,7 @@ import time
 from multiprocessing.sharedctypes import RawArray
 from typing import Any
 
-__all__ = ["ParentLink", "StopWatch", "encode_request"]
+__all__ = ["ParentLink", "StopWatch", "Beater", "encode_request"]
 
 _STOP, _BEAT = 0, 1
 
@@ -122,3 +122,43 @@ def _requested(word: int) -> tuple[int, str]:
         name = signal.Signals(signum).name if signum else "stop request"
         return int(reason), f"operator stop ({name})"
     return int(reason), "stop requested by pumhil run (see its error in the run folder)"
+
+
+class Beater:
+    """The parent's heartbeat, from a thread of its own (SCHED_FIFO priority 1 where
+    permitted): a loaded machine can starve the niced main thread for longer than the loop's
+    ``parent_timeout_s``, and that must not stop a run. It beats only while the main thread
+    shows progress (:meth:`progress`) within ``stall_s``, so a parent whose supervision hangs
+    still goes silent, and a stopped or dead one at once."""
+
+    def __init__(self, link: ParentLink, period_s: float = 0.01, stall_s: float = 5.0):
+        import threading
+
+        self.link = link
+        self.period_s = period_s
+        self.stall_ns = int(stall_s * 1e9)
+        self._last = time.monotonic_ns()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="pumhil-parent-beat", daemon=True)
+
+    def start(self) -> "Beater":
+        self._thread.start()
+        return self
+
+    def progress(self) -> None:
+        self._last = time.monotonic_ns()
+        self.link.beat()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(1.0)
+
+    def _run(self) -> None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+        except (OSError, AttributeError):
+            pass  # not permitted: a normal thread, still not behind the main thread's work
+        while not self._stop.wait(self.period_s):
+            if time.monotonic_ns() - self._last < self.stall_ns:
+                self.link.beat()

@@ -36,7 +36,7 @@ from pumhil.config import Experiment, StageConfig, load_experiment, load_stage
 from pumhil.drives import first_line
 from pumhil.exitcodes import (EXIT_BAD_INPUT, EXIT_BUS_FAILURE, EXIT_HOST_FAILURE, EXIT_OK,
                               EXIT_OPERATOR_STOP, EXIT_SAFETY_STOP)
-from pumhil.parentlink import ParentLink, encode_request
+from pumhil.parentlink import Beater, ParentLink, encode_request
 from pumhil.safety import Reason
 from pumhil.schema import ConfigError, to_plain
 
@@ -325,16 +325,39 @@ class StopSignals:
         self._link: ParentLink | None = None
         self._armed = False
         self._prev: dict[int, Any] = {}
+        self._wake_r = self._wake_w = -1
+        self._prev_wake = -1
 
     def install(self) -> "StopSignals":
         for sig in STOP_SIGNALS:
             self._prev[sig] = signal.signal(sig, self._on_signal)
+        # Python runs a handler in the main thread only; a signal the kernel hands to another
+        # thread (the trace logger's, say) would wait for the main thread's next wake-up. The
+        # wake-up fd makes that immediate: the supervision waits on it (:attr:`wakeup_fd`).
+        self._wake_r, self._wake_w = os.pipe2(os.O_NONBLOCK | os.O_CLOEXEC)
+        self._prev_wake = signal.set_wakeup_fd(self._wake_w, warn_on_full_buffer=False)
         return self
+
+    @property
+    def wakeup_fd(self) -> int:
+        return self._wake_r
+
+    def drain_wakeup(self) -> None:
+        try:
+            while os.read(self._wake_r, 64):
+                pass
+        except OSError:
+            pass
 
     def restore(self) -> None:
         for sig, handler in self._prev.items():
             signal.signal(sig, handler)
         self._prev.clear()
+        if self._wake_w >= 0:
+            signal.set_wakeup_fd(self._prev_wake)
+            os.close(self._wake_r)
+            os.close(self._wake_w)
+            self._wake_r = self._wake_w = -1
 
     def arm(self) -> None:
         self._armed = True
@@ -471,6 +494,7 @@ class _Run:
         self.proc: Any = None
         self.conn: Any = None
         self.link: ParentLink | None = None
+        self.beater: Beater | None = None
         self.sim: Any = None
         self.rec_ring: Any = None
         self.snap_ring: Any = None
@@ -591,6 +615,7 @@ class _Run:
         w_conn.close()
         if lc.realtime and not plan.lockstep:
             self.made_way = _make_way(lc.cpu)
+        self.beater = Beater(self.link).start()  # off the loop's CPU, as made way above
         self.out.say(f"pumhil: {plan.experiment.name} with {plan.controller} ({self.mode}), "
                      f"loop pid {self.proc.pid}, folder {plan.out_dir}")
         self.dash = dash_mod.maybe_start(plan, self.snap_ring.name, self.proc.pid)
@@ -598,12 +623,14 @@ class _Run:
     # ------------------------------------------------------------------ while it runs
     def _tend(self) -> None:
         """One beat of supervision: the link's heartbeat, the CSV, the loop's result."""
-        assert self.link is not None
-        self.link.beat()
+        if self.beater is not None:
+            self.beater.progress()
+        elif self.link is not None:
+            self.link.beat()
         if self.recorder_ok:
             try:
                 self.recorder.poll()
-            except (OSError, ValueError) as exc:
+            except Exception as exc:  # noqa: BLE001 - a full disk, or a bug: the CSV stops
                 self.recorder_ok = False
                 self.host_failure(f"cannot write {self.plan.out_dir / 'records.csv'}", exc)
         if self.out.failed and self.host_error is None:
@@ -628,7 +655,17 @@ class _Run:
                 if row is not None:
                     self.out.say(_progress_line(dict(zip(FIELDS, row.tolist())), now - self.t0))
                 next_line = max(next_line + 1.0, now)
-            self.proc.join(0.02)
+            self._wait(0.02)
+
+    def _wait(self, timeout_s: float) -> None:
+        """Until the loop exits, a signal arrives, or ``timeout_s``."""
+        from multiprocessing.connection import wait
+
+        fds = [self.proc.sentinel]
+        if self.signals.wakeup_fd >= 0:
+            fds.append(self.signals.wakeup_fd)
+        if wait(fds, timeout_s):
+            self.signals.drain_wakeup()
 
     def stop_loop(self) -> None:
         """Make sure the loop has ended, by its own stop sequence whenever it can."""
@@ -659,14 +696,28 @@ class _Run:
 
     # ------------------------------------------------------------------ the end
     def finish(self) -> int:
-        """Everything that can still be written is; returns the exit code."""
+        """Everything that can still be written is; returns the exit code. Each step runs
+        whatever failed before it."""
+        if self.beater is not None:
+            self.beater.stop()
         if self.made_way is not None:
             _set_threads(*self.made_way)
-        self._collect_result()
-        self._stop_helpers()
-        doc = self._metrics()
-        self._write_files(doc)
-        exit_code = int(doc["exit_code"])
+        for step in (self._collect_result, self._stop_helpers):
+            try:
+                step()
+            except Exception as exc:  # noqa: BLE001 - the next step still runs
+                self.host_failure(f"pumhil run failed while finishing ({step.__name__})", exc)
+        try:
+            doc = self._metrics()
+        except Exception as exc:  # noqa: BLE001
+            self.host_failure("pumhil run failed computing the metrics", exc)
+            doc = _metrics_without_records(self.result or {}, EXIT_HOST_FAILURE)
+        try:
+            self._write_files(doc)
+        except Exception as exc:  # noqa: BLE001
+            self.host_failure("pumhil run failed writing the run folder", exc)
+            self.out.warn(f"error: {self.host_error}")
+        exit_code = int(doc.get("exit_code") or EXIT_HOST_FAILURE)
         if self.signals.received and exit_code == EXIT_OK:
             exit_code = EXIT_OPERATOR_STOP
         return exit_code
@@ -710,7 +761,7 @@ class _Run:
             try:
                 if self.recorder_ok:
                     self.recorder.close()
-            except (OSError, ValueError) as exc:
+            except Exception as exc:  # noqa: BLE001
                 self.recorder_ok = False
                 self.host_failure(f"cannot write {self.plan.out_dir / 'records.csv'}", exc)
 

@@ -210,14 +210,14 @@ class Tmux:
         self.tmux(["kill-server"])
 
 
-def _shell(cmd: str) -> str:
+def _shell(cmd: str, prefix: str = "") -> str:
     """The pane's command: ``pumhil ...`` with this Python, then its exit code and the
     terminal's modes (restored?), then wait to be captured."""
     import shlex
 
     q = shlex.quote
     script = (f"export PYTHONPATH={q(env()['PYTHONPATH'])}; cd {q(str(ROOT))}; "
-              f"{q(sys.executable)} -m {cmd}; echo EXIT=$?; stty -a; sleep 60")
+              f"{prefix}{q(sys.executable)} -m {cmd}; echo EXIT=$?; stty -a; sleep 60")
     return f"bash -c {q(script)}"
 
 
@@ -260,6 +260,23 @@ def test_dashboard_final_frame_of_a_finished_run(tmp_path, no_leftover_processes
         assert "after the run: both drives report disabled" in screen
         assert "done · t 2.0 s / 2.0 s" in screen
         assert "[   1.0 s]" not in screen  # no progress lines next to the dashboard
+    finally:
+        t.close()
+
+
+@needs_tmux
+def test_no_dashboard_in_a_background_process_group(tmp_path, no_leftover_processes):
+    """Under ``timeout`` (which runs its command in a process group of its own) pumhil run is
+    on a terminal but not in its foreground group: any touch of the terminal would stop the
+    whole group with SIGTTOU. Plain lines instead, and the run ends normally."""
+    out = tmp_path / "run"
+    t = Tmux(_shell(f"pumhil run circle-10hz --sim --lockstep --duration 2 --no-report "
+                    f"--out {out}", prefix="timeout 60 "))
+    try:
+        screen = t.wait_for("EXIT=", 60)
+        assert "EXIT=0" in screen
+        assert "status: ok (exit 0)" in screen
+        assert "pumhil · live" not in screen and "FINISHED" not in screen
     finally:
         t.close()
 

@@ -20,3 +20,20 @@ def test_readme_starts_with_the_two_fresh_machine_commands():
     assert block[1] == "pip install -e '.[test]' && python3 -m pytest"
     ci = (ROOT / ".ci" / "run").read_text()
     assert "\npython3 -m pytest\n" in ci and "pip install" in ci
+
+
+def test_every_row_around_the_loop_names_a_test_that_exists():
+    """docs/reliability.md "Around the loop": each row's test is a real test function."""
+    import re
+
+    root = Path(__file__).resolve().parents[2]
+    doc = (root / "docs/reliability.md").read_text()
+    section = doc.split("## Around the loop", 1)[1].split("\n## ", 1)[0]
+    rows = [ln for ln in section.splitlines() if ln.startswith("| ") and "`test_" in ln]
+    assert len(rows) >= 15
+    for row in rows:
+        for ref in re.findall(r"`(test_\w+\.py)(?:::(\w+))?`", row):
+            path = root / "tests/pumhil" / ref[0]
+            assert path.exists(), ref
+            if ref[1]:
+                assert re.search(rf"^def {ref[1]}\(", path.read_text(), re.M), ref

@@ -38,7 +38,7 @@ import pytest
 
 from procs import ROOT, Listener, no_leftover_processes, pumhil  # noqa: F401
 
-pytestmark = [pytest.mark.timeout(90), pytest.mark.usefixtures("no_leftover_processes")]
+pytestmark = [pytest.mark.timeout(90), pytest.mark.process, pytest.mark.usefixtures("no_leftover_processes")]
 
 HARD_STROKE_MM = 10.0
 EXP = "circle-10hz"
@@ -438,16 +438,23 @@ def test_node_reset_is_detected_by_its_boot_up(tmp_path):
 
 
 def test_heartbeat_loss_within_3_periods(tmp_path):
+    """On the lockstep clock: the loss is counted in simulated periods (one per SYNC), so
+    the bus itself says how long it took - the SYNCs between X's last heartbeat and the
+    first disable sent to X - whatever the machine's load."""
     run = run_row(tmp_path, "heartbeat-stops")
-    start = next(e for e in run.events if e.get("event") == "start")
-    last_hb = start.get("last_heartbeat_mono_ns")
-    assert last_hb, start
-    ms = (run.metrics["stop"]["t_ns"] - last_hb) / 1e6
+    ms = run.metrics["stop"]["value"] * 1e3  # the supervisor's age of the last heartbeat
     period_ms = 100.0
-    assert 3 * period_ms <= ms <= 3 * period_ms + 15, ms  # 3 periods + a cycle and jitter
+    assert 3 * period_ms < ms <= 3 * period_ms + 1, ms  # 3 periods + at most one cycle
+    fr = run.frames
+    last_hb = max(i for i, (_, cid, _) in enumerate(fr) if cid == 0x701)
+    first_off = next(i for i, (_, cid, d) in enumerate(fr)
+                     if i > last_hb and cid == 0x201 and struct.unpack("<Hh", d)[0] == 0)
+    syncs = sum(1 for _, cid, _ in fr[last_hb:first_off] if cid == 0x080)
+    assert 300 <= syncs <= 302, syncs
     run.figures.update(detection=f"{ms:.0f} ms after the last heartbeat = "
-                                 f"{ms / period_ms:.2f} heartbeat periods",
-                       detection_ms=ms, detection_periods=round(ms / period_ms, 3))
+                                 f"{ms / period_ms:.2f} heartbeat periods ({syncs} SYNCs on "
+                                 f"the bus)", detection_ms=ms,
+                       detection_periods=round(ms / period_ms, 3), detection_syncs=syncs)
     record_figures("heartbeat-stops", run.figures)
 
 

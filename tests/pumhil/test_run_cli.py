@@ -15,7 +15,7 @@ import pytest
 from procs import (Listener, RunEndedEarly, SimServer, no_leftover_processes,  # noqa: F401
                    pumhil, retry_if_the_machine_stalls, wait_for_line)
 
-pytestmark = [pytest.mark.timeout(90), pytest.mark.usefixtures("no_leftover_processes")]
+pytestmark = [pytest.mark.timeout(90), pytest.mark.process, pytest.mark.usefixtures("no_leftover_processes")]
 
 RUN_FILES = {"records.csv", "metrics.json", "trace.log", "config.yaml", "summary.txt"}
 HOST_IDS = {0x000, 0x080, 0x201, 0x202}  # NMT, SYNC, RPDO1 x/y: what the host sends

@@ -307,17 +307,15 @@ def test_an_error_in_the_parent_stops_the_loop_first(tmp_path, monkeypatch):
 
     from pumhil import recorder, run as run_mod
 
-    calls = [0]
     real_poll = recorder.Recorder.poll
 
     def failing_poll(self):
-        calls[0] += 1
-        if calls[0] == 40:  # ~0.8 s in: the experiment is running
+        if self.written > 1500:  # 1.5 s of cycles: the experiment is running
             raise RuntimeError("a bug in the parent")
         return real_poll(self)
 
     monkeypatch.setattr(recorder.Recorder, "poll", failing_poll)
-    args = argparse.Namespace(stage=None, overrides=[], experiment="circle-10hz",
+    args = argparse.Namespace(stage=None, overrides=[], experiment=_LONG[0],
                               controller="asmc", sim=True, lockstep=True, duration=None,
                               out=str(tmp_path / "run"), no_dashboard=True, quiet=True,
                               sim_fault=[], sim_faults=None, host_fault=[])
