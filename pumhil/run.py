@@ -574,8 +574,8 @@ class _Run:
 
         plan, lc, ev = self.plan, self.plan.stage.loop, self.plan.experiment.evaluation
         columns = record_columns(plan.telemetry_names)
-        self.rec_ring = ShmRing.create(len(columns), lc.record_ring_rows)
-        self.snap_ring = ShmRing.create(len(FIELDS), SNAPSHOT_ROWS)
+        self.rec_ring = ShmRing.create(len(columns), lc.record_ring_rows, "records")
+        self.snap_ring = ShmRing.create(len(FIELDS), SNAPSHOT_ROWS, "snapshot")
         (plan.out_dir / "snapshot.json").write_text(json.dumps(
             {"shm": self.snap_ring.name, "fields": list(FIELDS)}) + "\n")
         self.recorder = Recorder(plan.out_dir / "records.csv", columns, self.rec_ring,
