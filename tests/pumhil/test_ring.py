@@ -89,7 +89,8 @@ def test_a_sigkilled_pumhil_run_leaves_no_shared_memory_behind(tmp_path):
         wait_for_line(p, "experiment t=")
         mine = sorted(n.name for n in SHM_DIR.glob(f"pumhil-{p.pid}-*"))
         snapshot = json.loads((out / "snapshot.json").read_text())["shm"]
-        assert snapshot in mine and len(mine) == 2    # the records and the snapshot ring
+        assert snapshot in mine
+        assert sorted(n.split("-")[2] for n in mine) == ["records", "snapshot"]
         os.kill(p.pid, signal.SIGKILL)
         p.wait(10)
     finally:
