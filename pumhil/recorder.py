@@ -497,7 +497,7 @@ class _SocketcandTrace:
             self.sock.sendall(b"< echo >")
         except OSError:
             pass  # the bus is gone: the reader has seen its EOF, or will
-        complete = _wait_draining(self.done, lambda: self.t_last_rx, timeout_s)
+        complete = _wait_draining(self.done, lambda: self.t_last_rx, timeout_s, TRACE_STALL_S)
         if not complete:
             try:
                 self.sock.shutdown(socket.SHUT_RDWR)  # wakes the reader
@@ -515,13 +515,12 @@ class _NotifierTrace:
     """Any other python-can bus (SocketCAN): ``can.Notifier(bus, [can.Logger(path)])``."""
 
     def __init__(self, kwargs: dict, path: Path):
-        from pumhil.drives import open_bus
-
         import can
+
+        from pumhil.drives import open_bus
 
         self.frames = 0
         self.t_last_rx = time.monotonic()
-        self._last_stamp = 0.0
         self._stop_stamp = math.inf
         self.done = threading.Event()
         self.bus = open_bus(kwargs)
@@ -538,7 +537,7 @@ class _NotifierTrace:
         self._stop_stamp = time.time()  # SocketCAN stamps frames with the wall clock
         # A quiet bus has nothing left to hand over.
         complete = _wait_draining(self.done, lambda: self.t_last_rx, timeout_s,
-                                  stall_s=TRACE_QUIET_S, stall_is_end=True)
+                                  TRACE_QUIET_S, stall_is_end=True)
         try:
             self.notifier.stop(timeout=1.0)
         finally:
@@ -547,15 +546,15 @@ class _NotifierTrace:
             finally:
                 try:
                     self.bus.shutdown()
-                except Exception:  # noqa: BLE001 - a dead connection may fail to close
+                except Exception:  # noqa: BLE001, S110 - a dead connection may fail to close
                     pass
         if not complete:
             raise TraceIncomplete(f"frames kept coming for {timeout_s:g} s after the stop; "
                                   f"{self.frames} frames written")
 
 
-def _wait_draining(done: threading.Event, last_rx, timeout_s: float, *,
-                   stall_s: float = TRACE_STALL_S, stall_is_end: bool = False) -> bool:
+def _wait_draining(done: threading.Event, last_rx, timeout_s: float, stall_s: float, *,
+                   stall_is_end: bool = False) -> bool:
     """Wait for ``done`` while frames keep arriving (``last_rx()``: monotonic time of the last
     read), at most ``timeout_s``; nothing for ``stall_s`` ends the wait, complete only if
     ``stall_is_end``. Returns whether the trace is complete."""

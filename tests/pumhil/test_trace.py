@@ -117,7 +117,92 @@ def test_a_30_s_lockstep_trace_holds_every_frame(tmp_path):
 
 @pytest.mark.timeout(120)
 def test_a_real_time_trace_holds_every_frame(tmp_path):
-    # However the run ends (a stall of this shared machine may stop it), the trace is whole.
+    # However the run ends (a stall of this shared machine may stop it: missing samples,
+    # the drives' command watchdog), the trace is whole.
     code, output = pumhil_run(tmp_path / "run", 3, 100)
-    assert code in (0, 4), output
+    assert code in (0, 3, 4), output
     check_every_frame(tmp_path / "run", lockstep=False)
+
+
+# ---------------------------------------------------------------------------- the logger alone
+
+class FakeSocketcand:
+    """A socketcand server in a thread: the handshake, then ``frames``, then silence (or,
+    with ``echo``, the echo when asked)."""
+
+    def __init__(self, frames: bytes, echo: bool):
+        import socket
+        import threading
+
+        self.srv = socket.create_server(("127.0.0.1", 0))
+        self.port = self.srv.getsockname()[1]
+        self.frames, self.echo = frames, echo
+        self.thread = threading.Thread(target=self._serve, daemon=True)
+        self.thread.start()
+
+    def _serve(self) -> None:
+        conn, _ = self.srv.accept()
+        with conn:
+            conn.sendall(b"< hi >")
+            for _ in range(2):               # < open vcan0 >, < rawmode >
+                conn.recv(256)
+                conn.sendall(b"< ok >")
+            conn.sendall(self.frames)
+            if conn.recv(256) == b"< echo >" and self.echo:
+                conn.sendall(b"< echo >")
+            conn.recv(256)                   # until the logger closes
+
+    def kwargs(self) -> dict:
+        return {"interface": "socketcand", "host": "127.0.0.1", "port": self.port,
+                "channel": "vcan0"}
+
+
+FRAMES = (b"< frame 181 1702490000.123456 0100000037020000 >< frame 080 1702490000.123500  >"
+          b"< frame 12345678 1702490000.200000 ff >")
+
+
+def test_the_lines_are_what_python_can_s_logger_writes(tmp_path):
+    import can
+
+    server = FakeSocketcand(FRAMES, echo=True)
+    from pumhil.recorder import TraceLogger
+
+    trace = TraceLogger(server.kwargs(), tmp_path / "trace.log")
+    trace.stop()
+    ours = (tmp_path / "trace.log").read_text()
+    with can.Logger(str(tmp_path / "python-can.log")) as writer:
+        for m in can.LogReader(tmp_path / "trace.log"):
+            writer.on_message_received(m)
+    assert ours == (tmp_path / "python-can.log").read_text()
+    assert [m.arbitration_id for m in can.LogReader(tmp_path / "trace.log")] == \
+        [0x181, 0x080, 0x12345678]
+    assert trace.frames == 3
+
+
+def test_a_bus_that_never_answers_the_echo_is_a_warning_not_a_hang(tmp_path, monkeypatch):
+    import time
+
+    from pumhil import recorder
+
+    monkeypatch.setattr(recorder, "TRACE_STALL_S", 0.3)
+    server = FakeSocketcand(FRAMES, echo=False)
+    trace = recorder.TraceLogger(server.kwargs(), tmp_path / "trace.log")
+    t0 = time.monotonic()
+    with pytest.raises(recorder.TraceIncomplete, match="3 frames written"):
+        trace.stop()
+    assert time.monotonic() - t0 < 2
+    assert len((tmp_path / "trace.log").read_text().splitlines()) == 3
+
+
+def test_on_other_buses_python_can_writes_the_trace_and_stop_drains(tmp_path):
+    import can
+
+    from pumhil.recorder import TraceLogger
+
+    trace = TraceLogger({"interface": "virtual", "channel": "trace-test"}, tmp_path / "t.log")
+    with can.Bus(interface="virtual", channel="trace-test") as node:
+        for i in range(500):
+            node.send(can.Message(arbitration_id=0x181, data=[i % 256] * 8,
+                                  is_extended_id=False))
+        trace.stop()                         # quiet after the burst: complete
+    assert [m.data[0] for m in can.LogReader(tmp_path / "t.log")] == [i % 256 for i in range(500)]
