@@ -717,7 +717,8 @@ class _Run:
         except Exception as exc:  # noqa: BLE001
             self.host_failure("pumhil run failed writing the run folder", exc)
             self.out.warn(f"error: {self.host_error}")
-        exit_code = int(doc.get("exit_code") or EXIT_HOST_FAILURE)
+        code = doc.get("exit_code")
+        exit_code = EXIT_HOST_FAILURE if code is None else int(code)
         if self.signals.received and exit_code == EXIT_OK:
             exit_code = EXIT_OPERATOR_STOP
         return exit_code
