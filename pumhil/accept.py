@@ -1188,12 +1188,15 @@ class Runner:
         step.run_dirs.append(str(out))
         try:
             if self.sim:
-                from pumhil.simproc import Simulator, SimulatorError
+                from pumhil.simproc import Simulator, SimulatorError, sim_socketcan_channel
 
+                channel = sim_socketcan_channel(argparse.Namespace(**vars(self.bus_args),
+                                                                   sim=True))
                 sim = Simulator(lockstep=False, node_ids=(stage.axes.x.node_id,
                                                           stage.axes.y.node_id),
                                 host_time_s=stage.loop.host_time_s, log_path=out / "sim.log",
-                                config_dir=out, seed=stage.simulation.seed)
+                                config_dir=out, seed=stage.simulation.seed,
+                                socketcan_channel=channel)
                 try:
                     bus_kwargs = sim.start()
                 except SimulatorError as exc:
@@ -1536,15 +1539,17 @@ def add_parser(sub) -> None:
                    "else configs/stage.yaml)")
     p.add_argument("--set", dest="overrides", metavar="KEY=VALUE", action="append", default=[],
                    help="override a stage config value for every step")
-    from pumhil.cli import add_bus_flags
+    from pumhil.cli import add_bus_flags, add_sim_bus_flag
 
+    add_sim_bus_flag(p)
     add_bus_flags(p)
     p.set_defaults(func=main)
 
 
 def _bus_namespace(args: argparse.Namespace) -> argparse.Namespace:
     ns = argparse.Namespace()
-    for k in ("interface", "channel", "bitrate", "fd", "data_bitrate", "timing", "bus_kwargs"):
+    for k in ("interface", "channel", "bitrate", "fd", "data_bitrate", "timing", "bus_kwargs",
+              "sim_bus"):
         if k in vars(args):
             setattr(ns, k, getattr(args, k))
     return ns

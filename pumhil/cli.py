@@ -30,6 +30,14 @@ def add_bus_flags(p: argparse.ArgumentParser) -> None:
         add_bus_arguments(p)
 
 
+def add_sim_bus_flag(p: argparse.ArgumentParser) -> None:
+    """``--sim-bus``: where ``--sim`` puts the simulated drives (pumhil/simproc.py)."""
+    p.add_argument("--sim-bus", choices=("hub", "socketcan"), default="hub",
+                   help="--sim: the drives on the userspace bus (hub, the default) or on a "
+                        "kernel CAN channel, -c (default vcan0), reached with python-can's "
+                        "socketcan interface")
+
+
 def _add_stage_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--stage", metavar="FILE", help="stage config (default: configs/stage.yaml)")
     p.add_argument("--set", dest="overrides", metavar="KEY=VALUE", action="append", default=[],
@@ -139,6 +147,7 @@ def _add_run_parser(sub) -> None:
                    help=f"controller: {', '.join(CONTROLLER_CHOICES)} (default asmc)")
     p.add_argument("--sim", action="store_true",
                    help="start the simulated drives (python -m firmware_sim) and run against them")
+    add_sim_bus_flag(p)
     p.add_argument("--sim-fault", action="append", default=[], metavar="KIND[:KEY=VALUE,...]",
                    help="--sim: inject a fault in the simulator (repeatable), e.g. "
                         "drop:frame=tpdo,axis=x,at=1.0,count=3 or drive_fault:axis=y,at=0.5 "

@@ -62,6 +62,9 @@ class RunPlan:
     sim_args: tuple[str, ...] = ()
     #: host-side fault injection: the loop's bus wrapped in pumhil.faultbus with these specs
     host_faults: tuple[str, ...] = ()
+    #: --sim --sim-bus socketcan: the kernel CAN channel of the simulated drives (None: the
+    #: userspace hub)
+    sim_channel: str | None = None
 
 
 def lockstep_latency_s(stage: StageConfig) -> tuple[float, float]:
@@ -171,6 +174,9 @@ def prepare(args: Any) -> RunPlan:
         if bus_kwargs.get("bitrate"):
             bitrate = float(bus_kwargs["bitrate"])
     sim_args = sim_fault_args(args, stage.simulation.truth)
+    from pumhil.simproc import sim_socketcan_channel
+
+    sim_channel = sim_socketcan_channel(args)
     host_faults = tuple(getattr(args, "host_fault", None) or ())
     if host_faults:
         from pumhil.faultbus import HostFaultError, parse_host_faults
@@ -188,7 +194,7 @@ def prepare(args: Any) -> RunPlan:
                    lockstep=args.lockstep, duration_s=args.duration, out_dir=out,
                    bus_kwargs=bus_kwargs, bitrate=bitrate, dashboard=not args.no_dashboard,
                    quiet=getattr(args, "quiet", False), sim_args=sim_args,
-                   host_faults=host_faults)
+                   host_faults=host_faults, sim_channel=sim_channel)
 
 
 def bus_source(stage: StageConfig, args: Any) -> str:
@@ -552,7 +558,8 @@ class _Run:
                              realtime_priority=(lc.priority - 1 if lc.sim_realtime and lc.realtime
                                                 and lc.priority > 1 else None),
                              cpus=others if lc.realtime else None, seed=plan.stage.simulation.seed,
-                             extra_args=(["--truth", truth] if truth else []) + list(plan.sim_args))
+                             extra_args=(["--truth", truth] if truth else []) + list(plan.sim_args),
+                             socketcan_channel=plan.sim_channel)
         try:
             bus_kwargs = self.sim.start()
         except SimulatorError as exc:

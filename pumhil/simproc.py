@@ -35,7 +35,11 @@ import yaml
 
 from pumhil.schema import ConfigError
 
-__all__ = ["Simulator", "SimulatorError", "check_sim_inputs", "input_error", "sim_yaml_path"]
+__all__ = ["Simulator", "SimulatorError", "check_sim_inputs", "input_error", "sim_yaml_path",
+           "SIM_BUSES", "sim_socketcan_channel"]
+
+#: ``--sim-bus``: the userspace socketcand hub on loopback, or a kernel SocketCAN channel.
+SIM_BUSES = ("hub", "socketcan")
 
 
 class SimulatorError(RuntimeError):
@@ -72,6 +76,32 @@ def input_error(exc: SimulatorError, key: str) -> ConfigError:
     return ConfigError(key, "", msg)
 
 
+def sim_socketcan_channel(args) -> str | None:
+    """``--sim-bus socketcan``: the kernel CAN channel the simulated drives join (python-can's
+    ``-c``, default vcan0), opened once here so that a missing one is a bad input (exit 2);
+    None for the userspace hub. The loop then uses python-can's socketcan interface on it."""
+    kind = getattr(args, "sim_bus", None) or "hub"
+    if kind == "hub":
+        return None
+    if not getattr(args, "sim", False):
+        raise ConfigError("--sim-bus", kind, "is where the simulated drives go: add --sim")
+    interface = vars(args).get("interface")
+    if interface not in (None, "socketcan"):
+        raise ConfigError("--sim-bus", kind, f"the simulated drives on SocketCAN are reached "
+                          f"with python-can's socketcan interface, not -i {interface}")
+    channel = vars(args).get("channel") or "vcan0"
+    import socket
+
+    try:
+        with socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW) as s:
+            s.bind((channel,))
+    except (OSError, AttributeError) as exc:
+        why = getattr(exc, "strerror", None) or exc
+        raise ConfigError("--sim-bus", f"{kind} -c {channel}", f"cannot open kernel CAN channel "
+                          f"{channel}: {why} (a kernel without CAN: tools/vcan-uml)") from None
+    return channel
+
+
 def sim_yaml_path() -> Path | None:
     """firmware_sim's own sim.yaml, located as a package data file (not imported)."""
     spec = importlib.util.find_spec("firmware_sim")
@@ -103,14 +133,14 @@ def _preexec(realtime_priority: int | None, cpus: set[int] | None):
 
 
 class Simulator:
-    """One ``python -m firmware_sim`` on a free loopback port."""
+    """One ``python -m firmware_sim`` on a free loopback port, or on a kernel CAN channel."""
 
     _live: list["Simulator"] = []
 
     def __init__(self, *, lockstep: bool, node_ids: tuple[int, int], host_time_s: float,
                  log_path: Path, config_dir: Path, realtime_priority: int | None = None,
                  cpus: set[int] | None = None, seed: int | None = None,
-                 extra_args: list[str] | None = None):
+                 extra_args: list[str] | None = None, socketcan_channel: str | None = None):
         self.lockstep = lockstep
         self.node_ids = node_ids
         self.host_time_s = host_time_s
@@ -120,6 +150,8 @@ class Simulator:
         self.cpus = cpus
         self.seed = seed
         self.extra_args = extra_args or []
+        #: None: the userspace hub on a free loopback port; else the kernel channel it joins
+        self.socketcan_channel = socketcan_channel
         self.proc: subprocess.Popen | None = None
         self.bus_kwargs: dict | None = None
         self._log = None
@@ -145,8 +177,10 @@ class Simulator:
 
     def start(self, timeout_s: float = 20.0) -> dict:
         """Start it and wait for its ready line; returns the python-can kwargs of its bus."""
-        cmd = [sys.executable, "-m", "firmware_sim", "--interface", "hub", "--host", "127.0.0.1",
-               "--port", "0", "--config", str(self._config_file()),
+        bus = (["--interface", "hub", "--host", "127.0.0.1", "--port", "0"]
+               if self.socketcan_channel is None
+               else ["--interface", "socketcan", "--channel", self.socketcan_channel])
+        cmd = [sys.executable, "-m", "firmware_sim", *bus, "--config", str(self._config_file()),
                "--node-x", str(self.node_ids[0]), "--node-y", str(self.node_ids[1])]
         if self.lockstep:
             cmd.append("--lockstep")
