@@ -11,6 +11,7 @@ import time
 
 from pumhil.compare import compare, simulate
 from pumhil.config import load_experiment, load_stage
+from pumhil.paper import CONTROLLER_NAMES
 from firmware_sim.truth import load_truth
 
 
@@ -18,7 +19,7 @@ def main():
     stage = load_stage()
     truth = load_truth()
     exp = load_experiment("circle-10hz", stage.limits)
-    for controller in ("pid", "smc_eso", "asmc"):
+    for controller in CONTROLLER_NAMES:
         factors = []
         for _ in range(5):
             t0 = time.perf_counter()

@@ -493,14 +493,16 @@ def _selected(step: Step, sel: str) -> bool:
 
 
 def _default_name(s: Step) -> str:
+    from pumhil.controllers.registry import DEFAULT
+
     c, pr = s.cfg, s.prepared or {}
     if s.kind == "experiment":
-        return f"{pr.get('exp_name', c.get('file'))} {c.get('controller', 'asmc')}"
+        return f"{pr.get('exp_name', c.get('file'))} {c.get('controller', DEFAULT)}"
     if s.kind == "move":
         return f"move to {c.get('to_mm')} mm"
     if s.kind == "compare":
         than = c.get("than") or []
-        return (f"{c.get('experiment')}: {c.get('better', 'asmc')} better than "
+        return (f"{c.get('experiment')}: {c.get('better', DEFAULT)} better than "
                 f"{', '.join(map(str, than))} in {c.get('metric')}")
     if s.kind == "soft_limit":
         return f"soft limit {c.get('axis', 'x')} at {c.get('soft_limit_mm')} mm"
@@ -524,14 +526,25 @@ def _stage(v: _V, step: Step, spath: str | None, extra: list[str] | None = None)
         return None
 
 
-def _controller(v: _V, step: Step, where: str, key: str = "controller", default: str = "asmc"):
-    from pumhil.assembly import CONTROLLER_CHOICES
+def _controller_problem(name: object) -> str | None:
+    """Why ``name`` is no usable controller (the registry's words), or None: registered, and a
+    plugin imports and has the controller interface."""
+    from pumhil.controllers import registry
 
-    name = step.cfg.get(key, default)
-    if not isinstance(name, str) or name not in CONTROLLER_CHOICES:
-        v.err(step.cfg.line_of(key), f"{where}.{key}: unknown controller {name!r}"
-                                     f"{_hint(name, CONTROLLER_CHOICES)}; known: "
-                                     f"{', '.join(CONTROLLER_CHOICES)}")
+    try:
+        registry.check(name)  # type: ignore[arg-type]
+    except registry.ControllerError as exc:
+        return str(exc)
+    return None
+
+
+def _controller(v: _V, step: Step, where: str, key: str = "controller", default: str | None = None):
+    from pumhil.controllers import registry
+
+    name = step.cfg.get(key, default or registry.DEFAULT)
+    problem = _controller_problem(name)
+    if problem:
+        v.err(step.cfg.line_of(key), f"{where}.{key}: {problem}")
         return None
     return name
 
@@ -779,8 +792,6 @@ def _prep_nodes(v: _V, step: Step, where: str, sim: bool, spath, ls: bool) -> No
 
 
 def _prep_compare(v: _V, step: Step, where: str, sim: bool, spath, ls: bool) -> None:
-    from pumhil.assembly import CONTROLLER_CHOICES
-
     c = step.cfg
     for key in ("experiment", "metric", "than"):
         if key not in c:
@@ -800,10 +811,9 @@ def _prep_compare(v: _V, step: Step, where: str, sim: bool, spath, ls: bool) -> 
         v.err(c.line_of("than"), f"{where}.than: expected a controller or a list of them")
         than = []
     for t in than:
-        if t not in CONTROLLER_CHOICES:
-            v.err(c.line_of("than"), f"{where}.than: unknown controller {t!r}"
-                                     f"{_hint(t, CONTROLLER_CHOICES)}; known: "
-                                     f"{', '.join(CONTROLLER_CHOICES)}")
+        problem = _controller_problem(t)
+        if problem:
+            v.err(c.line_of("than"), f"{where}.than: {problem}")
         elif t == better:
             v.err(c.line_of("than"), f"{where}.than: {t!r} is compared with itself")
     margin = v.number(c, "margin", where, lo=0.0, hi=0.99) if "margin" in c else 0.0

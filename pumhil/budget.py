@@ -17,9 +17,15 @@ import math
 from dataclasses import dataclass
 
 from pumhil.config import StageConfig
+from pumhil.controllers import registry
+from pumhil.paper import CONTROLLER_NAMES
 from pumhil.protocol import timing
 
-FAMILY = {"pid": "pid", "smc_eso": "smc", "asmc": "smc", "asmc_no_coupling": "smc"}
+
+def family(controller: str) -> str | None:
+    """The linear part the exact check models for ``controller`` (``pid`` or ``smc``, from the
+    registry); None for a controller it does not know (a plugin)."""
+    return registry.info(controller).family
 
 
 @dataclass(frozen=True)
@@ -60,8 +66,12 @@ def _max_stable_latency(axis_cfg, wc, family, period_s, hi_s=2e-3) -> float | No
 def verdict(stage: StageConfig, controller: str, *, bitrate_bps: float = 1_000_000, fd: bool = False,
             data_bitrate_bps: float | None = None, host_time_s: float = 100e-6,
             period_s: float = 1e-3) -> list[AxisVerdict]:
-    """Per axis (x, y): latency on this bus, spectral radius, largest stable latency."""
-    family = FAMILY[controller]
+    """Per axis (x, y): latency on this bus, spectral radius, largest stable latency.
+    ``ValueError`` for a controller whose linear part the check does not model (a plugin)."""
+    fam = family(controller)
+    if fam is None:
+        raise ValueError(f"the latency check models the built-in controllers' linear parts only, "
+                         f"not {controller!r}")
     budget = timing.cycle_budget(bitrate_bps, n_axes=2, host_time_s=host_time_s, fd=fd,
                                  data_bitrate_bps=data_bitrate_bps)
     out = []
@@ -69,8 +79,8 @@ def verdict(stage: StageConfig, controller: str, *, bitrate_bps: float = 1_000_0
         wc = 2 * math.pi * (stage.controllers.feedback.bandwidth_hz.x if name == "x"
                             else stage.controllers.feedback.bandwidth_hz.y)
         L = budget.latency_s[i]
-        out.append(AxisVerdict(name, L, _rho(axis_cfg, wc, L, family, period_s),
-                               _max_stable_latency(axis_cfg, wc, family, period_s)))
+        out.append(AxisVerdict(name, L, _rho(axis_cfg, wc, L, fam, period_s),
+                               _max_stable_latency(axis_cfg, wc, fam, period_s)))
     return out
 
 
@@ -103,7 +113,7 @@ def main(args) -> int:
     print(timing.render_markdown([b]))
     label = (f"CAN FD {args.bitrate / 1e6:g}/{args.data_bitrate / 1e6:g} Mbit/s" if args.fd
              else f"classic CAN {args.bitrate / 1e6:g} Mbit/s")
-    controllers = [args.controller] if args.controller else ["pid", "smc_eso", "asmc"]
+    controllers = [args.controller] if args.controller else list(CONTROLLER_NAMES)
     any_unstable = False
     for c in controllers:
         vs = verdict(stage, c, bitrate_bps=args.bitrate, fd=args.fd,

@@ -90,7 +90,7 @@ def _ip_link(channel: str) -> dict | None:
 class Checker:
     """Runs the checks and collects :class:`Finding` s."""
 
-    def __init__(self, stage, bus_kwargs: dict[str, Any] | None, *, controller: str = "asmc",
+    def __init__(self, stage, bus_kwargs: dict[str, Any] | None, *, controller: str | None = None,
                  listen_s: float = 1.0, passive: bool = False, fd: bool = False,
                  data_bitrate: float | None = None, sim_note: str = ""):
         self.stage = stage
@@ -355,6 +355,7 @@ class Checker:
 
     def check_latency(self) -> None:
         from pumhil import budget
+        from pumhil.controllers import registry
 
         lc = self.stage.loop
         fd = self.fd
@@ -375,8 +376,15 @@ class Checker:
                      f"{b.latency_s[0] * 1e6:.0f} µs, Y {b.latency_s[1] * 1e6:.0f} µs "
                      f"(host time {lc.host_time_s * 1e6:.0f} µs)", kind="config")
         comp = self.stage.controllers.delay_compensation_s
-        controllers = [self.controller] if self.controller else ["asmc"]
+        controllers = [self.controller] if self.controller else [registry.DEFAULT]
         for c in controllers:
+            if budget.family(c) is None:
+                self.add(f"latency {c}", WARNING,
+                         f"not checked: the exact latency check knows the built-in controllers' "
+                         f"linear parts only, and {c} is a plugin ({registry.info(c).origin})",
+                         f"simulate it with the bus latency: pumhil compare --controller {c} "
+                         f"--latency-us {max(b.latency_s) * 1e6:.0f}", kind="config")
+                continue
             vs = budget.verdict(self.stage, c, bitrate_bps=self.bitrate, fd=fd,
                                 data_bitrate_bps=data_br, host_time_s=lc.host_time_s,
                                 period_s=lc.period_s)

@@ -51,7 +51,11 @@ def cmd_compare(args) -> int:
     from pumhil.tables import print_tables
 
     latency = None if args.latency_us is None else args.latency_us * 1e-6
-    results = cmp.compare(args.experiment or None, args.stage, args.overrides, latency, jobs=args.jobs)
+    if args.controller:
+        results = _compare_controllers(args.experiment or None, args.controller, args.stage,
+                                       args.overrides, latency, args.jobs)
+    else:
+        results = cmp.compare(args.experiment or None, args.stage, args.overrides, latency, jobs=args.jobs)
     doc = cmp.with_paper(results, args.stage, args.experiment)
     print_tables(doc, Console(width=max(160, Console().width)))
     if args.json:
@@ -71,6 +75,52 @@ def cmd_compare(args) -> int:
         n = sum(len(f) for f in made.values())
         print(f"wrote {n} figures and {args.figures}/summary.md")
     return EXIT_OK
+
+
+def _compare_job(work: tuple) -> tuple[str, str, dict, bool]:
+    from pumhil import compare as cmp
+    from pumhil.config import load_experiment, load_stage
+
+    exp_path, controller, stage_path, overrides, latency_s = work
+    stage = load_stage(stage_path, overrides)
+    run = cmp.simulate(load_experiment(exp_path, stage.limits), controller, stage, latency_s=latency_s)
+    return run.experiment, controller, run.metrics, run.diverged
+
+
+def _compare_controllers(experiments: list[str] | None, controllers: list[str], stage_path: str | None,
+                         overrides: list[str], latency_s: float | None, jobs: int) -> dict:
+    """``pumhil compare --controller NAME...``: :func:`pumhil.compare.compare` for the named
+    controllers only (any registered one, plugins too), in the same shape. Every name, the
+    stage, the truth and the experiments are validated before any simulation starts.
+    (Here until compare.compare takes the controllers itself.)"""
+    from concurrent.futures import ProcessPoolExecutor
+
+    from pumhil import compare as cmp
+    from pumhil.config import list_experiments, load_experiment, load_stage
+    from pumhil.controllers import registry
+
+    stage = load_stage(stage_path, overrides)
+    names = list(dict.fromkeys(controllers))
+    for name in names:
+        try:
+            registry.build(name, stage)  # a plugin is imported and checked once, here
+        except ValueError as exc:
+            raise ConfigError("--controller", name, str(exc)) from None
+    cmp.stage_truth(stage)
+    if experiments:
+        exps = [load_experiment(n, stage.limits) for n in experiments]
+    else:  # as compare(): the paper's experiments
+        exps = [e for e in (load_experiment(n, stage.limits) for n in list_experiments()) if e.paper]
+    work = [(e.source, c, stage_path, overrides, latency_s) for e in exps for c in names]
+    if jobs > 1 and len(work) > 1:
+        with ProcessPoolExecutor(max_workers=jobs) as pool:
+            results = list(pool.map(_compare_job, work))
+    else:
+        results = [_compare_job(w) for w in work]
+    out: dict[str, dict] = {e.name: {} for e in exps}
+    for name, controller, metrics, diverged in results:
+        out[name][controller] = {**metrics, "diverged": diverged}
+    return out
 
 
 def cmd_sweep(args) -> int:
@@ -132,7 +182,7 @@ def cmd_sim(args) -> int:
 
 
 def _add_run_parser(sub) -> None:
-    from pumhil.assembly import CONTROLLER_CHOICES
+    from pumhil.controllers import registry
 
     p = sub.add_parser(
         "run", help="one experiment at 1 kHz over the CAN bus (real stage, or --sim)",
@@ -143,8 +193,9 @@ def _add_run_parser(sub) -> None:
     p.add_argument("experiment", metavar="EXPERIMENT",
                    help="experiment file or name in configs/experiments (e.g. circle-10hz)")
     # no argparse choices: prepare() refuses an unknown name with a did-you-mean, exit 2
-    p.add_argument("--controller", default="asmc", metavar="NAME",
-                   help=f"controller: {', '.join(CONTROLLER_CHOICES)} (default asmc)")
+    p.add_argument("--controller", default=registry.DEFAULT, metavar="NAME",
+                   help=f"controller: {', '.join(registry.names())} (default {registry.DEFAULT}; "
+                        f"plugins: docs/controllers.md)")
     p.add_argument("--sim", action="store_true",
                    help="start the simulated drives (python -m firmware_sim) and run against them")
     add_sim_bus_flag(p)
@@ -173,6 +224,8 @@ def _add_run_parser(sub) -> None:
 
 
 def _add_report_check_parsers(sub) -> None:
+    from pumhil.controllers import registry
+
     p = sub.add_parser("report", help="figures and summary.md of a run folder",
                        description="Figures (position, error, XY path, timing, adaptive estimates) and "
                                    "summary.md of a run folder; pumhil run writes them at the end.")
@@ -186,8 +239,9 @@ def _add_report_check_parsers(sub) -> None:
                                    "every node's heartbeat and read each encoder once (never enables a "
                                    "drive). Exit 0 when nothing is an error.")
     p.add_argument("--sim", action="store_true", help="check against the simulated drives (started for it)")
-    p.add_argument("--controller", default="asmc", choices=("pid", "smc_eso", "asmc", "asmc_no_coupling"),
-                   help="controller whose gains the latency verdict is for (default asmc)")
+    p.add_argument("--controller", default=registry.DEFAULT, choices=registry.names(), metavar="NAME",
+                   help=f"controller whose gains the latency verdict is for: {', '.join(registry.names())} "
+                        f"(default {registry.DEFAULT}; a plugin's is not modelled)")
     p.add_argument("--listen", type=float, default=1.0, metavar="S",
                    help="listen this long for heartbeats (default 1 s)")
     p.add_argument("--passive", action="store_true",
@@ -206,6 +260,9 @@ def cmd_budget(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from pumhil.controllers import registry
+    from pumhil.paper import CONTROLLER_NAMES
+
     parser = argparse.ArgumentParser(prog="pumhil", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
 
@@ -219,11 +276,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--jobs", "-j", type=int, default=2, help="parallel simulations (default 2)")
     p.add_argument("--figures", metavar="DIR",
                    help="also write figures per experiment (every controller overlaid) and DIR/summary.md")
+    # no argparse choices: an unknown name gets a did-you-mean (exit 2), as in pumhil run
+    p.add_argument("--controller", action="append", metavar="NAME",
+                   help=f"only this controller (repeatable; any registered one: "
+                        f"{', '.join(registry.names())}; default: the paper's "
+                        f"{', '.join(CONTROLLER_NAMES)} and the experiment's variants)")
     _add_stage_args(p)
     p.set_defaults(func=cmd_compare)
 
+    modelled = tuple(n for n in registry.names() if registry.info(n).family)
     p = sub.add_parser("budget", help="bus load and latency of one cycle, and whether the gains survive it")
-    p.add_argument("--controller", choices=("pid", "smc_eso", "asmc"), help="only this controller")
+    p.add_argument("--controller", choices=modelled, metavar="NAME",
+                   help=f"only this controller: {', '.join(modelled)} (default: the paper's three)")
     p.add_argument("--bitrate", type=float, default=1_000_000, help="(arbitration) bit rate, bit/s")
     p.add_argument("--fd", action="store_true", help="CAN FD with bit-rate switch")
     p.add_argument("--data-bitrate", type=float, default=5_000_000, help="CAN FD data bit rate, bit/s")

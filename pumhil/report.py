@@ -36,13 +36,15 @@ from typing import Any, Iterable
 import numpy as np
 import yaml
 
+from pumhil.controllers import registry
+
 __all__ = ["Series", "RunData", "load_run", "run_series", "report_run", "compare_figures",
            "figure_position", "figure_error", "figure_xy", "figure_timing", "figure_estimates",
            "estimate_label", "LABEL", "COLOURS", "main"]
 
-LABEL = {"pid": "PID", "smc_eso": "SMC-ESO", "asmc": "ASMC", "asmc_no_coupling": "ASMC w/o coupling"}
-COLOURS = {"pid": "tab:green", "smc_eso": "tab:purple", "asmc": "tab:blue",
-           "asmc_no_coupling": "tab:cyan"}
+#: Display names and colours of the built-ins (any controller's: ``registry.label``/``colour``).
+LABEL = {n: registry.label(n) for n in registry.builtin_names()}
+COLOURS = {n: registry.colour(n) for n in registry.builtin_names()}
 EXPERIMENT_PHASE = 2
 DPI = 120
 
@@ -64,11 +66,11 @@ class Series:
 
     @property
     def label(self) -> str:
-        return LABEL.get(self.key, self.key) + (" (unstable)" if self.diverged else "")
+        return registry.label(self.key) + (" (unstable)" if self.diverged else "")
 
     @property
     def colour(self) -> str | None:
-        return COLOURS.get(self.key)
+        return registry.colour(self.key)
 
     @property
     def err_um(self) -> np.ndarray:
@@ -417,7 +419,7 @@ def figure_timing(lateness_us: np.ndarray, host_us: np.ndarray, experiment: str,
     received → both RPDOs sent), counts on a log axis."""
     fig = _figure(12, 4.8)
     axes = fig.subplots(1, 2)
-    fig.suptitle(_heading(experiment, "loop timing", LABEL.get(controller, controller), note))
+    fig.suptitle(_heading(experiment, "loop timing", registry.label(controller), note))
     for ax, v, what in ((axes[0], lateness_us, "cycle lateness: SYNC sent − deadline (µs)"),
                         (axes[1], host_us, "host time: last TPDO in → both RPDOs out (µs)")):
         v = np.asarray(v, dtype=float)
@@ -554,7 +556,7 @@ _TABLE_NAMES = {"table1_circle": "Table 1", "table2_triangle": "Table 2",
 
 def run_summary_md(run: RunData, figures: dict[str, Path]) -> str:
     m = run.metrics
-    ctrl = LABEL.get(run.controller, run.controller)
+    ctrl = registry.label(run.controller)
     lines = [f"# {run.experiment} — {ctrl} ({run.mode or 'run'})", ""]
     if run.description:
         lines += [run.description, ""]
@@ -747,7 +749,7 @@ def compare_summary_md(doc: dict, exps: dict, made: dict[str, dict[str, Path]], 
                 return _f(ours) + (f" ({_f(theirs)})" if theirs is not None else "")
 
             ae_p = p.get("ae_um") if p else None
-            lines.append(f"| {LABEL.get(c, c)}{' (unstable)' if m.get('diverged') else ''} | "
+            lines.append(f"| {registry.label(c)}{' (unstable)' if m.get('diverged') else ''} | "
                          f"{cell('x', 'rms_um')} | {cell('x', 'max_um')} | {cell('y', 'rms_um')} | "
                          f"{cell('y', 'max_um')} | {_f(m.get('ae_um'))}"
                          + (f" ({_f(ae_p)})" if ae_p is not None else "") + " |")

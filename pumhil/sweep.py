@@ -86,8 +86,10 @@ def plot(rows, exp_name: str, path: str | Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from pumhil.controllers import registry
+
     fig, ax = plt.subplots(figsize=(8, 4.5))
-    colours = {"pid": "tab:green", "smc_eso": "tab:purple", "asmc": "tab:blue"}
+    colours = {c: registry.colour(c) for c in CONTROLLER_NAMES}
     for c, comp in sorted({(r[0], r[1]) for r in rows}):
         pts = sorted((r[2], r[3], r[5]) for r in rows if r[0] == c and r[1] == comp)
         L = np.array([p[0] for p in pts]) * 1e6

@@ -1,4 +1,4 @@
-"""The registry in pumhil.controllers."""
+"""The built-ins in the registry (pumhil/controllers/registry.py); plugins: test_plugins.py."""
 
 from __future__ import annotations
 
@@ -42,10 +42,37 @@ def test_unknown_name_suggests_the_closest(name: str, hint: str) -> None:
         make_controller(name)
     msg = str(err.value)
     assert repr(name) in msg and f"did you mean {hint}" in msg
-    assert "known: asmc, pid, smc_eso" in msg
+    assert "known: pid, smc_eso, asmc, asmc_no_coupling" in msg
 
 
 def test_unknown_name_without_a_close_match() -> None:
-    with pytest.raises(ValueError, match=r"unknown controller 'lqr'.*known: asmc, pid, smc_eso") as err:
+    with pytest.raises(ValueError, match=r"unknown controller 'lqr'.*known: pid, smc_eso, asmc, asmc_no_coupling") as err:
         make_controller("lqr")
     assert "did you mean" not in str(err.value)
+
+
+def test_the_paper_controllers_are_built_ins() -> None:
+    from pumhil.controllers import registry
+    from pumhil.paper import CONTROLLER_NAMES, COUPLING_VARIANT
+
+    assert registry.builtin_names() == (*CONTROLLER_NAMES, COUPLING_VARIANT)
+    assert all(registry.info(n).builtin and registry.info(n).family for n in registry.builtin_names())
+    assert registry.info(COUPLING_VARIANT).variant_of == "asmc"
+    assert registry.build(COUPLING_VARIANT).params.adapt_coupling is False
+
+
+def test_stage_factory_is_the_registry() -> None:
+    """assembly.build_controller is a thin alias: the same parameters from the stage config."""
+    from pumhil.assembly import build_controller
+    from pumhil.config import load_stage
+    from pumhil.controllers import registry
+
+    stage = load_stage(None, ["controllers.asmc.projection=true", "controllers.delay_compensation_s=0.0002"])
+    for name in registry.builtin_names():
+        a, b = build_controller(name, stage, delay_compensation_s=None), registry.build(name, stage)
+        assert a.params == b.params and b.params.delay_compensation_s == 0.0002
+        c = build_controller(name, stage, delay_compensation_s=0.0004)
+        assert c.params.delay_compensation_s == 0.0004
+    assert registry.build("asmc", stage).params.theta_min_x is not None
+    with pytest.raises(TypeError, match="no option 'gain'"):
+        registry.build("pid", stage, gain=2.0)
