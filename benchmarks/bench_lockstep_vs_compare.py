@@ -36,7 +36,6 @@ sys.path.insert(0, str(ROOT))
 
 from pumhil.compare import BusLockstep, simulate  # noqa: E402
 from pumhil.config import list_experiments, load_experiment, load_stage  # noqa: E402
-from pumhil.loop import STARTUP_SAMPLES  # noqa: E402
 from pumhil.run import lockstep_latency_s  # noqa: E402
 
 KEYS = (("x", "rms_um"), ("y", "rms_um"), ("x", "max_um"), ("y", "max_um"), (None, "ae_um"))
@@ -53,7 +52,7 @@ def main() -> int:
     args = ap.parse_args()
     stage = load_stage()
     lat = lockstep_latency_s(stage)
-    bus = BusLockstep((round(lat[0] * 1e6), round(lat[1] * 1e6)), STARTUP_SAMPLES)
+    bus = BusLockstep((round(lat[0] * 1e6), round(lat[1] * 1e6)))
     names = args.experiment or list_experiments()
     print(f"lockstep bus run vs compare.simulate, controller {args.controller}, latency "
           f"x {lat[0] * 1e6:.0f} us, y {lat[1] * 1e6:.0f} us (host time "

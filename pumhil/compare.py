@@ -18,7 +18,6 @@ models a run over the bus.
 from __future__ import annotations
 
 import json
-import math
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,8 +27,12 @@ import numpy as np
 from pumhil.assembly import build_controller, build_velocity_estimator
 from pumhil.config import Experiment, StageConfig, load_experiment, list_experiments, load_stage
 from pumhil.metrics import windowed_metrics
-from pumhil.paper import CONTROLLER_NAMES, COUPLING_VARIANT, paper_cell
+from pumhil.paper import CONTROLLER_NAMES, paper_cell
+from pumhil.protocol.cia402 import STATUSWORD_BASE, State, apply_controlword
 from pumhil.protocol.codec import command_mv
+from pumhil.rt.phases import Phase
+from pumhil.rt.step import ControlStep
+from pumhil.safety import Supervisor
 from pumhil.schema import ConfigError
 
 from firmware_sim.plant import StagePlant
@@ -57,19 +60,15 @@ class SimRun:
 class BusLockstep:
     """Model a ``pumhil run --sim --lockstep`` cycle for cycle, to show that the bus path
     changes nothing but the transport (tests/pumhil/test_loop.py, benchmarks/
-    bench_lockstep_vs_compare.py). With it, :func:`simulate`
+    bench_lockstep_vs_compare.py). With it, :func:`simulate` runs the loop's own control step
+    (pumhil/rt/step.py: the CiA 402 enable sequence against the drives' state machine, the
+    lead-in, the supervisor, 1 mV commands) against the plant, and
 
     * steps the plant from event to event on its own sub-step grid in integer microseconds
       (partial steps only to reach an event or a grid point), as the simulated drives do;
     * lets each axis' command act at its own latency (``latency_us``: bus time of both TPDOs
       + host time + the RPDOs up to the axis', see ``pumhil.run.lockstep_latency_s``);
-    * starts the stage where the simulator's does (the truth's initial position), takes
-      ``startup_samples`` encoder samples at rest with 0 V before the first control cycle (the
-      loop's CiA 402 enable sequence: shutdown, switch on, enable operation; the drives sample
-      on every SYNC), resets the controller with the first control sample, and makes the
-      loop's minimum-jerk lead-in to the trajectory's start when it is elsewhere
-      (``pumhil.loop.lead_in_us``, the stage config's ``loop:`` values);
-    * quantises the commands to the RPDO's 1 mV and evaluates time as ``k * T_us * 1e-6``.
+    * starts the stage where the simulator's does (the truth's initial position).
 
     With stick-slip friction the loop is chaotic: a 1e-16 difference in one sub-step flips an
     encoder count sooner or later and the runs part (the metrics then differ like two noise
@@ -77,7 +76,6 @@ class BusLockstep:
     """
 
     latency_us: tuple[int, int]
-    startup_samples: int = 3
 
 
 class _GridStepper:
@@ -118,32 +116,6 @@ def _bus_step(plant: StagePlant, stepper: _GridStepper, bus: BusLockstep, ux: fl
     stepper.to(t0 + T_us)
 
 
-def _lead_in(plant, stepper, ctrl, vel, traj, stage, bus, q0, first, res, off, T_us, lo_us, hi_us,
-             u_max):
-    """The loop's move from where the stage rests to the trajectory's start (controller running,
-    no disturbance). Returns the sample the experiment starts with (None: a new one)."""
-    from pumhil.controllers.base import Reference
-    from pumhil.loop import lead_in_us, min_jerk
-
-    start = traj.start_mm()
-    T_lead_us = lead_in_us(max(abs(start[0] - q0[0]), abs(start[1] - q0[1])), stage.loop, T_us)
-    if not T_lead_us:
-        return first
-    T = T_us * 1e-6
-    for j in range(T_lead_us // T_us):
-        if j == 0:
-            q = q0
-        else:
-            cx, cy = plant.sample_counts()
-            q = (cx * res[0] + off[0], cy * res[1] + off[1])
-        qd = vel.update(q, T)
-        r = Reference(*min_jerk(q0, start, j * T_us * 1e-6, T_lead_us * 1e-6))
-        ux, uy = ctrl.update(q, qd, r, T)
-        _bus_step(plant, stepper, bus, min(max(ux, -u_max), u_max), min(max(uy, -u_max), u_max),
-                  T_us, lo_us, hi_us)
-    return None
-
-
 def stage_truth(stage: StageConfig, overrides: dict | None = None):
     """The simulator truth the stage names (``simulation.truth``); a bad one is a
     :class:`ConfigError` (exit 2) whose message names the truth file, key and value."""
@@ -167,7 +139,8 @@ def simulate(exp: Experiment, controller: str, stage: StageConfig, *,
     bus: each axis' RPDO arrives at its own time, see pumhil.run.lockstep_latency_s).
     ``bus``: model a lockstep bus run exactly (:class:`BusLockstep`; overrides latency_s)."""
     if bus is not None:
-        latency_s = (bus.latency_us[0] * 1e-6, bus.latency_us[1] * 1e-6)
+        return _simulate_bus(exp, controller, stage, bus, truth=truth, seed=seed,
+                             duration_s=duration_s, delay_compensation_s=delay_compensation_s)
     latency = stage.simulation.latency_s if latency_s is None else latency_s
     lat_x, lat_y = latency if isinstance(latency, tuple) else (latency, latency)
     for lat in (lat_x, lat_y):
@@ -187,27 +160,11 @@ def simulate(exp: Experiment, controller: str, stage: StageConfig, *,
     u_max = stage.limits.command_v
     dist_x, dist_y = exp.disturbance.x, exp.disturbance.y
 
-    plant.reset(traj.start_mm() if bus is None else None)  # None: the truth's initial position
-    first = None
-    if bus is not None:
-        stepper = _GridStepper(plant)
-        T_us = int(round(T * 1e6))
-        lo_us, hi_us = min(bus.latency_us), max(bus.latency_us)
-        plant.set_command((0.0, 0.0))
-        for _ in range(bus.startup_samples):
-            stepper.to(stepper.t + T_us)
-            plant.sample_counts()
-        stepper.to(stepper.t + T_us)
-        first = plant.sample_counts()
-        cx, cy = first
-    else:
-        cx, cy = plant.sample_counts()
+    plant.reset(traj.start_mm())
+    cx, cy = plant.sample_counts()
     q0 = (cx * res_x + off_x, cy * res_y + off_y)
     ctrl.reset(q0)
     vel.reset(q0)
-    if bus is not None:
-        first = _lead_in(plant, stepper, ctrl, vel, traj, stage, bus, q0, first,
-                         (res_x, res_y), (off_x, off_y), T_us, lo_us, hi_us, u_max)
     names = ctrl.telemetry_names()
     tel = np.zeros((n, len(names)))
     t_arr = np.arange(n) * T
@@ -218,12 +175,8 @@ def simulate(exp: Experiment, controller: str, stage: StageConfig, *,
     diverged = False
     hard = stage.limits.hard_stroke_mm
     for k in range(n):
-        if bus is None:
-            t = k * T
-            cx, cy = plant.sample_counts()
-        else:
-            t = k * T_us * 1e-6
-            cx, cy = first if (k == 0 and first is not None) else plant.sample_counts()
+        t = k * T
+        cx, cy = plant.sample_counts()
         q = (cx * res_x + off_x, cy * res_y + off_y)
         qd = vel.update(q, T)
         r = traj.at(t)
@@ -234,19 +187,16 @@ def simulate(exp: Experiment, controller: str, stage: StageConfig, *,
             uy += dist_y.at(t)
         ux = min(max(ux, -u_max), u_max)
         uy = min(max(uy, -u_max), u_max)
-        if bus is not None:
-            _bus_step(plant, stepper, bus, ux, uy, T_us, lo_us, hi_us)
-        elif lat_lo > 0.0:
+        if lat_lo > 0.0:
             plant.advance(lat_lo)
-        if bus is None and lat_hi > lat_lo:
+        if lat_hi > lat_lo:
             # the earlier axis' command acts first, the other keeps its previous one
             u_prev = plant.command_v
             plant.set_command((ux, u_prev[1]) if lat_x <= lat_y else (u_prev[0], uy))
             plant.advance(lat_hi - lat_lo)
-        if bus is None:
-            plant.set_command((ux, uy))
-            if lat_hi < T:
-                plant.advance(T - lat_hi)
+        plant.set_command((ux, uy))
+        if lat_hi < T:
+            plant.advance(T - lat_hi)
         ref[k] = r.pos_mm
         pos[k] = q
         u_log[k] = (ux, uy)
@@ -258,11 +208,18 @@ def simulate(exp: Experiment, controller: str, stage: StageConfig, *,
             diverged = True
             n = k + 1
             break
-    t_arr, ref, pos, u_log, tel = t_arr[:n], ref[:n], pos[:n], u_log[:n], tel[:n]
+    return _scored(exp, controller, latency, t_arr[:n], ref[:n], pos[:n], u_log[:n],
+                   {nm: tel[:n, i] for i, nm in enumerate(names)}, diverged, u_max)
+
+
+def _scored(exp: Experiment, controller: str, latency, t_arr: np.ndarray, ref: np.ndarray,
+            pos: np.ndarray, u_log: np.ndarray, tel: dict[str, np.ndarray], diverged: bool,
+            u_max: float, info: dict | None = None) -> SimRun:
+    """eq (33) over the experiment's window, and whether the loop went unstable."""
     err = pos - ref
     end = exp.evaluation.end_s
     start = exp.evaluation.start_s
-    if diverged or t_arr[-1] < start:
+    if diverged or len(t_arr) == 0 or t_arr[-1] < start:
         # A diverged run, or one cut shorter than the window (--duration): score what there is.
         start, end = 0.0, None
     metrics = windowed_metrics(t_arr, err[:, 0], err[:, 1], start, end)
@@ -271,9 +228,80 @@ def simulate(exp: Experiment, controller: str, stage: StageConfig, *,
     sat_share = float(np.mean(np.abs(u_log[t_arr >= start]) >= u_max * 0.999)) if not diverged else 1.0
     if sat_share > 0.05:
         diverged = True
-    return SimRun(exp.name, controller, latency, t_arr, ref, pos, u_log,
-                  {nm: tel[:, i] for i, nm in enumerate(names)}, metrics, diverged,
-                  {"saturated_share": sat_share})
+    return SimRun(exp.name, controller, latency, t_arr, ref, pos, u_log, tel, metrics,
+                  diverged, {"saturated_share": sat_share, **(info or {})})
+
+
+class _BusSamples:
+    """What the simulated drives' TPDOs carry, straight from the plant (the offline bus
+    model): counts, the CiA 402 statusword of the controlwords received, the sample time."""
+
+    def __init__(self) -> None:
+        self.fresh = [True, True]
+        self.counts = [0, 0]
+        self.status = [0, 0]
+        self.sample_us = [0, 0]
+        self._state = [State.SWITCH_ON_DISABLED, State.SWITCH_ON_DISABLED]
+        self._cw = [0, 0]
+
+    def sample(self, counts: tuple[int, int], t_us: int) -> None:
+        self.counts[0], self.counts[1] = counts
+        for i in (0, 1):
+            self.status[i] = STATUSWORD_BASE[self._state[i]]
+        self.sample_us[0] = self.sample_us[1] = t_us & 0xFFFF
+
+    def receive(self, cw_x: int, cw_y: int) -> None:
+        """The RPDOs' controlwords: the drives move one transition each (docs/protocol.md)."""
+        for i, cw in ((0, cw_x), (1, cw_y)):
+            self._state[i] = apply_controlword(self._state[i], cw, self._cw[i])
+            self._cw[i] = cw
+
+
+def _simulate_bus(exp: Experiment, controller: str, stage: StageConfig, bus: BusLockstep, *,
+                  truth=None, seed: int | None = None, duration_s: float | None = None,
+                  delay_compensation_s: float | None = None) -> SimRun:
+    """A lockstep run over the bus, cycle for cycle, with the loop's own control step
+    (pumhil/rt/step.py): the enable sequence, the lead-in, the experiment, the supervisor."""
+    truth = truth if truth is not None else stage_truth(stage)
+    plant = StagePlant(truth, seed=stage.simulation.seed if seed is None else seed)
+    plant.reset(None)  # the truth's initial position, as the simulator's
+    plant.set_command((0.0, 0.0))
+    ctrl = build_controller(controller, stage, delay_compensation_s=delay_compensation_s)
+    sup = Supervisor(stage.limits, stage.safety, stage.loop.period_s)
+    duration = exp.duration_s if duration_s is None else min(duration_s, exp.duration_s)
+    step = ControlStep(stage, exp, ctrl, build_velocity_estimator(stage), sup, duration)
+    names = ctrl.telemetry_names()
+    stepper, src = _GridStepper(plant), _BusSamples()
+    T_us = step.period_us
+    lo_us, hi_us = min(bus.latency_us), max(bus.latency_us)
+    rows: list[tuple] = []
+    hard = stage.limits.hard_stroke_mm
+    diverged = False
+    stepper.to(T_us)  # the first SYNC: one period in
+    while not step.done and step.phase <= Phase.EXPERIMENT:
+        t_ns = (step.cycle_no + 1) * T_us * 1000
+        src.sample(plant.sample_counts(), stepper.t)
+        for axis in (0, 1):  # the drives' heartbeats: every cycle is as good as every 100th
+            sup.on_heartbeat(t_ns, axis, 0x05)
+        step.cycle(src, t_ns)
+        if step.rec_phase == Phase.EXPERIMENT:
+            tv = ctrl.telemetry() if names else {}
+            rows.append((step.rec_t_exp_s, step.ref[0], step.ref[1], step.q_x, step.q_y,
+                         step.u_x_v, step.u_y_v, *(tv[nm] for nm in names)))
+        if step.send:
+            src.receive(step.cw_x, step.cw_y)
+            _bus_step(plant, stepper, bus, step.u_x_v, step.u_y_v, T_us, lo_us, hi_us)
+        else:
+            stepper.to(stepper.t + T_us)
+        if abs(step.q_x) >= hard - 0.05 or abs(step.q_y) >= hard - 0.05:
+            diverged = True  # an unstable loop runs into the end stop
+            break
+    a = np.array(rows, dtype=float).reshape(-1, 7 + len(names))
+    info = {"trip": sup.trip.as_dict() if sup.trip is not None else None}
+    return _scored(exp, controller, (bus.latency_us[0] * 1e-6, bus.latency_us[1] * 1e-6),
+                   a[:, 0], a[:, 1:3], a[:, 3:5], a[:, 5:7],
+                   {nm: a[:, 7 + i] for i, nm in enumerate(names)},
+                   diverged or sup.trip is not None, stage.limits.command_v, info)
 
 
 # --------------------------------------------------------------------------- the comparison

@@ -50,13 +50,7 @@ from pumhil.safety import Reason, Supervisor
 from pumhil.snapshot import FIELDS as SNAPSHOT_FIELDS
 
 __all__ = ["LoopSpec", "LoopResult", "process_main", "run_loop", "setup_realtime",
-           "set_timer_slack_ns", "STARTUP_SAMPLES", "min_jerk", "lead_in_us"]
-
-#: Samples a drive takes before the first control cycle when it starts in SWITCH_ON_DISABLED:
-#: the enable sequence sends shutdown, switch on and enable operation in three cycles, and the
-#: fourth sample is the first with both drives in OPERATION_ENABLED (the controller starts
-#: there).
-STARTUP_SAMPLES = 3
+           "set_timer_slack_ns", "min_jerk", "lead_in_us"]
 
 _mono = time.monotonic_ns
 _NAN = float("nan")

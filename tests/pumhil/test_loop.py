@@ -13,7 +13,7 @@ from procs import no_leftover_processes, pumhil  # noqa: F401
 from pumhil.compare import BusLockstep, simulate
 from pumhil.config import load_experiment, load_stage
 from pumhil.drives import Drives
-from pumhil.loop import STARTUP_SAMPLES, min_jerk
+from pumhil.loop import min_jerk
 from pumhil.run import lockstep_latency_s
 
 # ------------------------------------------------------------------------------------------
@@ -32,8 +32,7 @@ def lockstep_run(tmp_path, experiment: str, controller: str) -> dict:
 
 def bus_model(stage) -> BusLockstep:
     lat = lockstep_latency_s(stage)
-    return BusLockstep(latency_us=(round(lat[0] * 1e6), round(lat[1] * 1e6)),
-                       startup_samples=STARTUP_SAMPLES)
+    return BusLockstep(latency_us=(round(lat[0] * 1e6), round(lat[1] * 1e6)))
 
 
 @pytest.mark.timeout(120)
