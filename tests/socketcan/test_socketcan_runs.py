@@ -1,0 +1,73 @@
+"""Whole runs with the simulated drives on the kernel's vcan0 (``--sim --sim-bus socketcan``):
+the loop, the simulator and trace.log each on a SocketCAN socket of their own, can-utils'
+candump on another.
+
+Inside the guest of tools/vcan-uml (the kernel here has no CAN): lockstep only, behaviour
+only."""
+
+from __future__ import annotations
+
+import pytest
+
+from socketcan_support import GUEST, ON_VCAN0, Candump, assert_stop_sequence, metrics, \
+    read_log, run
+
+from procs import no_leftover_processes  # noqa: F401  (tests/pumhil, on sys.path since above)
+
+pytestmark = [pytest.mark.socketcan, pytest.mark.process, pytest.mark.timeout(400),
+              pytest.mark.usefixtures("no_leftover_processes")]
+
+TRACKING = (("x", "rms_um"), ("x", "max_um"), ("y", "rms_um"), ("y", "max_um"), ("ae_um",))
+
+
+def _tracking(m: dict) -> dict:
+    out = {}
+    for path in TRACKING:
+        v = m
+        for k in path:
+            v = v[k]
+        out[".".join(path)] = v
+    return out
+
+
+@pytest.mark.parametrize("controller", ["pid", "smc_eso", "asmc"])
+def test_a_lockstep_run_on_vcan0_equals_the_userspace_bus(tmp_path, controller):
+    """The whole 10 Hz circle with each controller over vcan0, then over the userspace bus:
+    the same cycles and the same eq (33) metrics, to the last digit (lockstep: the plant
+    advances one period per SYNC, whatever carries the frames)."""
+    code, err = run(tmp_path / "vcan0", "circle-10hz", "--controller", controller,
+                    *ON_VCAN0, *GUEST)
+    assert code == 0, err
+    code, err = run(tmp_path / "hub", "circle-10hz", "--controller", controller, "--sim",
+                    *GUEST)
+    assert code == 0, err
+    on_vcan, on_hub = metrics(tmp_path / "vcan0"), metrics(tmp_path / "hub")
+    assert "interface=socketcan channel=vcan0" in (tmp_path / "vcan0" / "sim.log").read_text()
+    assert on_vcan["timing"]["cycles"] == on_hub["timing"]["cycles"] > 4000
+    assert on_vcan["records"]["dropped"] == 0 and on_vcan["bus"]["errors"] == 0
+    assert all(v is not None for v in _tracking(on_vcan).values())
+    assert _tracking(on_vcan) == _tracking(on_hub)
+
+
+def test_candump_sees_frame_by_frame_what_trace_log_holds(tmp_path):
+    """can-utils' candump -L on vcan0 and pumhil's trace.log (a second SocketCAN socket of
+    pumhil run) hold the same frames in the same order with the same kernel time stamps,
+    from the trace's first frame to its last; and the run ends on the wire with its stop
+    sequence. With --gw the same frames cross can-gw to vcan1."""
+    dump = Candump(tmp_path / "candump.log")
+    far = Candump(tmp_path / "candump-vcan1.log", "vcan1")
+    code, err = run(tmp_path / "run", "circle-10hz", "--duration", "1", *ON_VCAN0, *GUEST)
+    wire, beyond = dump.stop(), far.stop()
+    assert code == 0, err
+    trace = read_log(tmp_path / "run" / "trace.log")
+    syncs = sum(1 for f in trace if f.can_id == 0x080)
+    assert syncs == metrics(tmp_path / "run")["timing"]["cycles"]
+    # candump prints the kernel's time stamp in µs; python-can's float rounds it to ±1 µs
+    first = next(i for i, f in enumerate(wire) if abs(f.t - trace[0].t) < 2e-6
+                 and (f.can_id, f.data) == (trace[0].can_id, trace[0].data))
+    seen = wire[first:first + len(trace)]
+    assert [(f.can_id, f.data) for f in seen] == [(f.can_id, f.data) for f in trace]
+    assert max(abs(a.t - b.t) for a, b in zip(seen, trace)) < 2e-6
+    assert_stop_sequence(wire)
+    routed = [(f.can_id, f.data) for f in beyond]
+    assert routed == [(f.can_id, f.data) for f in wire], "can-gw vcan0 -> vcan1 lost or added frames"
