@@ -27,8 +27,8 @@ ON_VCAN0 = ("--sim", "--sim-bus", "socketcan", "-c", "vcan0")
 #: The guest has one CPU: a SCHED_FIFO loop and simulator exchanging frames as fast as they
 #: can would starve pumhil run's heartbeat thread (SCHED_FIFO 1) behind them, and a cold
 #: start there takes seconds. Neither is what these tests are about.
-GUEST = ("--lockstep", "--no-dashboard", "--no-report", "--set", "loop.realtime=false",
-         "--set", "safety.parent_timeout_s=10")
+GUEST_SETS = ("--set", "loop.realtime=false", "--set", "safety.parent_timeout_s=10")
+GUEST = ("--lockstep", "--no-dashboard", "--no-report", *GUEST_SETS)
 
 
 @dataclass(frozen=True)

@@ -18,6 +18,19 @@ pytestmark = [pytest.mark.socketcan, pytest.mark.process, pytest.mark.timeout(40
               pytest.mark.usefixtures("no_leftover_processes")]
 
 TRACKING = (("x", "rms_um"), ("x", "max_um"), ("y", "rms_um"), ("y", "max_um"), ("ae_um",))
+#: records.csv columns of the wall clock (as tests/pumhil/test_lockstep_determinism.py)
+WALL_COLUMNS = {"t_deadline_ns", "t_sync_ns", "t_tpdo_x_ns", "t_tpdo_y_ns", "t_ctrl_ns",
+                "t_rpdo_ns", "lateness_us", "host_us", "overrun"}
+
+
+def _records(folder) -> list[tuple[str, ...]]:
+    """records.csv without the wall-clock columns, as written (text)."""
+    import csv
+
+    with open(folder / "records.csv", newline="") as f:
+        rows = list(csv.reader(f))
+    keep = [i for i, c in enumerate(rows[0]) if c not in WALL_COLUMNS]
+    return [tuple(r[i] for i in keep) for r in rows]
 
 
 def _tracking(m: dict) -> dict:
@@ -33,8 +46,11 @@ def _tracking(m: dict) -> dict:
 @pytest.mark.parametrize("controller", ["pid", "smc_eso", "asmc"])
 def test_a_lockstep_run_on_vcan0_equals_the_userspace_bus(tmp_path, controller):
     """The whole 10 Hz circle with each controller over vcan0, then over the userspace bus:
-    the same cycles and the same eq (33) metrics, to the last digit (lockstep: the plant
-    advances one period per SYNC, whatever carries the frames)."""
+    the same records, cycle for cycle and digit for digit, and the same eq (33) metrics
+    (lockstep: the plant advances one period per SYNC, whatever carries the frames).
+    metrics.json sums the errors batch by batch as the CSV writer drains the ring, and the
+    batches follow the wall clock: its last bit may differ (relative 1e-16) where the records
+    do not."""
     code, err = run(tmp_path / "vcan0", "circle-10hz", "--controller", controller,
                     *ON_VCAN0, *GUEST)
     assert code == 0, err
@@ -46,7 +62,8 @@ def test_a_lockstep_run_on_vcan0_equals_the_userspace_bus(tmp_path, controller):
     assert on_vcan["timing"]["cycles"] == on_hub["timing"]["cycles"] > 4000
     assert on_vcan["records"]["dropped"] == 0 and on_vcan["bus"]["errors"] == 0
     assert all(v is not None for v in _tracking(on_vcan).values())
-    assert _tracking(on_vcan) == _tracking(on_hub)
+    assert _records(tmp_path / "vcan0") == _records(tmp_path / "hub")
+    assert _tracking(on_vcan) == pytest.approx(_tracking(on_hub), rel=1e-12, abs=0)
 
 
 def test_candump_sees_frame_by_frame_what_trace_log_holds(tmp_path):
