@@ -3,9 +3,9 @@
     python benchmarks/bench_lockstep_vs_compare.py [--controller asmc] [-e NAME ...]
 
 For each experiment: ``pumhil run EXP --sim --lockstep`` (real processes, the userspace
-socketcand bus, python-can) and ``pumhil.compare.simulate`` in-process with the same latency,
+socketcand bus, python-can) and ``pumhil.offline.compare.simulate`` in-process with the same latency,
 per axis (bus time of both TPDOs + the configured host time + the RPDOs up to the axis:
-``pumhil.run.lockstep_latency_s``). Two references:
+``pumhil.ops.run.lockstep_latency_s``). Two references:
 
 * ``exact``: ``compare.BusLockstep`` - compare models the lockstep run cycle for cycle (the
   enable-sequence samples, 1 mV commands, the simulator's event-to-event sub-stepping);
@@ -34,9 +34,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from pumhil.compare import BusLockstep, simulate  # noqa: E402
+from pumhil.offline.compare import BusLockstep, simulate  # noqa: E402
 from pumhil.config import list_experiments, load_experiment, load_stage  # noqa: E402
-from pumhil.run import lockstep_latency_s  # noqa: E402
+from pumhil.ops.run import lockstep_latency_s  # noqa: E402
 
 KEYS = (("x", "rms_um"), ("y", "rms_um"), ("x", "max_um"), ("y", "max_um"), (None, "ae_um"))
 

@@ -13,7 +13,7 @@ Every YAML input goes through :class:`StrictLoader`, a ``yaml.SafeLoader`` that
 non-blocking, so a FIFO never blocks). Errors are :class:`InputError`: a message and, where
 one applies, a 1-based line.
 
-This file exists twice, as ``pumhil/inputs.py`` and ``firmware_sim/inputs.py``, identical
+This file exists twice, as ``pumhil/config/inputs.py`` and ``firmware_sim/inputs.py``, identical
 (a test compares them): the host and the simulator must not import each other, yet must read
 YAML with the same strictness.
 """

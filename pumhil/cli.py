@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from pumhil.schema import ConfigError
+from pumhil.config.schema import ConfigError
 
 from pumhil.exitcodes import (EXIT_BAD_INPUT, EXIT_BUS_FAILURE, EXIT_HOST_FAILURE,  # noqa: F401
                               EXIT_OK, EXIT_OPERATOR_STOP, EXIT_SAFETY_STOP)
@@ -31,7 +31,7 @@ def add_bus_flags(p: argparse.ArgumentParser) -> None:
 
 
 def add_sim_bus_flag(p: argparse.ArgumentParser) -> None:
-    """``--sim-bus``: where ``--sim`` puts the simulated drives (pumhil/simproc.py)."""
+    """``--sim-bus``: where ``--sim`` puts the simulated drives (pumhil/ops/simproc.py)."""
     p.add_argument("--sim-bus", choices=("hub", "socketcan"), default="hub",
                    help="--sim: the drives on the userspace bus (hub, the default) or on a "
                         "kernel CAN channel, -c (default vcan0), reached with python-can's "
@@ -47,8 +47,8 @@ def _add_stage_args(p: argparse.ArgumentParser) -> None:
 def cmd_compare(args) -> int:
     from rich.console import Console
 
-    from pumhil import compare as cmp
-    from pumhil.tables import print_tables
+    from pumhil.offline import compare as cmp
+    from pumhil.offline.tables import print_tables
 
     latency = None if args.latency_us is None else args.latency_us * 1e-6
     if args.controller:
@@ -64,12 +64,12 @@ def cmd_compare(args) -> int:
     if args.markdown:
         from pathlib import Path
 
-        from pumhil.tables import markdown_tables
+        from pumhil.offline.tables import markdown_tables
 
         Path(args.markdown).write_text(markdown_tables(doc))
         print(f"wrote {args.markdown}")
     if args.figures:
-        from pumhil.report import compare_figures
+        from pumhil.ops.report import compare_figures
 
         made = compare_figures(doc, args.figures, args.stage, args.overrides, latency, jobs=args.jobs)
         n = sum(len(f) for f in made.values())
@@ -78,7 +78,7 @@ def cmd_compare(args) -> int:
 
 
 def _compare_job(work: tuple) -> tuple[str, str, dict, bool]:
-    from pumhil import compare as cmp
+    from pumhil.offline import compare as cmp
     from pumhil.config import load_experiment, load_stage
 
     exp_path, controller, stage_path, overrides, latency_s = work
@@ -89,13 +89,13 @@ def _compare_job(work: tuple) -> tuple[str, str, dict, bool]:
 
 def _compare_controllers(experiments: list[str] | None, controllers: list[str], stage_path: str | None,
                          overrides: list[str], latency_s: float | None, jobs: int) -> dict:
-    """``pumhil compare --controller NAME...``: :func:`pumhil.compare.compare` for the named
+    """``pumhil compare --controller NAME...``: :func:`pumhil.offline.compare.compare` for the named
     controllers only (any registered one, plugins too), in the same shape. Every name, the
     stage, the truth and the experiments are validated before any simulation starts.
     (Here until compare.compare takes the controllers itself.)"""
     from concurrent.futures import ProcessPoolExecutor
 
-    from pumhil import compare as cmp
+    from pumhil.offline import compare as cmp
     from pumhil.config import list_experiments, load_experiment, load_stage
     from pumhil.controllers import registry
 
@@ -124,16 +124,16 @@ def _compare_controllers(experiments: list[str] | None, controllers: list[str], 
 
 
 def cmd_sweep(args) -> int:
-    from pumhil import sweep
+    from pumhil.offline import sweep
 
     return sweep.main(args)
 
 
 def cmd_run(args) -> int:
-    from pumhil import run
+    from pumhil.ops import run
 
     # From the first line on: a stop signal while validating ends with exit 130 (nothing was
-    # started), one after is a safe stop of the run (pumhil/run.py)
+    # started), one after is a safe stop of the run (pumhil/ops/run.py)
     signals = run.StopSignals().install()
     try:
         try:
@@ -145,7 +145,7 @@ def cmd_run(args) -> int:
     finally:
         signals.restore()
     if not args.no_report and (plan.out_dir / "records.csv").exists():
-        from pumhil.report import report_run
+        from pumhil.ops.report import report_run
 
         try:
             made = report_run(plan.out_dir)
@@ -158,13 +158,13 @@ def cmd_run(args) -> int:
 
 
 def cmd_report(args) -> int:
-    from pumhil import report
+    from pumhil.ops import report
 
     return report.main(args)
 
 
 def cmd_check(args) -> int:
-    from pumhil import check
+    from pumhil.ops import check
 
     return check.main(args)
 
@@ -205,7 +205,7 @@ def _add_run_parser(sub) -> None:
                         "(firmware_sim/faults.py; times in s after the first SYNC)")
     p.add_argument("--sim-faults", metavar="FILE", help="--sim: a YAML list of simulator faults")
     p.add_argument("--host-fault", action="append", default=[], metavar="KIND[:KEY=VALUE,...]",
-                   help="wrap the loop's bus in pumhil.faultbus (repeatable), e.g. "
+                   help="wrap the loop's bus in pumhil.ops.faultbus (repeatable), e.g. "
                         "send_error:after=2000,error=enobufs")
     p.add_argument("--lockstep", action="store_true",
                    help="simulator only: no sleeping, the simulator advances one period per SYNC")
@@ -254,14 +254,14 @@ def _add_report_check_parsers(sub) -> None:
 
 
 def cmd_budget(args) -> int:
-    from pumhil import budget
+    from pumhil.offline import budget
 
     return budget.main(args)
 
 
 def build_parser() -> argparse.ArgumentParser:
     from pumhil.controllers import registry
-    from pumhil.paper import CONTROLLER_NAMES
+    from pumhil.offline.paper import CONTROLLER_NAMES
 
     parser = argparse.ArgumentParser(prog="pumhil", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -313,7 +313,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     _add_run_parser(sub)
     _add_report_check_parsers(sub)
-    from pumhil.accept import add_parser as add_accept_parser
+    from pumhil.ops.accept import add_parser as add_accept_parser
 
     add_accept_parser(sub)
 

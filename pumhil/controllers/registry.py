@@ -115,7 +115,7 @@ class ControllerInfo:
     label: str                 # in tables, figures and the dashboard
     origin: str                # "built-in" or "plugin <dist> <version> (<module:attr>)"
     builtin: bool
-    family: str | None = None  # linear part for the latency check (pumhil.budget): pid, smc
+    family: str | None = None  # linear part for the latency check (pumhil.offline.budget): pid, smc
     colour: str | None = None  # in figures (None: matplotlib's cycle)
     summary: str = ""
     variant_of: str | None = None  # a built-in's variant: the same class, other settings
@@ -218,7 +218,7 @@ def _asmc_factory(name: str, coupling: bool):
 
 
 _B = "built-in"
-#: name -> (info, factory, class). The paper's three are pumhil.paper.CONTROLLER_NAMES.
+#: name -> (info, factory, class). The paper's three are pumhil.offline.paper.CONTROLLER_NAMES.
 _BUILTINS: dict[str, tuple[ControllerInfo, Callable[..., Controller], type[Controller]]] = {
     "pid": (ControllerInfo("pid", "PID", _B, True, "pid", "tab:green",
                            "PID, gains matched to ASMC's linear feedback, eq (30)"),
@@ -439,7 +439,7 @@ def _finite(v: Any) -> bool:
 
 
 def _check_instance(where: str, ctrl: Any) -> None:
-    """The interface, as the loop relies on it (pumhil/loop.py, pumhil/records.py)."""
+    """The interface, as the loop relies on it (pumhil/rt/loop.py, pumhil/rt/records.py)."""
     missing = _missing_methods(ctrl)
     if missing:
         raise ControllerPluginError(f"{where}: the controller it built ({type(ctrl).__name__}) has no "

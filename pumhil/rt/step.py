@@ -1,5 +1,5 @@
 """One control cycle, from the drives' samples to the commands: the same code in the real-time
-loop (pumhil/loop.py, over the bus) and in the offline bus model (pumhil/compare.py, against
+loop (pumhil/rt/loop.py, over the bus) and in the offline bus model (pumhil/offline/compare.py, against
 the plant). No I/O and no clock: the caller passes the samples and the time in.
 
 A cycle (:meth:`ControlStep.cycle`):
@@ -29,7 +29,7 @@ from pumhil.protocol.cia402 import next_controlword_to_enable, state_of
 from pumhil.protocol.codec import unwrap_counts, wrap_delta_u16
 from pumhil.protocol.definitions import Controlword, State
 from pumhil.rt.phases import Phase
-from pumhil.safety import Reason, Supervisor
+from pumhil.rt.safety import Reason, Supervisor
 
 __all__ = ["ControlStep", "Samples", "CONTROL_FIELDS"]
 
@@ -40,7 +40,7 @@ _SOD_MASK, _SOD_VALUE = State.SWITCH_ON_DISABLED.value
 _FAULT_MASK, _FAULT_VALUE = State.FAULT.value
 _ENABLE, _LEAD_IN, _EXPERIMENT, _RAMP_DOWN, _DISABLE, _STOPPING = (int(p) for p in Phase)
 
-#: The record columns :meth:`ControlStep.fields` fills, in pumhil/records.py's order.
+#: The record columns :meth:`ControlStep.fields` fills, in pumhil/rt/records.py's order.
 CONTROL_FIELDS = ("cycle", "phase", "t_s", "t_run_s", "dt_s", "ref_x_mm", "ref_y_mm",
                   "ref_vx_mm_s", "ref_vy_mm_s", "ref_ax_mm_s2", "ref_ay_mm_s2", "counts_x",
                   "counts_y", "pos_x_mm", "pos_y_mm", "vel_x_mm_s", "vel_y_mm_s", "u_ctrl_x_v",
@@ -49,7 +49,7 @@ CONTROL_FIELDS = ("cycle", "phase", "t_s", "t_run_s", "dt_s", "ref_x_mm", "ref_y
 
 
 class Samples(Protocol):
-    """What the drives reported this cycle, per axis (pumhil.drives.Drives has these)."""
+    """What the drives reported this cycle, per axis (pumhil.rt.drives.Drives has these)."""
 
     fresh: list[bool]
     counts: list[int]

@@ -1,7 +1,7 @@
 """firmware_sim's strict YAML (firmware_sim/inputs.py): the rules of every file it reads, and
 ``python -m firmware_sim --check`` refusing bad sim.yaml, truth and fault files with exit 2.
 
-The module is a twin of pumhil/inputs.py (neither package may import the other): the first
+The module is a twin of pumhil/config/inputs.py (neither package may import the other): the first
 test keeps the two identical.
 """
 
@@ -37,7 +37,7 @@ def refused(text: str) -> InputError:
 
 
 def test_the_host_and_the_simulator_read_yaml_with_the_same_code():
-    assert (ROOT / "firmware_sim" / "inputs.py").read_text() == (ROOT / "pumhil" / "inputs.py").read_text()
+    assert (ROOT / "firmware_sim" / "inputs.py").read_text() == (ROOT / "pumhil" / "config" / "inputs.py").read_text()
 
 
 # ---------------------------------------------------------------------------- the loader

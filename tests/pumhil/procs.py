@@ -160,7 +160,7 @@ class Listener:
     def __init__(self, port: int):
         import can
 
-        from pumhil.drives import quiet_python_can
+        from pumhil.rt.drives import quiet_python_can
 
         quiet_python_can()
         self.bus = can.Bus(interface="socketcand", host="127.0.0.1", port=port, channel="vcan0",

@@ -1,7 +1,7 @@
 """Bad inputs through ``pumhil run``: a clear message naming the file, the key and the value,
 exit code 2, and not one frame from the host on the bus.
 
-The input rules (pumhil/inputs.py) are here too, each with a real file: duplicate keys, YAML
+The input rules (pumhil/config/inputs.py) are here too, each with a real file: duplicate keys, YAML
 1.2 numbers, alias bombs, size limits, binary and non-UTF-8 files, a directory and a FIFO
 given as a file, ``--set`` values, CSV paths' bounds and the simulator's truth file; and the
 same rules through ``pumhil accept``, ``pumhil compare``, ``pumhil check --sim`` and

@@ -130,7 +130,7 @@ def test_no_interface_is_a_configuration_error():
 
 
 def test_limits_inconsistent_with_the_velocity_are_errors():
-    from pumhil.check import Checker
+    from pumhil.ops.check import Checker
     from pumhil.config import load_stage
 
     stage = load_stage(None, ["limits.encoder_jump_mm=0.05"])
@@ -142,7 +142,7 @@ def test_limits_inconsistent_with_the_velocity_are_errors():
 
 
 def test_bringup_fix_line():
-    from pumhil.check import bringup_fix
+    from pumhil.ops.check import bringup_fix
 
     assert bringup_fix("can0", 1000000) == (
         "sudo ip link set can0 down; sudo ip link set can0 type can bitrate 1000000 && "

@@ -7,9 +7,9 @@ import sys
 import numpy as np
 import pytest
 
-from pumhil.compare import simulate
+from pumhil.offline.compare import simulate
 from pumhil.config import load_experiment, load_stage
-from pumhil.paper import paper_cell
+from pumhil.offline.paper import paper_cell
 
 
 @pytest.fixture(scope="module")

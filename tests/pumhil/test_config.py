@@ -6,7 +6,7 @@ import pytest
 import yaml
 
 from pumhil.config import DEFAULT_STAGE, list_experiments, load_experiment, load_stage
-from pumhil.schema import ConfigError
+from pumhil.config.schema import ConfigError
 
 STAGE = yaml.safe_load(DEFAULT_STAGE.read_text())
 
@@ -168,8 +168,8 @@ def test_a_clash_with_an_overridden_value_names_the_file_and_the_set():
 
 
 def test_the_acceptance_loader_is_strict_and_keeps_lines():
-    from pumhil.accept import _Loader
-    from pumhil.inputs import InputError, load_yaml
+    from pumhil.ops.accept import _Loader
+    from pumhil.config.inputs import InputError, load_yaml
 
     d = load_yaml("a: &a {x: 1, y: 2e-3}\nb:\n  <<: *a\n  x: 3\n", _Loader)
     assert d["b"] == {"x": 3, "y": 0.002} and d["b"].line_of("x") == 4 and d.line_of("b") == 2

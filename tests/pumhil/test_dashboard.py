@@ -17,7 +17,7 @@ import pytest
 
 from procs import ROOT, env, no_leftover_processes  # noqa: F401
 
-from pumhil.dashboard import DashSpec, DashState, RecordsTail, final_line, render, sparkline
+from pumhil.ops.dashboard import DashSpec, DashState, RecordsTail, final_line, render, sparkline
 
 pytestmark = pytest.mark.timeout(90)
 
@@ -25,7 +25,7 @@ TITLES = ("pumhil · live", "Tracking (µm)", "Adaptive estimates", "Drives", "B
 
 
 def spec(**kw) -> DashSpec:
-    from pumhil.report import initial_estimates
+    from pumhil.ops.report import initial_estimates
 
     base = dict(snapshot_ring="none", loop_pid=0, run_dir="/nonexistent", experiment="circle-10hz",
                 controller="asmc", mode="simulator, real time", duration_s=4.0, evaluation_start_s=2.0,

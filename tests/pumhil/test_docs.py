@@ -2,7 +2,7 @@
 
 from pathlib import Path
 
-from pumhil import docgen
+from pumhil.config import docgen
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -10,7 +10,7 @@ ROOT = Path(__file__).resolve().parents[2]
 def test_readme_config_reference_matches_the_schema():
     readme = (ROOT / "README.md").read_text()
     assert docgen.readme_section(readme) == docgen.config_reference(), \
-        "README's configuration reference is stale: run python -m pumhil.docgen update-readme"
+        "README's configuration reference is stale: run python -m pumhil.config.docgen update-readme"
 
 
 def test_readme_starts_with_the_two_fresh_machine_commands():

@@ -1,4 +1,4 @@
-"""pumhil.faultbus: python-can's errors on cue, and how pumhil.drives takes them."""
+"""pumhil.ops.faultbus: python-can's errors on cue, and how pumhil.rt.drives takes them."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import errno
 import can
 import pytest
 
-from pumhil.drives import BusLost, Drives, open_bus, transient_send_error
-from pumhil.faultbus import HostFaultError, parse_host_faults, wrap_bus_kwargs
+from pumhil.rt.drives import BusLost, Drives, open_bus, transient_send_error
+from pumhil.ops.faultbus import HostFaultError, parse_host_faults, wrap_bus_kwargs
 
 
 def fault_bus(faults: str, channel: str = "fb-test"):

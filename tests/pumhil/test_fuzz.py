@@ -1,4 +1,4 @@
-"""Fuzz: random frames, ids and lengths thrown at the host's frame dispatch (pumhil/drives.py)
+"""Fuzz: random frames, ids and lengths thrown at the host's frame dispatch (pumhil/rt/drives.py)
 and at the simulated drives, in-process and over the userspace bus. Nothing crashes; bad
 frames are counted; the safety-relevant state stays sane."""
 
@@ -16,9 +16,9 @@ from hypothesis import strategies as st
 from procs import SimServer, no_leftover_processes  # noqa: F401
 
 from pumhil.config import load_stage
-from pumhil.drives import EMCY, HEARTBEAT, TPDO, Drives
+from pumhil.rt.drives import EMCY, HEARTBEAT, TPDO, Drives
 from pumhil.protocol.codec import FrameError, decode_emcy, decode_heartbeat, decode_tpdo
-from pumhil.safety import Supervisor
+from pumhil.rt.safety import Supervisor
 
 STAGE = load_stage()
 NODES = (1, 2)

@@ -42,7 +42,7 @@ def lockstep_run(out: Path, *extra: str) -> tuple[dict, list[str], np.ndarray]:
                         "--out", str(out), *extra], cwd=ROOT, env=env(), capture_output=True,
                        text=True, timeout=200)
     m = json.loads((out / "metrics.json").read_text())
-    from pumhil.recorder import load_records
+    from pumhil.ops.recorder import load_records
 
     cols, d = load_records(out / "records.csv")
     return {"code": r.returncode, **m}, list(cols), d

@@ -10,11 +10,11 @@ import can
 import pytest
 
 from procs import no_leftover_processes, pumhil  # noqa: F401
-from pumhil.compare import BusLockstep, simulate
+from pumhil.offline.compare import BusLockstep, simulate
 from pumhil.config import load_experiment, load_stage
-from pumhil.drives import Drives
-from pumhil.loop import min_jerk
-from pumhil.run import lockstep_latency_s
+from pumhil.rt.drives import Drives
+from pumhil.rt.loop import min_jerk
+from pumhil.ops.run import lockstep_latency_s
 
 # ------------------------------------------------------------------------------------------
 # lockstep over the bus == compare.simulate with the bus's latency
@@ -151,11 +151,11 @@ def test_min_jerk_lead_in_starts_and_ends_at_rest():
 # ------------------------------------------------------------------------------------------
 
 from pumhil.config import Experiment  # noqa: E402
-from pumhil.loop import LoopSpec, run_loop  # noqa: E402
-from pumhil.records import record_columns  # noqa: E402
-from pumhil.ring import ShmRing  # noqa: E402
-from pumhil.schema import apply_overrides, build, read_yaml  # noqa: E402
-from pumhil.snapshot import FIELDS  # noqa: E402
+from pumhil.rt.loop import LoopSpec, run_loop  # noqa: E402
+from pumhil.rt.records import record_columns  # noqa: E402
+from pumhil.rt.ring import ShmRing  # noqa: E402
+from pumhil.config.schema import apply_overrides, build, read_yaml  # noqa: E402
+from pumhil.rt.snapshot import FIELDS  # noqa: E402
 
 import fakedrives  # noqa: E402
 
@@ -178,7 +178,7 @@ def _fake_run(tmp_path, sets=(), duration_s=0.4, **knobs):
     ch = f"fake-{time.monotonic_ns()}"
     fakedrives.register()
     drives = fakedrives.configure(ch, **knobs)
-    from pumhil.assembly import build_controller
+    from pumhil.controllers.assembly import build_controller
 
     cols = record_columns(build_controller("pid", stage).telemetry_names())
     rec, snap = ShmRing.create(len(cols), 8192), ShmRing.create(len(FIELDS), 8)
@@ -248,7 +248,7 @@ def test_an_emcy_stops_the_run_exit_3(tmp_path):
 
 _PROBE = """
 import json, os, sys
-from pumhil.loop import setup_realtime
+from pumhil.rt.loop import setup_realtime
 warnings = setup_realtime(80, None, True, fifo=sys.argv[1] == "fifo")
 print(json.dumps({"policy": os.sched_getscheduler(0), "cpus": sorted(os.sched_getaffinity(0)),
                   "slack": int(open("/proc/self/timerslack_ns").read()), "warnings": warnings}))
@@ -286,7 +286,7 @@ def test_scheduler_fifo_where_permitted():
 
 _MAKE_WAY = """
 import json, os, threading
-from pumhil.run import _make_way, _set_threads
+from pumhil.ops.run import _make_way, _set_threads
 ev = threading.Event()
 t = threading.Thread(target=ev.wait, daemon=True)
 t.start()

@@ -3,7 +3,7 @@ import math
 import numpy as np
 import pytest
 
-from pumhil.metrics import tracking_metrics, windowed_metrics
+from pumhil.motion.metrics import tracking_metrics, windowed_metrics
 
 
 def test_hand_computed_case():

@@ -8,10 +8,10 @@ import time
 import numpy as np
 import pytest
 
-from pumhil.metrics import windowed_metrics
-from pumhil.recorder import Recorder, RunningMetrics, compute_metrics, load_records
-from pumhil.records import BASE_COLUMNS, col, record_columns
-from pumhil.ring import ShmRing
+from pumhil.motion.metrics import windowed_metrics
+from pumhil.ops.recorder import Recorder, RunningMetrics, compute_metrics, load_records
+from pumhil.rt.records import BASE_COLUMNS, col, record_columns
+from pumhil.rt.ring import ShmRing
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -109,7 +109,7 @@ def test_csv_has_one_line_per_row_exact_ints_and_flushes_without_close(tmp_path)
 
 
 def _writer_then_killed(path: str, name: str) -> None:
-    from pumhil.records import record_columns as rc
+    from pumhil.rt.records import record_columns as rc
 
     ring = ShmRing.attach(name)
     rec = Recorder(path, rc(()), ring, flush_interval_s=0.01)

@@ -2,7 +2,7 @@
 
 Every test runs ``pumhil run`` (the parent, the loop process and the simulator) with a fault
 injected in the simulator (``--sim-fault``, firmware_sim/faults.py) or in the host's bus
-(``--host-fault``, pumhil/faultbus.py), a separate socketcand client listening on the bus, and
+(``--host-fault``, pumhil/ops/faultbus.py), a separate socketcand client listening on the bus, and
 checks, besides the row's own reaction:
 
 * the stage never passed the hard stroke: the recorded positions, the positions in every TPDO
@@ -184,7 +184,7 @@ class Run:
         self.metrics = json.loads((out / "metrics.json").read_text())
         assert (out / "records.csv").exists(), \
             f"the run did not start (exit {self.code}): {self.metrics.get('stop_reason')}"
-        from pumhil.recorder import load_records
+        from pumhil.ops.recorder import load_records
 
         cols, self.d = load_records(out / "records.csv")
         self.c = {n: i for i, n in enumerate(cols)}

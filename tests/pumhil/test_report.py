@@ -35,12 +35,12 @@ def mpl_closed():
 def _synthetic_run_folder(out: Path, controller: str = "asmc", duration_s: float = 2.5) -> dict:
     """A well-formed run folder written with the recorder's own writer (ring -> Recorder ->
     records.csv, compute_metrics -> metrics.json) from an offline simulation."""
-    from pumhil import compare
+    from pumhil.offline import compare
     from pumhil.config import load_experiment, load_stage
-    from pumhil.recorder import Recorder, RunningMetrics, compute_metrics, write_json
-    from pumhil.records import BASE_COLUMNS, record_columns
-    from pumhil.ring import ShmRing
-    from pumhil.schema import to_plain
+    from pumhil.ops.recorder import Recorder, RunningMetrics, compute_metrics, write_json
+    from pumhil.rt.records import BASE_COLUMNS, record_columns
+    from pumhil.rt.ring import ShmRing
+    from pumhil.config.schema import to_plain
 
     stage = load_stage()
     exp = load_experiment("circle-10hz", stage.limits)
@@ -94,7 +94,7 @@ def _png_ok(path: Path) -> None:
 
 
 def test_report_on_a_synthetic_folder(tmp_path, mpl_closed):
-    from pumhil.report import report_run
+    from pumhil.ops.report import report_run
 
     out = tmp_path / "run"
     doc = _synthetic_run_folder(out)
@@ -114,7 +114,7 @@ def test_report_on_a_synthetic_folder(tmp_path, mpl_closed):
 
 
 def test_report_of_a_pid_run_has_no_estimates_figure(tmp_path, mpl_closed):
-    from pumhil.report import report_run
+    from pumhil.ops.report import report_run
 
     out = tmp_path / "run"
     _synthetic_run_folder(out, controller="pid", duration_s=1.0)
@@ -169,8 +169,8 @@ def test_compare_figures(tmp_path, mpl_closed):
 
 def test_figures_re_simulate_the_same_numbers():
     """compare() returns metrics only; the figures re-simulate: same seed, same numbers."""
-    from pumhil import compare
-    from pumhil.report import _simulate_job
+    from pumhil.offline import compare
+    from pumhil.ops.report import _simulate_job
 
     doc = compare.compare(["triangle-1hz"], jobs=1)
     from pumhil.config import experiment_path
@@ -180,7 +180,7 @@ def test_figures_re_simulate_the_same_numbers():
 
 
 def test_xy_path_only_when_both_axes_move():
-    from pumhil.report import Series, moves_both_axes
+    from pumhil.ops.report import Series, moves_both_axes
 
     t = np.linspace(0, 1, 100)
     line = np.column_stack((np.sin(t), np.zeros_like(t)))
@@ -190,7 +190,7 @@ def test_xy_path_only_when_both_axes_move():
 
 
 def test_labels_of_the_estimates():
-    from pumhil.report import estimate_label
+    from pumhil.ops.report import estimate_label
 
     assert estimate_label("theta_x_a1_per_s") == "X a₁ (1/s)"
     assert estimate_label("theta_x_f2c2_mm_s2") == "X f₂+c₂ (mm/s²)"
@@ -198,7 +198,7 @@ def test_labels_of_the_estimates():
 
 
 def test_report_of_a_run_that_stopped_before_any_row_or_was_cut_mid_line(tmp_path, mpl_closed):
-    from pumhil.report import load_run, report_run
+    from pumhil.ops.report import load_run, report_run
 
     out = tmp_path / "run"
     _synthetic_run_folder(out, duration_s=0.5)

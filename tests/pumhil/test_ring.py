@@ -14,7 +14,7 @@ import time
 import pytest
 from procs import ROOT, env, no_leftover_processes, pumhil, wait_for_line  # noqa: F401
 
-from pumhil.ring import SHM_DIR, ShmRing
+from pumhil.rt.ring import SHM_DIR, ShmRing
 
 pytestmark = [pytest.mark.skipif(not SHM_DIR.is_dir(), reason="no /dev/shm"),
               pytest.mark.usefixtures("no_leftover_processes")]
@@ -22,7 +22,7 @@ pytestmark = [pytest.mark.skipif(not SHM_DIR.is_dir(), reason="no /dev/shm"),
 #: A process that creates a ring, prints its name, then exits or waits to be killed.
 CREATOR = """
 import sys, time
-from pumhil.ring import ShmRing
+from pumhil.rt.ring import ShmRing
 r = ShmRing.create(4, 1000, purpose="test")
 r.push((1.0, 2.0, 3.0, 4.0))
 print(r.name, flush=True)

@@ -112,7 +112,7 @@ def test_safety_trips_across_processes_exit_3(tmp_path, sets, reasons):
     assert m["stop_reason"] in err
     assert RUN_FILES <= {p.name for p in out.iterdir()}
     # commands zero from the tripping cycle on, the drives told to disable
-    from pumhil.recorder import load_records
+    from pumhil.ops.recorder import load_records
 
     cols, d = load_records(out / "records.csv")
     c = {n: i for i, n in enumerate(cols)}
@@ -180,7 +180,7 @@ def test_operator_stop_disables_the_drives_and_exits_130(tmp_path, how):
 
 
 def _read_snapshot(folder):
-    from pumhil.snapshot import SnapshotReader
+    from pumhil.rt.snapshot import SnapshotReader
 
     name = json.loads((folder / "snapshot.json").read_text())["shm"]
     reader = SnapshotReader(name)
@@ -219,7 +219,7 @@ def test_a_stalled_loop_counts_one_overrun_and_does_not_catch_up_in_a_burst(tmp_
         # the stall (with this machine's jitter on top) reached the drives' 5 ms command
         # watchdog: stopping on it is the right outcome; the accounting below must hold anyway
         assert p.returncode == 3 and "0x8250" in m["stop_reason"], err
-    from pumhil.recorder import load_records
+    from pumhil.ops.recorder import load_records
 
     cols, d = load_records(out / "records.csv")
     c = {n: i for i, n in enumerate(cols)}
@@ -328,8 +328,8 @@ def _args(**kw):
 
 def test_bus_from_python_can_env_then_config_then_command_line(monkeypatch):
     from pumhil.config import load_stage
-    from pumhil.run import resolve_bus_kwargs
-    from pumhil.schema import ConfigError
+    from pumhil.ops.run import resolve_bus_kwargs
+    from pumhil.config.schema import ConfigError
 
     monkeypatch.setenv("CAN_INTERFACE", "virtual")
     monkeypatch.setenv("CAN_CHANNEL", "from-env")

@@ -5,7 +5,7 @@ import math
 import pytest
 
 from pumhil.config import Limits, SafetyConfig
-from pumhil.safety import Reason, Supervisor
+from pumhil.rt.safety import Reason, Supervisor
 
 T = 1_000_000  # 1 ms in ns
 
@@ -185,4 +185,30 @@ def test_loop_reported_stops_and_their_exit_codes(reason, code):
 
 def test_every_reason_has_an_exit_code():
     for r in Reason:
-        assert r.exit_code in (0, 3, 4, 130)
+        assert r.exit_code in (0, 3, 4, 5, 130)
+    assert Reason.PARENT_LOST.exit_code == Reason.HOST_FAILURE.exit_code == 5
+    assert Reason.SECOND_MASTER.exit_code == 3 and Reason.BUS_OVERLOAD.exit_code == 4
+
+
+def test_a_foreign_frame_on_our_ids_is_a_second_master():
+    from pumhil.config import Limits, SafetyConfig
+
+    sup = Supervisor(Limits(), SafetyConfig())
+    tr = sup.on_foreign_frame(123, 0x201, "RPDO1 of node 1")
+    assert tr is not None and tr.reason is Reason.SECOND_MASTER and tr.value == 0x201
+    assert "0x201" in tr.text and tr.t_ns == 123
+
+
+def test_bus_load_warns_then_stops_after_its_time():
+    from pumhil.config import Limits, SafetyConfig
+
+    sup = Supervisor(Limits(), SafetyConfig(bus_load_limit=0.9, bus_load_time_s=0.2))
+    ms = 1_000_000
+    assert sup.check_bus_load(0, 0.5) is None and not sup.events
+    assert sup.check_bus_load(50 * ms, 1.2) is None            # above: a warning only
+    assert len(sup.events) == 1 and "warning" in sup.events[0][1]
+    assert sup.check_bus_load(100 * ms, 0.8) is None            # back below: the clock resets
+    assert sup.check_bus_load(150 * ms, 1.5) is None
+    assert sup.check_bus_load(300 * ms, 1.5) is None            # 150 ms above: not yet
+    tr = sup.check_bus_load(350 * ms, 1.5)                      # 200 ms above: stop
+    assert tr is not None and tr.reason is Reason.BUS_OVERLOAD and tr.exit_code == 4

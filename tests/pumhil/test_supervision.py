@@ -91,7 +91,7 @@ class Proc:
         return json.loads((self.out / "metrics.json").read_text())
 
     def records(self) -> tuple[dict[str, int], np.ndarray]:
-        from pumhil.recorder import load_records
+        from pumhil.ops.recorder import load_records
 
         cols, d = load_records(self.out / "records.csv")
         return {n: i for i, n in enumerate(cols)}, d
@@ -305,7 +305,9 @@ def test_an_error_in_the_parent_stops_the_loop_first(tmp_path, monkeypatch):
     sequence runs (no SIGKILL of a loop that commands), the reason is recorded."""
     import argparse
 
-    from pumhil import recorder, run as run_mod
+    from pumhil.ops import recorder
+
+    from pumhil.ops import run as run_mod
 
     real_poll = recorder.Recorder.poll
 
@@ -344,7 +346,7 @@ def test_two_runs_never_share_a_folder(tmp_path):
 
 
 def test_default_folder_names_are_unique(tmp_path):
-    from pumhil.run import claim_run_folder
+    from pumhil.ops.run import claim_run_folder
 
     base = tmp_path / "runs" / "20261216T000000Z-circle-10hz-asmc"
     got: list[Path] = []
@@ -362,8 +364,8 @@ def test_default_folder_names_are_unique(tmp_path):
 
 
 def test_an_empty_folder_given_is_claimed_once(tmp_path):
-    from pumhil.run import claim_run_folder
-    from pumhil.schema import ConfigError
+    from pumhil.ops.run import claim_run_folder
+    from pumhil.config.schema import ConfigError
 
     out = tmp_path / "mine"
     out.mkdir()

@@ -1,6 +1,6 @@
 import pytest
 
-from pumhil import sweep
+from pumhil.offline import sweep
 
 
 ROWS = [

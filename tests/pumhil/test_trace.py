@@ -165,7 +165,7 @@ def test_the_lines_are_what_python_can_s_logger_writes(tmp_path):
     import can
 
     server = FakeSocketcand(FRAMES, echo=True)
-    from pumhil.recorder import TraceLogger
+    from pumhil.ops.recorder import TraceLogger
 
     trace = TraceLogger(server.kwargs(), tmp_path / "trace.log")
     trace.stop()
@@ -182,7 +182,7 @@ def test_the_lines_are_what_python_can_s_logger_writes(tmp_path):
 def test_a_bus_that_never_answers_the_echo_is_a_warning_not_a_hang(tmp_path, monkeypatch):
     import time
 
-    from pumhil import recorder
+    from pumhil.ops import recorder
 
     monkeypatch.setattr(recorder, "TRACE_STALL_S", 0.3)
     server = FakeSocketcand(FRAMES, echo=False)
@@ -197,7 +197,7 @@ def test_a_bus_that_never_answers_the_echo_is_a_warning_not_a_hang(tmp_path, mon
 def test_on_other_buses_python_can_writes_the_trace_and_stop_drains(tmp_path):
     import can
 
-    from pumhil.recorder import TraceLogger
+    from pumhil.ops.recorder import TraceLogger
 
     trace = TraceLogger({"interface": "virtual", "channel": "trace-test"}, tmp_path / "t.log")
     with can.Bus(interface="virtual", channel="trace-test") as node:

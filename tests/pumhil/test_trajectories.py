@@ -3,7 +3,7 @@ import math
 import numpy as np
 import pytest
 
-from pumhil import trajectories as tr
+from pumhil.motion import trajectories as tr
 
 
 def numeric_derivative(f, t, h=1e-6):

@@ -53,7 +53,7 @@ def test_unknown_name_without_a_close_match() -> None:
 
 def test_the_paper_controllers_are_built_ins() -> None:
     from pumhil.controllers import registry
-    from pumhil.paper import CONTROLLER_NAMES, COUPLING_VARIANT
+    from pumhil.offline.paper import CONTROLLER_NAMES, COUPLING_VARIANT
 
     assert registry.builtin_names() == (*CONTROLLER_NAMES, COUPLING_VARIANT)
     assert all(registry.info(n).builtin and registry.info(n).family for n in registry.builtin_names())
@@ -63,7 +63,7 @@ def test_the_paper_controllers_are_built_ins() -> None:
 
 def test_stage_factory_is_the_registry() -> None:
     """assembly.build_controller is a thin alias: the same parameters from the stage config."""
-    from pumhil.assembly import build_controller
+    from pumhil.controllers.assembly import build_controller
     from pumhil.config import load_stage
     from pumhil.controllers import registry
 

@@ -3,7 +3,7 @@
 Processes::
 
     pumhil run (this, the parent)         records.csv, trace.log, metrics.json, progress lines
-      |-- pumhil-loop (spawned)           pumhil/loop.py: the 1 kHz loop and nothing else
+      |-- pumhil-loop (spawned)           pumhil/rt/loop.py: the 1 kHz loop and nothing else
       |-- python -m firmware_sim (--sim)  the simulated drives (its own session)
 
 Order of events: everything is validated first (stage config with ``--set``, experiment and its
@@ -33,12 +33,12 @@ from typing import Any, Iterator
 import yaml
 
 from pumhil.config import Experiment, StageConfig, load_experiment, load_stage
-from pumhil.drives import first_line
+from pumhil.rt.drives import first_line
 from pumhil.exitcodes import (EXIT_BAD_INPUT, EXIT_BUS_FAILURE, EXIT_HOST_FAILURE, EXIT_OK,
                               EXIT_OPERATOR_STOP, EXIT_SAFETY_STOP)
-from pumhil.parentlink import Beater, ParentLink, encode_request
-from pumhil.safety import Reason
-from pumhil.schema import ConfigError, to_plain
+from pumhil.rt.parentlink import Beater, ParentLink, encode_request
+from pumhil.rt.safety import Reason
+from pumhil.config.schema import ConfigError, to_plain
 
 __all__ = ["RunPlan", "prepare", "execute", "resolve_bus_kwargs", "lockstep_latency_s",
            "StopSignals", "Interrupted", "EXIT_BAD_INPUT", "EXIT_SAFETY_STOP"]
@@ -60,7 +60,7 @@ class RunPlan:
     quiet: bool = False
     #: --sim: extra flags of ``python -m firmware_sim`` (fault injection: --fault, --faults)
     sim_args: tuple[str, ...] = ()
-    #: host-side fault injection: the loop's bus wrapped in pumhil.faultbus with these specs
+    #: host-side fault injection: the loop's bus wrapped in pumhil.ops.faultbus with these specs
     host_faults: tuple[str, ...] = ()
     #: --sim --sim-bus socketcan: the kernel CAN channel of the simulated drives (None: the
     #: userspace hub)
@@ -155,7 +155,7 @@ def claim_run_folder(out: Path, default: bool) -> Path:
 
 def prepare(args: Any) -> RunPlan:
     """Validate every input; :class:`ConfigError` (exit 2) before anything is started."""
-    from pumhil.assembly import build_controller
+    from pumhil.controllers.assembly import build_controller
 
     stage = load_stage(args.stage, args.overrides)
     exp = load_experiment(args.experiment, stage.limits)
@@ -174,12 +174,12 @@ def prepare(args: Any) -> RunPlan:
         if bus_kwargs.get("bitrate"):
             bitrate = float(bus_kwargs["bitrate"])
     sim_args = sim_fault_args(args, stage.simulation.truth)
-    from pumhil.simproc import sim_socketcan_channel
+    from pumhil.ops.simproc import sim_socketcan_channel
 
     sim_channel = sim_socketcan_channel(args)
     host_faults = tuple(getattr(args, "host_fault", None) or ())
     if host_faults:
-        from pumhil.faultbus import HostFaultError, parse_host_faults
+        from pumhil.ops.faultbus import HostFaultError, parse_host_faults
 
         try:
             parse_host_faults(list(host_faults))
@@ -213,7 +213,7 @@ def sim_fault_args(args: Any, truth: str | None = None) -> tuple[str, ...]:
     """``--sim-fault``/``--sim-faults`` as flags of ``python -m firmware_sim``, validated by the
     simulator itself with the ``truth`` file (``--check``: it parses them and exits) - pumhil
     never imports it. A bad truth file is blamed on ``simulation.truth``."""
-    from pumhil.simproc import SimulatorError, check_sim_inputs, input_error
+    from pumhil.ops.simproc import SimulatorError, check_sim_inputs, input_error
 
     faults = list(getattr(args, "sim_fault", None) or ())
     ffile = getattr(args, "sim_faults", None)
@@ -241,7 +241,7 @@ def probe_bus(bus_kwargs: dict[str, Any], source: str) -> None:
     before anything starts. Opening sends no frame."""
     import socket
 
-    from pumhil.drives import open_bus
+    from pumhil.rt.drives import open_bus
 
     shown = " ".join(f"{k}={v}" for k, v in bus_kwargs.items()
                      if k in ("interface", "inner_interface", "channel", "host", "port"))
@@ -441,7 +441,7 @@ def _silence(stream: Any) -> None:
 
 
 def _progress_line(s: dict, t_wall: float) -> str:
-    from pumhil.snapshot import PHASES
+    from pumhil.rt.snapshot import PHASES
 
     ph = PHASES[int(s["phase"])] if 0 <= int(s["phase"]) < len(PHASES) else "?"
     t = s["t_s"]
@@ -544,7 +544,7 @@ class _Run:
         self._start_loop(bus_kwargs)
 
     def _start_simulator(self) -> dict:
-        from pumhil.simproc import Simulator, SimulatorError
+        from pumhil.ops.simproc import Simulator, SimulatorError
 
         plan, lc = self.plan, self.plan.stage.loop
         cpus = sorted(os.sched_getaffinity(0))
@@ -574,10 +574,10 @@ class _Run:
         return bus_kwargs
 
     def _start_recording(self, bus_kwargs: dict) -> None:
-        from pumhil.recorder import Recorder, RunningMetrics, TraceLogger
-        from pumhil.records import record_columns
-        from pumhil.ring import ShmRing
-        from pumhil.snapshot import FIELDS, SNAPSHOT_ROWS
+        from pumhil.ops.recorder import Recorder, RunningMetrics, TraceLogger
+        from pumhil.rt.records import record_columns
+        from pumhil.rt.ring import ShmRing
+        from pumhil.rt.snapshot import FIELDS, SNAPSHOT_ROWS
 
         plan, lc, ev = self.plan, self.plan.stage.loop, self.plan.experiment.evaluation
         columns = record_columns(plan.telemetry_names)
@@ -595,13 +595,13 @@ class _Run:
 
     def _start_loop(self, bus_kwargs: dict) -> None:
 
-        from pumhil import dashboard as dash_mod
-        from pumhil import loop as loop_mod
+        from pumhil.ops import dashboard as dash_mod
+        from pumhil.rt import loop as loop_mod
 
         plan, lc = self.plan, self.plan.stage.loop
         loop_bus = bus_kwargs
         if plan.host_faults:
-            from pumhil.faultbus import wrap_bus_kwargs
+            from pumhil.ops.faultbus import wrap_bus_kwargs
 
             loop_bus = wrap_bus_kwargs(bus_kwargs, plan.host_faults, plan.stage.simulation.seed)
         ctx = mp.get_context("spawn")
@@ -649,7 +649,7 @@ class _Run:
                 pass
 
     def monitor(self) -> None:
-        from pumhil.snapshot import FIELDS
+        from pumhil.rt.snapshot import FIELDS
 
         next_line = self.t0 + 1.0
         while True:
@@ -774,7 +774,7 @@ class _Run:
                 self.host_failure(f"cannot write {self.plan.out_dir / 'records.csv'}", exc)
 
     def _metrics(self) -> dict:
-        from pumhil.recorder import compute_metrics
+        from pumhil.ops.recorder import compute_metrics
 
         plan, lc, ev = self.plan, self.plan.stage.loop, self.plan.experiment.evaluation
         result = self.result or {}
@@ -796,7 +796,7 @@ class _Run:
         return doc
 
     def _write_files(self, doc: dict) -> None:
-        from pumhil.recorder import summary_text, write_json
+        from pumhil.ops.recorder import summary_text, write_json
 
         plan, out_dir = self.plan, self.plan.out_dir
         name, ctrl = plan.experiment.name, plan.controller

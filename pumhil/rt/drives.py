@@ -77,11 +77,9 @@ def quiet_python_can() -> None:
 
 def open_bus(kwargs: dict[str, Any]) -> can.BusABC:
     """``can.Bus(**kwargs)`` with the configuration already resolved by the caller
-    (``ignore_config``: the parent process resolved python-can's config/env once)."""
+    (``ignore_config``: the parent process resolved python-can's config/env once). Our own
+    interfaces (``faultbus``) come in by python-can's entry points, as any plug-in's."""
     quiet_python_can()
-    from pumhil.faultbus import register
-
-    register()  # interface="faultbus" even where the entry point is not installed yet
     return can.Bus(ignore_config=True, **kwargs)
 
 

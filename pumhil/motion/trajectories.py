@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from pumhil.controllers.base import Reference
-from pumhil.inputs import InputError, decode, open_regular
+from pumhil.config.inputs import InputError, decode, open_regular
 
 TWO_PI = 2.0 * math.pi
 MAX_DURATION_S = 3600.0     # the longest experiment, and the longest span of a CSV path

@@ -14,7 +14,7 @@ __all__ = ["BASE_COLUMNS", "INT_COLUMNS", "record_columns", "col"]
 
 BASE_COLUMNS = (
     "cycle",              # index since the loop started
-    "phase",              # pumhil.snapshot.PHASES index
+    "phase",              # pumhil.rt.snapshot.PHASES index
     "t_s",                # experiment time from the drives' sample clock (NaN outside)
     "t_run_s",            # time since the first cycle, from the drives' sample clock
     "dt_s",               # true period of this sample (the controller's dt)
@@ -34,7 +34,7 @@ BASE_COLUMNS = (
     "lateness_us",                # SYNC sent - deadline
     "host_us",                    # last TPDO received -> both RPDOs sent
     "overrun",                    # 1: a late cycle
-    "safety",                     # pumhil.safety.Reason code latched so far (0: none)
+    "safety",                     # pumhil.rt.safety.Reason code latched so far (0: none)
 )
 
 INT_COLUMNS = frozenset({

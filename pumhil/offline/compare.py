@@ -24,16 +24,16 @@ from pathlib import Path
 
 import numpy as np
 
-from pumhil.assembly import build_controller, build_velocity_estimator
+from pumhil.controllers.assembly import build_controller, build_velocity_estimator
 from pumhil.config import Experiment, StageConfig, load_experiment, list_experiments, load_stage
-from pumhil.metrics import windowed_metrics
-from pumhil.paper import CONTROLLER_NAMES, paper_cell
+from pumhil.motion.metrics import windowed_metrics
+from pumhil.offline.paper import CONTROLLER_NAMES, paper_cell
 from pumhil.protocol.cia402 import STATUSWORD_BASE, State, apply_controlword
 from pumhil.protocol.codec import command_mv
 from pumhil.rt.phases import Phase
 from pumhil.rt.step import ControlStep
-from pumhil.safety import Supervisor
-from pumhil.schema import ConfigError
+from pumhil.rt.safety import Supervisor
+from pumhil.config.schema import ConfigError
 
 from firmware_sim.plant import StagePlant
 from firmware_sim.truth import TruthConfigError, load_truth
@@ -67,7 +67,7 @@ class BusLockstep:
     * steps the plant from event to event on its own sub-step grid in integer microseconds
       (partial steps only to reach an event or a grid point), as the simulated drives do;
     * lets each axis' command act at its own latency (``latency_us``: bus time of both TPDOs
-      + host time + the RPDOs up to the axis', see ``pumhil.run.lockstep_latency_s``);
+      + host time + the RPDOs up to the axis', see ``pumhil.ops.run.lockstep_latency_s``);
     * starts the stage where the simulator's does (the truth's initial position).
 
     With stick-slip friction the loop is chaotic: a 1e-16 difference in one sub-step flips an
@@ -136,7 +136,7 @@ def simulate(exp: Experiment, controller: str, stage: StageConfig, *,
     """Run one experiment with one controller on the simulated stage.
 
     ``latency_s`` is one latency for both axes, or ``(L_x, L_y)`` per axis (a run over the
-    bus: each axis' RPDO arrives at its own time, see pumhil.run.lockstep_latency_s).
+    bus: each axis' RPDO arrives at its own time, see pumhil.ops.run.lockstep_latency_s).
     ``bus``: model a lockstep bus run exactly (:class:`BusLockstep`; overrides latency_s)."""
     if bus is not None:
         return _simulate_bus(exp, controller, stage, bus, truth=truth, seed=seed,

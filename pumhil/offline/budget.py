@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 from pumhil.config import StageConfig
 from pumhil.controllers import registry
-from pumhil.paper import CONTROLLER_NAMES
+from pumhil.offline.paper import CONTROLLER_NAMES
 from pumhil.protocol import timing
 
 

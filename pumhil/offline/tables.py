@@ -1,6 +1,6 @@
 """Tables shaped like the paper's Tables 1 to 4, ours beside the paper's numbers.
 
-Each cell reads ``ours (paper)`` in µm. Input: the document of :func:`pumhil.compare.with_paper`.
+Each cell reads ``ours (paper)`` in µm. Input: the document of :func:`pumhil.offline.compare.with_paper`.
 """
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ from rich.console import Console
 from rich.table import Table
 
 from pumhil.controllers import registry
-from pumhil.paper import CONTROLLER_NAMES, COUPLING_VARIANT
+from pumhil.offline.paper import CONTROLLER_NAMES, COUPLING_VARIANT
 
 #: The paper's controllers: the columns of Tables 1 to 4 (a table shows those that were run).
 CTRLS = CONTROLLER_NAMES

@@ -18,8 +18,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-from pumhil import trajectories as tr
-from pumhil.schema import (
+from pumhil.motion import trajectories as tr
+from pumhil.config.schema import (
     ConfigError,
     FieldError,
     build,
@@ -28,7 +28,7 @@ from pumhil.schema import (
     spec,
 )
 
-PACKAGE_ROOT = Path(__file__).resolve().parent
+PACKAGE_ROOT = Path(__file__).resolve().parents[1]
 REPO_CONFIGS = PACKAGE_ROOT.parent / "configs"
 
 
@@ -176,7 +176,7 @@ class BusConfig:
 
 @dataclass(frozen=True, kw_only=True)
 class LoopConfig:
-    """The 1 kHz loop of ``pumhil run`` (pumhil/loop.py)."""
+    """The 1 kHz loop of ``pumhil run`` (pumhil/rt/loop.py)."""
 
     period_s: float = spec(0.001, doc="SYNC period, s (the drives' 1 kHz)", min=0.0002, max=0.01)
     spin_s: float = spec(200e-6, doc="busy-wait this long before each deadline instead of sleeping, s", min=0, max=0.002)
@@ -207,7 +207,7 @@ class LoopConfig:
 
 @dataclass(frozen=True, kw_only=True)
 class SafetyConfig:
-    """Timing-related limits of the safety supervisor (pumhil/safety.py); the motion limits are
+    """Timing-related limits of the safety supervisor (pumhil/rt/safety.py); the motion limits are
     under ``limits:``."""
 
     heartbeat_timeout_s: float = spec(1.0, doc="at start-up, every configured node must send a heartbeat within this, s", min=0.05, max=60.0)

@@ -15,12 +15,12 @@ from pathlib import Path
 import numpy as np
 
 from pumhil.config import load_experiment, load_stage
-from pumhil.paper import CONTROLLER_NAMES
+from pumhil.offline.paper import CONTROLLER_NAMES
 
 
 def _one(args):
     exp_name, controller, stage_path, overrides, latency_s, comp, truth_overrides = args
-    from pumhil.compare import simulate, stage_truth
+    from pumhil.offline.compare import simulate, stage_truth
 
     stage = load_stage(stage_path, overrides)
     exp = load_experiment(exp_name, stage.limits)
@@ -37,7 +37,7 @@ def sweep(exp_name: str, latencies_s: list[float], stage_path=None, overrides=No
     ``truth_overrides`` changes the simulated stage (dotted keys of firmware_sim's truth), e.g.
     ``{"plant.x.b0_factor": 1.0}`` to sweep on a stage that is exactly the nominal model.
     """
-    from pumhil.compare import stage_truth
+    from pumhil.offline.compare import stage_truth
 
     stage_truth(load_stage(stage_path, overrides), truth_overrides)  # bad inputs: exit 2 first
     work = [(exp_name, c, stage_path, overrides, L, comp, truth_overrides)
@@ -114,8 +114,8 @@ def main(args) -> int:
     lat = list(np.arange(args.from_us, args.to_us + 1e-9, args.step_us) * 1e-6)
     lat = [round(L, 9) for L in lat]
     comp = (False, True) if args.delay_compensation else (False,)
-    from pumhil.inputs import InputError, load_yaml
-    from pumhil.schema import ConfigError
+    from pumhil.config.inputs import InputError, load_yaml
+    from pumhil.config.schema import ConfigError
 
     truth_ov = {}
     for item in args.truth_set:

@@ -5,7 +5,7 @@ ready line (``python-can: interface=socketcand host=... port=... channel=...``) 
 imports it. It must never leave it running:
 
 * :meth:`Simulator.stop` (SIGTERM, then SIGKILL after a grace period) runs from ``finally``
-  in pumhil/run.py and from an ``atexit`` hook;
+  in pumhil/ops/run.py and from an ``atexit`` hook;
 * the simulator gets ``PR_SET_PDEATHSIG`` = SIGTERM, so even a SIGKILLed pumhil takes it down;
 * it runs in a session of its own: a Ctrl-C on the terminal reaches pumhil (which then stops
   the drives over the bus), not the simulator - otherwise the bus would vanish before the
@@ -33,7 +33,7 @@ from pathlib import Path
 
 import yaml
 
-from pumhil.schema import ConfigError
+from pumhil.config.schema import ConfigError
 
 __all__ = ["Simulator", "SimulatorError", "check_sim_inputs", "input_error", "sim_yaml_path",
            "SIM_BUSES", "sim_socketcan_channel"]

@@ -159,7 +159,7 @@ def _load_lenient(path: Path, width: int) -> np.ndarray:
 def _stage(plain: dict | None):
     """The StageConfig a run folder's config.yaml carries (else the default stage file)."""
     from pumhil.config import StageConfig, load_stage
-    from pumhil.schema import build
+    from pumhil.config.schema import build
 
     if plain:
         try:
@@ -172,7 +172,7 @@ def _stage(plain: dict | None):
 def initial_estimates(controller: str, stage_plain: dict | None = None) -> dict[str, float]:
     """The estimates' initial values: the controller built from the run's stage config, reset."""
     try:
-        from pumhil.assembly import build_controller
+        from pumhil.controllers.assembly import build_controller
 
         ctrl = build_controller(controller, _stage(stage_plain))
         ctrl.reset((0.0, 0.0))
@@ -201,7 +201,7 @@ def run_series(run: RunData) -> Series:
 
 
 def sim_series(sim, stage_plain: dict | None = None) -> Series:
-    """A :class:`pumhil.compare.SimRun` as a :class:`Series`."""
+    """A :class:`pumhil.offline.compare.SimRun` as a :class:`Series`."""
     est = {k: np.asarray(v) for k, v in sim.telemetry.items() if _is_estimate(k)}
     initial = initial_estimates(sim.controller, stage_plain) if est else {}
     return Series(sim.controller, np.asarray(sim.t_s), np.asarray(sim.ref_mm), np.asarray(sim.pos_mm),
@@ -310,7 +310,7 @@ def figure_position(series: list[Series], experiment: str, window: tuple[float, 
 def figure_error(series: list[Series], experiment: str, window: tuple[float, float | None],
                  note: str = ""):
     """Tracking error per axis vs time (µm), with each series' eq (33) figures in the legend."""
-    from pumhil.metrics import window_mask
+    from pumhil.motion.metrics import window_mask
 
     fig = _figure(10, 6.5)
     axes = fig.subplots(2, 1, sharex=True)
@@ -358,7 +358,7 @@ def figure_xy(series: list[Series], experiment: str, window: tuple[float, float 
               note: str = ""):
     """XY path over the evaluation window: reference vs measured (equal aspect), and the
     measured path with its error magnified so that it is visible at the path's scale."""
-    from pumhil.metrics import window_mask
+    from pumhil.motion.metrics import window_mask
 
     fig = _figure(12, 6)
     a1, a2 = fig.subplots(1, 2)
@@ -515,7 +515,7 @@ def _paper_for(run: RunData) -> dict | None:
     if not p:
         return None
     try:
-        from pumhil.paper import paper_cell
+        from pumhil.offline.paper import paper_cell
 
         return paper_cell(p["table"], p.get("key")).get(run.controller)
     except Exception:  # noqa: BLE001
@@ -661,7 +661,7 @@ def report_run(run_dir: str | Path, out_dir: str | Path | None = None) -> dict[s
 
 
 def _simulate_job(args):
-    from pumhil import compare as cmp
+    from pumhil.offline import compare as cmp
     from pumhil.config import load_experiment, load_stage
 
     exp_path, controller, stage_path, overrides, latency_s = args
@@ -674,13 +674,13 @@ def _simulate_job(args):
 def compare_figures(doc: dict, out_dir: str | Path, stage_path: str | None = None,
                     overrides: list[str] | None = None, latency_s: float | None = None,
                     jobs: int = 2) -> dict[str, dict[str, Path]]:
-    """Per experiment of ``doc`` (:func:`pumhil.compare.with_paper`): the figures of every
+    """Per experiment of ``doc`` (:func:`pumhil.offline.compare.with_paper`): the figures of every
     controller overlaid, and ``summary.md``. Returns ``{experiment: {kind: path}}``."""
     from concurrent.futures import ProcessPoolExecutor
 
-    from pumhil import compare as cmp
+    from pumhil.offline import compare as cmp
     from pumhil.config import load_experiment, load_stage
-    from pumhil.tables import markdown_tables
+    from pumhil.offline.tables import markdown_tables
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -696,7 +696,7 @@ def compare_figures(doc: dict, out_dir: str | Path, stage_path: str | None = Non
     runs: dict[str, dict[str, Any]] = {}
     for name, c, r in results:
         runs.setdefault(name, {})[c] = r
-    from pumhil.schema import to_plain
+    from pumhil.config.schema import to_plain
 
     plain = to_plain(stage)
     lat = stage.simulation.latency_s if latency_s is None else latency_s

@@ -5,17 +5,18 @@ machinery would hold the GIL; the 1 kHz loop has its own process, and the dashbo
 share the parent's either (the parent writes the CSV). The dashboard never talks to the loop
 except to stop it:
 
-* **in**: the loop's snapshot ring (~15 Hz, :class:`pumhil.snapshot.SnapshotReader`; the
+* **in**: the loop's snapshot ring (~15 Hz, :class:`pumhil.rt.snapshot.SnapshotReader`; the
   loop never waits for it: a full ring drops the snapshot), and the tail of the run folder's
   ``records.csv`` that the parent flushes every 100 ms (every cycle: exact running RMS / max,
-  lateness percentiles, the controller's adaptive estimates ``tel_theta_*``);
+  lateness percentiles, the controller's adaptive estimates ``tel_theta_*`` - or, for a
+  controller without any (PID, SMC-ESO, a plugin), its other telemetry ``tel_*``);
 * **out**: the terminal (alternate screen while it runs, the final frame and a final state
   line printed on the normal screen at the end);
 * **stop**: ``q`` (or Ctrl-C) sends SIGINT to the loop process: the loop's own stop path
   (zero command and disable controlword in the same cycle, then NMT stop). It never kills.
 
 Not a terminal (a pipe, CI, ``--no-dashboard``): no dashboard; ``pumhil run`` prints its one
-plain progress line per second instead (``pumhil/run.py``): exactly one of the two runs.
+plain progress line per second instead (``pumhil/ops/run.py``): exactly one of the two runs.
 
 Pure parts for tests: :class:`DashState` (aggregates snapshots and record rows) and
 :func:`render` (a rich renderable of the state); :func:`sparkline`.
@@ -39,6 +40,8 @@ __all__ = ["DashSpec", "DashState", "RecordsTail", "render", "sparkline", "Dashb
            "maybe_start", "final_line", "SPARK"]
 
 SPARK = "▁▂▃▄▅▆▇█"
+#: A controller's telemetry rows the panel shows at most (the rest: records.csv)
+TELEMETRY_ROWS = 12
 PHASE_LABEL = ("enabling drives", "lead-in to the start", "experiment", "ramp-down",
                "disabling", "stopping")
 _EXPERIMENT, _RAMP_DOWN = 2, 3
@@ -88,6 +91,7 @@ class DashSpec:
     following_error_um: float = 200.0
     late_threshold_us: float = 500.0
     initial_estimates: dict[str, float] = field(default_factory=dict)
+    telemetry_names: tuple[str, ...] = ()   # the controller's (records.csv: tel_<name>)
     refresh_hz: float = 10.0
     loop_cpu: int | None = None
 
@@ -121,7 +125,11 @@ class RecordsTail:
         self._f = f
         self.columns = tuple(header.decode("ascii").strip().split(","))
         names = [c for c in self.WANT if c in self.columns]
-        names += [c for c in self.columns if c.startswith("tel_theta_")]
+        tel = [c for c in self.columns if c.startswith("tel_")]
+        theta = [c for c in tel if c.startswith("tel_theta_")]
+        # the adaptive estimates if there are any, else the controller's telemetry (the first
+        # TELEMETRY_ROWS + 1: a panel shows no more)
+        names += theta or tel[:TELEMETRY_ROWS + 1]
         self.names = names
         self.usecols = [self.columns.index(c) for c in names]
         self.index = {c: i for i, c in enumerate(names)}
@@ -200,6 +208,9 @@ class DashState:
         self.tpdos = 0
         self.cycles_rec = 0
         self.estimates: dict[str, float] = {}
+        # a controller without adaptive estimates: its telemetry, latest value and range
+        self.telemetry: dict[str, float] = {}
+        self.tel_range: dict[str, tuple[float, float]] = {}
         self.snap_trace_used = False
         self.stop_requested: str | None = None
         self.final: dict | None = None
@@ -257,6 +268,17 @@ class DashState:
                 v = rows[-1, i]
                 if v == v:
                     self.estimates[name[4:]] = float(v)
+            elif name.startswith("tel_"):
+                col = rows[:, i]
+                col = col[np.isfinite(col)]
+                if col.size:
+                    key = name[4:]
+                    self.telemetry[key] = float(col[-1])
+                    lo, hi = float(col.min()), float(col.max())
+                    if key in self.tel_range:
+                        lo0, hi0 = self.tel_range[key]
+                        lo, hi = min(lo, lo0), max(hi, hi0)
+                    self.tel_range[key] = (lo, hi)
         ph = rows[:, idx["phase"]]
         exp = rows[ph == _EXPERIMENT]
         if not len(exp):
@@ -422,6 +444,49 @@ def _tracking(st: DashState, spark_w: int = 48):
     return Group(t, foot)
 
 
+def _has_estimates(st: DashState) -> bool:
+    return bool(st.spec.initial_estimates or st.estimates)
+
+
+def _telemetry_rows(st: DashState) -> list[str]:
+    """The telemetry a controller without adaptive estimates shows (its declared names, in
+    its order; those seen in the records if the spec has none)."""
+    names = [n for n in st.spec.telemetry_names if not n.startswith("theta_")] or list(st.telemetry)
+    return names
+
+
+def _estimates_title(st: DashState) -> str:
+    return "Adaptive estimates" if _has_estimates(st) or not _telemetry_rows(st) else "Controller telemetry"
+
+
+def _estimates_height(st: DashState) -> int:
+    if _has_estimates(st):
+        return max(1, len(st.spec.initial_estimates) or len(st.estimates)) + 3
+    n = len(_telemetry_rows(st))
+    return min(n, TELEMETRY_ROWS) + (1 if n > TELEMETRY_ROWS else 0) + 3 if n else 3
+
+
+def _telemetry(st: DashState):
+    """Any controller's telemetry, generically: name (unit from its suffix), latest value and
+    the range seen so far."""
+    from rich.table import Table
+
+    from pumhil.ops.report import estimate_label
+
+    names = _telemetry_rows(st)
+    t = Table(expand=True, box=None, pad_edge=False, header_style="bold")
+    t.add_column("signal")
+    t.add_column("now", justify="right")
+    t.add_column("min", justify="right")
+    t.add_column("max", justify="right")
+    for n in names[:TELEMETRY_ROWS]:
+        lo, hi = st.tel_range.get(n, (None, None))
+        t.add_row(estimate_label(n), _n(st.telemetry.get(n), ".4g"), _n(lo, ".4g"), _n(hi, ".4g"))
+    if len(names) > TELEMETRY_ROWS:
+        t.add_row(f"… {len(names) - TELEMETRY_ROWS} more in records.csv (tel_*)", "", "", "", style="dim")
+    return t
+
+
 def _estimates(st: DashState):
     from rich.table import Table
     from rich.text import Text
@@ -429,8 +494,11 @@ def _estimates(st: DashState):
     init = st.spec.initial_estimates
     names = list(init) or sorted(st.estimates)
     if not names:
-        return Text(f"{st.spec.controller} has no adaptive estimates", style="dim")
-    from pumhil.report import estimate_label
+        if _telemetry_rows(st):
+            return _telemetry(st)
+        return Text(f"{st.spec.controller} has no adaptive estimates and reports no telemetry",
+                    style="dim")
+    from pumhil.ops.report import estimate_label
 
     t = Table(expand=True, box=None, pad_edge=False, header_style="bold")
     t.add_column("estimate")
@@ -583,7 +651,7 @@ def _drives(st: DashState):
 def _safety(st: DashState):
     from rich.text import Text
 
-    from pumhil.safety import Reason
+    from pumhil.rt.safety import Reason
 
     s = st.snap or {}
     code = int(s.get("safety", 0) or 0)
@@ -610,13 +678,13 @@ def _final_style(doc: dict) -> str:
 
 def final_line(doc: dict, spec: DashSpec | None = None) -> str:
     """The one line that says how the run ended."""
-    from pumhil.report import LABEL
+    from pumhil.controllers.registry import label
 
     st = doc.get("status", "?")
     head = {"ok": "FINISHED", "stopped": "STOPPED"}.get(st, "FAULT")
     what = ""
     if spec is not None:
-        what = f" {spec.experiment} with {LABEL.get(spec.controller, spec.controller)}"
+        what = f" {spec.experiment} with {label(spec.controller)}"
     reason = doc.get("stop_reason")
     x, y = doc.get("x") or {}, doc.get("y") or {}
     nums = ""
@@ -632,7 +700,7 @@ def _header(st: DashState, wide: bool = True):
     from rich.table import Table
     from rich.text import Text
 
-    from pumhil.report import LABEL
+    from pumhil.controllers.registry import label
 
     sp = st.spec
     ph = st.phase()
@@ -645,7 +713,7 @@ def _header(st: DashState, wide: bool = True):
     else:
         done = 0.0
     title = Text.assemble(("pumhil run ", "bold"), (sp.experiment, "bold cyan"), " with ",
-                          (LABEL.get(sp.controller, sp.controller), "bold cyan"), f"  {sp.mode}")
+                          (label(sp.controller), "bold cyan"), f"  {sp.mode}")
     phase = PHASE_LABEL[ph] if 0 <= ph < len(PHASE_LABEL) else "starting"
     if st.final is not None:
         phase = "done"
@@ -691,8 +759,7 @@ class _Dashboard:
 
         st = self.st
         wide = width >= WIDE
-        n_est = max(1, len(st.spec.initial_estimates) or len(st.estimates))
-        est_h = n_est + 3 if (st.spec.initial_estimates or st.estimates) else 3
+        est_h = _estimates_height(st)
         drives_h, bus_h = 6, 5
         f = st.final
         safety_style = ("red" if (st.snap or {}).get("safety") or (f and f.get("status") == "fault")
@@ -703,7 +770,7 @@ class _Dashboard:
                             subtitle=KEYS, subtitle_align="right"),
                       size=3 if wide else 5)
         track = Layout(Panel(_tracking(st, spark_w), title="Tracking (µm)", border_style="blue"), size=6)
-        est = Panel(_estimates(st), title="Adaptive estimates", border_style="blue")
+        est = Panel(_estimates(st), title=_estimates_title(st), border_style="blue")
         drv = Panel(_drives(st), title="Drives", border_style="blue")
         bus = Panel(_bus(st), title="Bus", border_style="blue")
         loop = Layout(Panel(_loop(st, wide), title="Loop", border_style="blue"), size=5 if wide else 8)
@@ -739,7 +806,7 @@ def _child_main(spec: DashSpec, conn) -> None:
     from rich.console import Console
     from rich.live import Live
 
-    from pumhil.snapshot import SnapshotReader
+    from pumhil.rt.snapshot import SnapshotReader
 
     try:
         os.nice(10)
@@ -963,8 +1030,8 @@ def wanted(plan) -> bool:
 
 
 def spec_for(plan, snapshot_ring: str, loop_pid: int) -> DashSpec:
-    from pumhil.report import initial_estimates
-    from pumhil.schema import to_plain
+    from pumhil.ops.report import initial_estimates
+    from pumhil.config.schema import to_plain
 
     stage, exp = plan.stage, plan.experiment
     duration = exp.duration_s if plan.duration_s is None else min(plan.duration_s, exp.duration_s)
@@ -978,6 +1045,7 @@ def spec_for(plan, snapshot_ring: str, loop_pid: int) -> DashSpec:
         following_error_um=stage.limits.following_error_mm * 1000.0,
         late_threshold_us=stage.safety.late_threshold_s * 1e6,
         initial_estimates=initial_estimates(plan.controller, to_plain(stage)),
+        telemetry_names=tuple(plan.telemetry_names),
         loop_cpu=stage.loop.cpu)
 
 

@@ -1,7 +1,7 @@
 """The 1 kHz loop: SYNC, both drives' TPDOs, the control step, both RPDOs. Once per period.
 
 Runs in a process of its own that does nothing else (``multiprocessing`` spawn context,
-:func:`process_main`); the parent (pumhil/run.py) writes the files. The CAN protocol is the
+:func:`process_main`); the parent (pumhil/ops/run.py) writes the files. The CAN protocol is the
 only contract with the drives: this module never imports the simulator.
 
 One cycle (:func:`_cycles`; times are ``time.monotonic_ns``, all recorded in the cycle's row):
@@ -37,17 +37,17 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from pumhil.config import Experiment, StageConfig
-from pumhil.drives import BusLost, Drives, first_line, open_bus
+from pumhil.rt.drives import BusLost, Drives, first_line, open_bus
 from pumhil.motion.leadin import lead_in_us, min_jerk
-from pumhil.parentlink import ParentLink, StopWatch
+from pumhil.rt.parentlink import ParentLink, StopWatch
 from pumhil.protocol.codec import next_sync_counter
 from pumhil.protocol.definitions import Controlword, NmtCommand
-from pumhil.records import BASE_COLUMNS
-from pumhil.ring import ShmRing
+from pumhil.rt.records import BASE_COLUMNS
+from pumhil.rt.ring import ShmRing
 from pumhil.rt.osrt import set_parent_death_signal, set_timer_slack_ns, setup_realtime
 from pumhil.rt.step import ControlStep
-from pumhil.safety import Reason, Supervisor
-from pumhil.snapshot import FIELDS as SNAPSHOT_FIELDS
+from pumhil.rt.safety import Reason, Supervisor
+from pumhil.rt.snapshot import FIELDS as SNAPSHOT_FIELDS
 
 __all__ = ["LoopSpec", "LoopResult", "process_main", "run_loop", "setup_realtime",
            "set_timer_slack_ns", "min_jerk", "lead_in_us"]
@@ -71,7 +71,7 @@ class LoopSpec:
     snapshot_ring: str
     lockstep: bool = False
     duration_s: float | None = None
-    #: the parent's stop request and heartbeat (pumhil/parentlink.py); None: no parent watch
+    #: the parent's stop request and heartbeat (pumhil/rt/parentlink.py); None: no parent watch
     parent: ParentLink | None = None
 
 
@@ -79,7 +79,7 @@ class LoopSpec:
 class LoopResult:
     exit_code: int = 0
     status: str = "ok"                 # ok | stopped | fault
-    stop: dict | None = None           # pumhil.safety.Trip.as_dict()
+    stop: dict | None = None           # pumhil.rt.safety.Trip.as_dict()
     cycles: int = 0
     experiment_cycles: int = 0
     overruns: int = 0
@@ -112,7 +112,7 @@ class _Stop(Exception):
 def run_loop(spec: LoopSpec, stop_flag: list) -> LoopResult:
     """The whole lifecycle in this process. ``stop_flag[0]`` is set by the signal handlers
     (the signal's name); checked every cycle and in every wait."""
-    from pumhil.assembly import build_controller, build_velocity_estimator
+    from pumhil.controllers.assembly import build_controller, build_velocity_estimator
 
     stage, sc = spec.stage, spec.stage.safety
     res = LoopResult(t_start_ns=_mono())

@@ -1,7 +1,7 @@
 """The run folder: per-cycle CSV, metrics.json, trace.log, config.yaml, summary.txt.
 
 Runs in the parent process, never in the loop process. The loop pushes one fixed-width row
-per cycle into a :class:`pumhil.ring.ShmRing` and never waits for it; :meth:`Recorder.poll`
+per cycle into a :class:`pumhil.rt.ring.ShmRing` and never waits for it; :meth:`Recorder.poll`
 drains the ring into ``records.csv`` and flushes at least every ``loop.flush_interval_s``
 (<= 100 ms), so a crash or a kill loses at most a fraction of a second. Rows the loop could
 not store because the ring was full are counted in the ring and reported in metrics.json and
@@ -12,14 +12,14 @@ a spreadsheet, awk), and a file killed mid-run is still valid up to its last flu
 Parquet would need pyarrow and writes its footer (the schema and the row-group index) at
 close: a crash before that loses the whole file.
 
-Columns: :data:`pumhil.records.BASE_COLUMNS` then the controller's telemetry (``tel_*``).
+Columns: :data:`pumhil.rt.records.BASE_COLUMNS` then the controller's telemetry (``tel_*``).
 Integer columns are written as integers, the rest with ``repr`` (shortest round-trip), NaN as
 ``nan``.
 
 metrics.json::
 
     {"x": {"rms_um", "max_um"}, "y": {...}, "ae_um",        # eq (33) over the experiment's
-                                                            # evaluation window (pumhil.metrics)
+                                                            # evaluation window (pumhil.motion.metrics)
      "evaluation": {"start_s", "end_s", "n_samples"},
      "timing": {"lateness_us": {"p50", "p99", "p99_9", "max"}, "overruns", "overrun_share",
                 "host_us": {"p50", "p99", "max"}, "cycles", "lockstep"},
@@ -40,9 +40,9 @@ from typing import Any
 
 import numpy as np
 
-from pumhil.metrics import windowed_metrics
-from pumhil.records import INT_COLUMNS
-from pumhil.ring import ShmRing
+from pumhil.motion.metrics import windowed_metrics
+from pumhil.rt.records import INT_COLUMNS
+from pumhil.rt.ring import ShmRing
 
 __all__ = ["Recorder", "compute_metrics", "write_json", "summary_text", "load_records",
            "TraceLogger"]
@@ -517,7 +517,7 @@ class _NotifierTrace:
     def __init__(self, kwargs: dict, path: Path):
         import can
 
-        from pumhil.drives import open_bus
+        from pumhil.rt.drives import open_bus
 
         self.frames = 0
         self.t_last_rx = time.monotonic()

@@ -1,7 +1,7 @@
 """The loop's snapshot hook: a small state vector published ~15 Hz for a dashboard.
 
 The loop pushes one row of :data:`FIELDS` every ``1 / loop.snapshot_hz`` seconds of run time
-into a :class:`pumhil.ring.ShmRing` (a few rows deep). It never waits: if no one has read the
+into a :class:`pumhil.rt.ring.ShmRing` (a few rows deep). It never waits: if no one has read the
 previous snapshots and the ring is full, the new one is dropped. A consumer in any process
 attaches by name and reads the newest row::
 
@@ -15,7 +15,7 @@ attaches by name and reads the newest row::
 
 from __future__ import annotations
 
-from pumhil.ring import ShmRing
+from pumhil.rt.ring import ShmRing
 
 __all__ = ["FIELDS", "PHASES", "SnapshotReader", "SNAPSHOT_ROWS"]
 
@@ -36,7 +36,7 @@ FIELDS = (
     "overruns",         # since the start
     "records_dropped",  # loop -> recorder ring
     "missing_samples",  # cycles with a missing TPDO, since the start
-    "safety",           # pumhil.safety.Reason code (0: running)
+    "safety",           # pumhil.rt.safety.Reason code (0: running)
     "status_x", "status_y",
     "nmt_x", "nmt_y",   # the NMT state of each drive's latest heartbeat (-1: none yet)
     "frames_sent", "frames_received",  # the loop's bus counters since the start

@@ -222,7 +222,7 @@ class FaultBus(can.BusABC):
         self.faults = specs
         self._inj = _Injector(specs, int(fault_seed))
         self.channel_info = f"faultbus({getattr(self.inner, 'channel_info', inner_interface)})"
-        # pumhil.drives peeks at the socketcand client's socket to tell a closed connection
+        # pumhil.rt.drives peeks at the socketcand client's socket to tell a closed connection
         # from a quiet bus; the wrapper presents the same socket.
         sock = getattr(self.inner, "_SocketCanDaemonBus__socket", None)
         if sock is not None:
@@ -275,7 +275,7 @@ def register() -> None:
 
     if INTERFACE in ifaces.BACKENDS:
         return
-    ifaces.BACKENDS[INTERFACE] = ("pumhil.faultbus", "FaultBus")
+    ifaces.BACKENDS[INTERFACE] = ("pumhil.ops.faultbus", "FaultBus")
     ifaces.VALID_INTERFACES = frozenset(sorted(ifaces.BACKENDS))
     can.VALID_INTERFACES = ifaces.VALID_INTERFACES
     try:

@@ -27,8 +27,8 @@ their settings: :data:`STEP_KEYS`; their metrics: :data:`EXPERIMENT_METRICS` and
 ``*_METRICS`` tables below. Every step takes ``name:`` (shown in the report and selected with
 ``--steps``) and ``set:`` (stage overrides for that step only).
 
-How the runs are made: in-process, through :func:`pumhil.run.prepare` and
-:func:`pumhil.run.execute` - the same code as ``pumhil run``, so each run still has its loop in
+How the runs are made: in-process, through :func:`pumhil.ops.run.prepare` and
+:func:`pumhil.ops.run.execute` - the same code as ``pumhil run``, so each run still has its loop in
 a process of its own (and, with ``--sim``, a simulator of its own) and leaves a complete run
 folder under ``--out``. In-process rather than ``pumhil run`` as a subprocess because the
 script is validated into the very plans that are executed (validation and execution cannot
@@ -56,8 +56,8 @@ from typing import Any, Callable
 
 import yaml
 
-from pumhil.inputs import InputError, StrictLoader, load_yaml, read_text
-from pumhil.schema import ConfigError
+from pumhil.config.inputs import InputError, StrictLoader, load_yaml, read_text
+from pumhil.config.schema import ConfigError
 
 __all__ = ["ScriptError", "Script", "Step", "Check", "load_script", "run_script", "main",
            "EXPERIMENT_METRICS", "STEP_KEYS", "write_junit"]
@@ -148,7 +148,7 @@ class LList(list):
 
 
 class _Loader(StrictLoader):
-    """pumhil's strict YAML (pumhil/inputs.py), keeping the line of every key and item."""
+    """pumhil's strict YAML (pumhil/config/inputs.py), keeping the line of every key and item."""
 
 
 def _construct_mapping(loader: _Loader, node: yaml.MappingNode) -> LDict:
@@ -737,7 +737,7 @@ def _prep_drive_fault(v: _V, step: Step, where: str, sim: bool, spath, ls: bool)
                      "at": at, "code": code, "reasons": [str(r) for r in reasons],
                      "real": real, "fault": fault}
     if sim:
-        from pumhil.run import sim_fault_args
+        from pumhil.ops.run import sim_fault_args
 
         try:
             sim_fault_args(argparse.Namespace(sim=True, sim_fault=[fault], sim_faults=None))
@@ -863,7 +863,7 @@ class Runner:
     def run(self, step: Step, stage, experiment, controller: str, *, duration: float | None = None,
             sim_faults: tuple[str, ...] = (), cache: bool = False, tag: str = "",
             during: Callable[[], None] | None = None) -> RunResult:
-        from pumhil import run as run_mod
+        from pumhil.ops import run as run_mod
 
         key = (experiment.source, controller, tuple(step.overrides), duration,
                self.script.lockstep) if cache else None
@@ -981,7 +981,7 @@ class Runner:
                                      ok, unit))
 
     def _records(self, out: Path):
-        from pumhil.recorder import load_records
+        from pumhil.ops.recorder import load_records
 
         cols, d = load_records(out / "records.csv")
         return {n: i for i, n in enumerate(cols)}, d
@@ -1139,7 +1139,7 @@ class Runner:
         sent: list[int] = []
 
         def operator() -> None:
-            # the run's own SIGINT handler (pumhil.run) stops the loop, as a Ctrl-C would
+            # the run's own SIGINT handler (pumhil.ops.run) stops the loop, as a Ctrl-C would
             end = time.monotonic() + 30.0
             folder = None
             while time.monotonic() < end and folder is None:
@@ -1198,7 +1198,7 @@ class Runner:
         step.run_dirs.append(str(out))
         try:
             if self.sim:
-                from pumhil.simproc import Simulator, SimulatorError, sim_socketcan_channel
+                from pumhil.ops.simproc import Simulator, SimulatorError, sim_socketcan_channel
 
                 channel = sim_socketcan_channel(argparse.Namespace(**vars(self.bus_args),
                                                                    sim=True))
@@ -1212,7 +1212,7 @@ class Runner:
                 except SimulatorError as exc:
                     raise _BusFailure(str(exc)) from None
             else:
-                from pumhil.run import resolve_bus_kwargs
+                from pumhil.ops.run import resolve_bus_kwargs
 
                 bus_kwargs = resolve_bus_kwargs(stage, self.bus_args)
             found = read_nodes(stage, bus_kwargs, p["listen"], p["samples"])
@@ -1290,7 +1290,7 @@ def read_nodes(stage, bus_kwargs: dict, listen_s: float, samples: int) -> dict:
     operational is started for it and put back). No RPDO is sent: no drive is enabled."""
     import can
 
-    from pumhil.drives import open_bus
+    from pumhil.rt.drives import open_bus
     from pumhil.protocol.cia402 import decode_statusword
     from pumhil.protocol.codec import FrameError, decode_tpdo, encode_nmt, encode_sync
     from pumhil.protocol.cobid import cob_id
@@ -1585,7 +1585,7 @@ def main(args: argparse.Namespace) -> int:
     bus_args = _bus_namespace(args)
     if not args.sim:
         # the bus is checked before anything moves, like a bad script
-        from pumhil.run import bus_source, probe_bus, resolve_bus_kwargs
+        from pumhil.ops.run import bus_source, probe_bus, resolve_bus_kwargs
 
         st = next((s.prepared.get("stage") for s in script.steps if s.prepared
                    and s.prepared.get("stage") is not None), None)

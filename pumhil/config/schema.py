@@ -21,7 +21,7 @@ from dataclasses import MISSING, dataclass, field
 from pathlib import Path
 from typing import Any, Literal, get_args, get_origin
 
-from pumhil.inputs import InputError, load_yaml, load_yaml_file
+from pumhil.config.inputs import InputError, load_yaml, load_yaml_file
 
 
 class FieldError(ValueError):
@@ -170,7 +170,7 @@ def build(cls: type, data: Any, source: str, path: str = "") -> Any:
 
 
 def read_yaml(path: str | Path) -> dict:
-    """Read a YAML mapping strictly (pumhil/inputs.py); any flaw is a :class:`ConfigError`."""
+    """Read a YAML mapping strictly (pumhil/config/inputs.py); any flaw is a :class:`ConfigError`."""
     p = Path(path)
     try:
         data = load_yaml_file(p)

@@ -13,7 +13,7 @@ What it looks at, in order:
   ``mlockall`` in a throwaway process, the CPUs the loop can be pinned to;
 * **configuration**: limits consistent with each other (soft < hard, ...), every experiment
   inside them, and the latency budget: the configured bus's sample-to-actuation latency
-  against the exact sampled-loop check of the configured gains (``pumhil.budget``);
+  against the exact sampled-loop check of the configured gains (``pumhil.offline.budget``);
 * **bus**: opened at the configured bit rate; every configured node's heartbeat and NMT state
   within ``--listen`` seconds (nodes that answer but are not configured are named); one
   encoder reading per axis (one SYNC; a node that is not operational is started for it and
@@ -101,7 +101,7 @@ class Checker:
         self.fd = fd
         self.data_bitrate = data_bitrate
         self.sim_note = sim_note
-        self.bus_error = ""        # why the bus settings did not resolve (pumhil.run)
+        self.bus_error = ""        # why the bus settings did not resolve (pumhil.ops.run)
         self.findings: list[Finding] = []
         self.heartbeats: dict[int, list[tuple[float, int]]] = {}
         self.other_frames: dict[str, int] = {}
@@ -339,7 +339,7 @@ class Checker:
 
     def check_experiments(self) -> None:
         from pumhil.config import list_experiments, load_experiment
-        from pumhil.schema import ConfigError
+        from pumhil.config.schema import ConfigError
 
         bad = []
         names = list_experiments()
@@ -354,7 +354,7 @@ class Checker:
             self.add("experiments", OK, f"all {len(names)} experiments fit the limits", kind="config")
 
     def check_latency(self) -> None:
-        from pumhil import budget
+        from pumhil.offline import budget
         from pumhil.controllers import registry
 
         lc = self.stage.loop
@@ -742,7 +742,7 @@ def main(args) -> int:
     tmp = None
     try:
         if args.sim:
-            from pumhil.simproc import (
+            from pumhil.ops.simproc import (
                 Simulator,
                 SimulatorError,
                 check_sim_inputs,
@@ -765,8 +765,8 @@ def main(args) -> int:
                 return EXIT_BUS_FAILURE
             sim_note = f"the simulator, pid {sim.pid}"
         else:
-            from pumhil.run import resolve_bus_kwargs
-            from pumhil.schema import ConfigError
+            from pumhil.ops.run import resolve_bus_kwargs
+            from pumhil.config.schema import ConfigError
 
             try:
                 bus_kwargs = resolve_bus_kwargs(stage, args)

@@ -3,7 +3,7 @@
 Signals alone cannot carry a stop request reliably: one that arrives before the loop process
 has installed its handlers is lost, and a parent that fails or is stopped (Ctrl-Z, SIGSTOP, a
 blocked write) sends nothing at all. So the parent also writes two words the loop reads every
-cycle: a stop request (a :class:`pumhil.safety.Reason` code, latched) and its own heartbeat
+cycle: a stop request (a :class:`pumhil.rt.safety.Reason` code, latched) and its own heartbeat
 (monotonic ns). The loop stops the drives on a request, on a parent whose heartbeat is older
 than ``safety.parent_timeout_s``, and on a parent that is gone (``getppid`` changed).
 
@@ -84,7 +84,7 @@ class StopWatch:
         self._n = 0
 
     def cause(self, now_ns: int) -> tuple[int, str] | None:
-        from pumhil.safety import Reason
+        from pumhil.rt.safety import Reason
 
         if self.stop_flag[0]:
             return int(Reason.OPERATOR), f"operator stop ({self.stop_flag[0]})"
@@ -111,7 +111,7 @@ class StopWatch:
 def _requested(word: int) -> tuple[int, str]:
     import signal
 
-    from pumhil.safety import Reason
+    from pumhil.rt.safety import Reason
 
     code, signum = word >> 8, word & 0xFF
     try:
