@@ -25,9 +25,9 @@ from concurrent.futures import ProcessPoolExecutor
 import numpy as np
 from scipy.optimize import minimize
 
-from pumhil.compare import simulate
+from pumhil.offline.compare import simulate
 from pumhil.config import load_experiment, load_stage
-from pumhil.paper import paper_cell
+from pumhil.offline.paper import paper_cell
 
 from firmware_sim.truth import load_truth
 
