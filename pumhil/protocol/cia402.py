@@ -10,8 +10,9 @@ as code): the tests run the host sequences against it.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from types import MappingProxyType
-from typing import Mapping, NamedTuple
+from typing import NamedTuple
 
 from .definitions import CW, STATUSWORD_BASE, SW, Controlword, State
 

@@ -11,10 +11,11 @@ from __future__ import annotations
 import argparse
 import sys
 from collections import OrderedDict
-from typing import Mapping
+from collections.abc import Mapping
 
 from cantools.database.can import Database, Message, Node, Signal
 from cantools.database.conversion import BaseConversion
+from cantools.database.namedsignalvalue import NamedSignalValue
 
 from . import definitions as d
 from .cobid import cob_id, validate_node_id
@@ -32,7 +33,7 @@ def message_name(frame: d.FrameDef, axis: str | None = None) -> str:
     return frame.name if axis is None else f"{frame.name}_{axis.upper()}"
 
 
-def _choices(choices: Mapping[int, str] | None) -> OrderedDict[int, str] | None:
+def _choices(choices: Mapping[int, str] | None) -> OrderedDict[int, str | NamedSignalValue] | None:
     return None if choices is None else OrderedDict(sorted(choices.items()))
 
 

@@ -14,9 +14,9 @@ from __future__ import annotations
 
 import enum
 import struct
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from types import MappingProxyType
-from typing import Mapping
 
 # --------------------------------------------------------------------------------------------
 # Bus, nodes, periods

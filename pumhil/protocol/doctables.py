@@ -15,9 +15,10 @@ import argparse
 import json
 import re
 import sys
+from collections.abc import Callable
 from importlib import resources
 from pathlib import Path
-from typing import Callable
+from typing import Any
 
 from . import definitions as d
 from . import timing
@@ -151,9 +152,10 @@ def budget() -> str:
     return timing.render_markdown(timing.default_budgets())
 
 
-def _paper() -> dict:
+def _paper() -> dict[str, Any]:
     text = resources.files("pumhil.data").joinpath("paper_tables.json").read_text("utf-8")
-    return json.loads(text)
+    paper: dict[str, Any] = json.loads(text)
+    return paper
 
 
 def _two_pi_times(expr: str) -> float:
@@ -177,13 +179,10 @@ def delay_margin() -> str:
                             ("pid", "PID (30)")):
             w, pm0 = timing.loop_phase_margin_deg(m["a1"], m["a0"], wc, 0.0, ctrl)
             dm = timing.loop_delay_margin_s(m["a1"], m["a0"], wc, ctrl)
-
-            def pm(delay: float) -> str:
-                return f"{timing.loop_phase_margin_deg(m['a1'], m['a0'], wc, delay, ctrl)[1]:.0f}"
-
+            pms = [f"{timing.loop_phase_margin_deg(m['a1'], m['a0'], wc, delay, ctrl)[1]:.0f}"
+                   for delay in (zoh, zoh + lat[100][k], zoh + lat[200][k], zoh + period)]
             rows.append([axis.upper(), label, f"{w / 6.283185307179586:.0f}", f"{pm0:.0f}",
-                         f"{dm * 1e3:.2f}", pm(zoh), pm(zoh + lat[100][k]),
-                         pm(zoh + lat[200][k]), pm(zoh + period)])
+                         f"{dm * 1e3:.2f}", *pms])
     return _table(
         ["axis", "controller", "crossover (Hz)", "PM, no delay (deg)",
          "delay margin (ms, total)", "PM, ZOH only", "PM, event-driven, host 100 us",
@@ -204,13 +203,11 @@ def delay_discrete() -> str:
         wc = _two_pi_times(gains[f"w_c{axis}"])
         for ctrl, label in (("smc", "ASMC / SMC-ESO"), ("pid", "PID")):
             for vel, vlabel in (("ideal", "lag-free"), ("backward", "backward difference")):
-                def cell(delay: float) -> str:
-                    r = timing.loop_spectral_radius(m["a1"], m["a0"], m["b0"], wc, delay,
-                                                    period, ctrl, vel)
-                    return f"{r:.3f}" if r < 1.0 else f"**{r:.3f} unstable**"
-
-                rows.append([axis.upper(), label, vlabel, cell(0.0), cell(classic[100][k]),
-                             cell(classic[200][k]), cell(fd[k]), cell(period)])
+                radii = [timing.loop_spectral_radius(m["a1"], m["a0"], m["b0"], wc, delay,
+                                                     period, ctrl, vel)
+                         for delay in (0.0, classic[100][k], classic[200][k], fd[k], period)]
+                cells = [f"{r:.3f}" if r < 1.0 else f"**{r:.3f} unstable**" for r in radii]
+                rows.append([axis.upper(), label, vlabel, *cells])
     return _table(
         ["axis", "controller", "velocity", "no transport delay", "event-driven, host 100 us",
          "event-driven, host 200 us", "CAN FD, host 100 us", "synchronous RPDO (1 ms)"],
@@ -251,7 +248,7 @@ def extract_blocks(text: str) -> dict[str, str]:
 
 
 def replace_blocks(text: str, blocks: dict[str, str]) -> str:
-    def sub(m: re.Match) -> str:
+    def sub(m: re.Match[str]) -> str:
         name = m["name"]
         if name not in blocks:
             raise KeyError(f"doc has an unknown generated block {name!r}")

@@ -33,9 +33,16 @@ import cmath
 import math
 import sys
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from . import definitions as d
 from .cobid import cob_id
+
+if TYPE_CHECKING:  # numpy is imported where it is used: the codecs do not need it
+    import numpy as np
+    import numpy.typing as npt
+
+    Matrix = npt.NDArray[np.float64]
 
 __all__ = [
     "INTERMISSION_BITS", "FD_LENGTHS", "FrameBits", "frame_bits", "frame_time_s",
@@ -64,17 +71,18 @@ class FrameBits(int):
     nominal_bits: int
     data_bits: int
 
-    def __new__(cls, nominal_bits: int, data_bits: int = 0) -> "FrameBits":
+    def __new__(cls, nominal_bits: int, data_bits: int = 0) -> FrameBits:
         obj = super().__new__(cls, nominal_bits + data_bits)
         obj.nominal_bits = nominal_bits
         obj.data_bits = data_bits
         return obj
 
     def time_s(self, bitrate_bps: float, data_bitrate_bps: float | None = None) -> float:
-        if self.data_bits and not data_bitrate_bps:
+        if not self.data_bits:
+            return self.nominal_bits / bitrate_bps
+        if not data_bitrate_bps:
             raise ValueError("a frame with data-phase bits needs data_bitrate_bps")
-        t = self.nominal_bits / bitrate_bps
-        return t + self.data_bits / data_bitrate_bps if self.data_bits else t
+        return self.nominal_bits / bitrate_bps + self.data_bits / data_bitrate_bps
 
     def __repr__(self) -> str:
         if self.data_bits:
@@ -296,7 +304,7 @@ def loop_delay_margin_s(a1: float, a0: float, wc_rad_s: float,
     return math.radians(pm) / w
 
 
-def _expm(m):
+def _expm(m: Matrix) -> Matrix:
     """Matrix exponential (scaling and squaring with a Taylor series; small matrices only)."""
     import numpy as np
 
@@ -342,7 +350,7 @@ def loop_spectral_radius(a1: float, a0: float, b0: float, wc_rad_s: float, delay
     A = np.array([[0.0, 1.0], [-a0, -a1]])
     B = np.array([0.0, b0])
 
-    def zoh(tau: float):
+    def zoh(tau: float) -> tuple[Matrix, Matrix]:
         m = np.zeros((3, 3))
         m[:2, :2], m[:2, 2] = A * tau, B * tau
         e = _expm(m)
@@ -367,7 +375,7 @@ def loop_spectral_radius(a1: float, a0: float, b0: float, wc_rad_s: float, delay
         u_row[0] += cv / T
         u_row[3] = -cv / T
 
-    def u_hist(j: int):           # row giving u_(k-j) from z_k, j >= 0
+    def u_hist(j: int) -> Matrix:           # row giving u_(k-j) from z_k, j >= 0
         if j == 0:
             return u_row
         r = np.zeros(n)
