@@ -49,6 +49,16 @@ class AxisConfig:
         if self.direction not in (1, -1):
             raise FieldError("direction", f"must be 1 or -1, got {self.direction!r}")
 
+    @property
+    def mm_per_count(self) -> float:
+        """Signed: direction x resolution, mm per encoder count."""
+        return self.resolution_um * 1e-3 * self.direction
+
+    def position_mm(self, counts: Any) -> Any:
+        """Encoder counts (an int, or an array) to the stage's position, mm. The one place
+        counts become millimetres: the loop, compare, check and accept all call it."""
+        return counts * self.mm_per_count + self.offset_mm
+
 
 @dataclass(frozen=True, kw_only=True)
 class Axes:

@@ -154,15 +154,13 @@ def simulate(exp: Experiment, controller: str, stage: StageConfig, *,
     vel = build_velocity_estimator(stage)
     T = PERIOD_S
     n = int(round((duration_s or exp.duration_s) / T))
-    res_x = stage.axes.x.resolution_um * 1e-3 * stage.axes.x.direction
-    res_y = stage.axes.y.resolution_um * 1e-3 * stage.axes.y.direction
-    off_x, off_y = stage.axes.x.offset_mm, stage.axes.y.offset_mm
+    ax, ay = stage.axes.x, stage.axes.y
     u_max = stage.limits.command_v
     dist_x, dist_y = exp.disturbance.x, exp.disturbance.y
 
     plant.reset(traj.start_mm())
     cx, cy = plant.sample_counts()
-    q0 = (cx * res_x + off_x, cy * res_y + off_y)
+    q0 = (ax.position_mm(cx), ay.position_mm(cy))
     ctrl.reset(q0)
     vel.reset(q0)
     names = ctrl.telemetry_names()
@@ -177,7 +175,7 @@ def simulate(exp: Experiment, controller: str, stage: StageConfig, *,
     for k in range(n):
         t = k * T
         cx, cy = plant.sample_counts()
-        q = (cx * res_x + off_x, cy * res_y + off_y)
+        q = (ax.position_mm(cx), ay.position_mm(cy))
         qd = vel.update(q, T)
         r = traj.at(t)
         ux, uy = ctrl.update(q, qd, r, T)

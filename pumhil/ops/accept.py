@@ -1374,7 +1374,7 @@ def read_nodes(stage, bus_kwargs: dict, listen_s: float, samples: int) -> dict:
             s = got.get(cfg.node_id)
             if s:
                 counts = np.array([c for c, _ in s], dtype=float)
-                mm = counts * cfg.resolution_um * 1e-3 * cfg.direction + cfg.offset_mm
+                mm = cfg.position_mm(counts)
                 rec["position_mm"] = float(np.mean(mm))
                 rec["noise_um"] = float(np.std(mm) * 1000.0)
                 rec["samples"] = len(s)

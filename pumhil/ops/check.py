@@ -609,7 +609,7 @@ class Checker:
                          "docs/protocol.md (TPDO1 on SYNC in NMT operational)")
                 continue
             counts, sw, _ = got[n]
-            q = counts * cfg.resolution_um * 1e-3 * cfg.direction + cfg.offset_mm
+            q = cfg.position_mm(counts)
             s = decode_statusword(sw)
             state = s.state.name.lower()
             flags = [k for k in ("fault", "watchdog_tripped", "internal_limit", "pos_limit_switch",

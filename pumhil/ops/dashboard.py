@@ -471,7 +471,7 @@ def _telemetry(st: DashState):
     the range seen so far."""
     from rich.table import Table
 
-    from pumhil.ops.report import estimate_label
+    from pumhil.controllers.telemetry import estimate_label
 
     names = _telemetry_rows(st)
     t = Table(expand=True, box=None, pad_edge=False, header_style="bold")
@@ -498,7 +498,7 @@ def _estimates(st: DashState):
             return _telemetry(st)
         return Text(f"{st.spec.controller} has no adaptive estimates and reports no telemetry",
                     style="dim")
-    from pumhil.ops.report import estimate_label
+    from pumhil.controllers.telemetry import estimate_label
 
     t = Table(expand=True, box=None, pad_edge=False, header_style="bold")
     t.add_column("estimate")
@@ -1030,8 +1030,7 @@ def wanted(plan) -> bool:
 
 
 def spec_for(plan, snapshot_ring: str, loop_pid: int) -> DashSpec:
-    from pumhil.ops.report import initial_estimates
-    from pumhil.config.schema import to_plain
+    from pumhil.controllers.telemetry import initial_estimates
 
     stage, exp = plan.stage, plan.experiment
     duration = exp.duration_s if plan.duration_s is None else min(plan.duration_s, exp.duration_s)
@@ -1044,7 +1043,7 @@ def spec_for(plan, snapshot_ring: str, loop_pid: int) -> DashSpec:
         period_s=stage.loop.period_s, lockstep=plan.lockstep,
         following_error_um=stage.limits.following_error_mm * 1000.0,
         late_threshold_us=stage.safety.late_threshold_s * 1e6,
-        initial_estimates=initial_estimates(plan.controller, to_plain(stage)),
+        initial_estimates=initial_estimates(plan.controller, stage),
         telemetry_names=tuple(plan.telemetry_names),
         loop_cpu=stage.loop.cpu)
 

@@ -34,6 +34,10 @@ from pathlib import Path
 from typing import Any, Iterable
 
 import numpy as np
+
+from pumhil.controllers.telemetry import estimate_label
+from pumhil.controllers.telemetry import initial_estimates as _initial_estimates
+from pumhil.controllers.telemetry import is_estimate as _is_estimate
 import yaml
 
 from pumhil.controllers import registry
@@ -170,21 +174,8 @@ def _stage(plain: dict | None):
 
 
 def initial_estimates(controller: str, stage_plain: dict | None = None) -> dict[str, float]:
-    """The estimates' initial values: the controller built from the run's stage config, reset."""
-    try:
-        from pumhil.controllers.assembly import build_controller
-
-        ctrl = build_controller(controller, _stage(stage_plain))
-        ctrl.reset((0.0, 0.0))
-        return {k: float(v) for k, v in ctrl.telemetry().items() if _is_estimate(k)}
-    except Exception:  # noqa: BLE001 - initial values are a nicety, never a failure
-        return {}
-
-
-def _is_estimate(name: str) -> bool:
-    """ASMC's adapted parameters (eqs (18), (20)); SMC-ESO's observer state and PID's integral
-    are no adaptive estimates."""
-    return name.startswith("theta_")
+    """The estimates' initial values for a run folder's stage config."""
+    return _initial_estimates(controller, _stage(stage_plain))
 
 
 def run_series(run: RunData) -> Series:
@@ -209,24 +200,6 @@ def sim_series(sim, stage_plain: dict | None = None) -> Series:
 
 
 # --------------------------------------------------------------------------- figures
-
-_UNITS = {"per_s": "1/s", "per_s2": "1/s²", "mm_s2": "mm/s²", "mm_s": "mm/s", "mm": "mm", "v": "V"}
-_PARAM = {"a1": "a₁", "a0": "a₀", "f1": "f₁", "f2": "f₂", "c1": "c₁", "f2c2": "f₂+c₂"}
-
-
-def estimate_label(name: str) -> str:
-    """``theta_x_a1_per_s`` -> ``X â₁ (1/s)``; ``a_hat_y_mm_s2`` -> ``Y ESO disturbance â (mm/s²)``."""
-    if name.startswith("a_hat_"):
-        rest = name[len("a_hat_"):]
-        axis, _, unit = rest.partition("_")
-        return f"{axis.upper()} ESO lumped disturbance (x̂₃) ({_UNITS.get(unit, unit)})"
-    if name.startswith("theta_"):
-        rest = name[len("theta_"):]
-        axis, _, rest = rest.partition("_")
-        param, _, unit = rest.partition("_")
-        return f"{axis.upper()} {_PARAM.get(param, param)} ({_UNITS.get(unit, unit)})"
-    return name
-
 
 def _figure(w: float, h: float):
     from matplotlib.figure import Figure

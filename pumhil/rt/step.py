@@ -81,9 +81,7 @@ class ControlStep:
         self.ramp_us = int(round(lc.ramp_down_s * 1e6))
         self.enable_timeout_ns = int(lc.enable_timeout_s * 1e9)
         self.disable_wait_ns = int(lc.disable_wait_s * 1e9)
-        self.mm_per_count = (ax.resolution_um * 1e-3 * ax.direction,
-                             ay.resolution_um * 1e-3 * ay.direction)
-        self.offset_mm = (ax.offset_mm, ay.offset_mm)
+        self.axes = (ax, ay)
         self.start_pos = self.traj.start_mm()
         self.end_ref = Reference(self.traj.at(duration_s).pos_mm, (0.0, 0.0), (0.0, 0.0))
         self.reset_faults = sc.reset_faults_on_start
@@ -189,8 +187,8 @@ class ControlStep:
         else:
             nx, ny = raw_x, raw_y
             self.dt_us = self.period_us
-        q_x = nx * self.mm_per_count[0] + self.offset_mm[0]
-        q_y = ny * self.mm_per_count[1] + self.offset_mm[1]
+        q_x = self.axes[0].position_mm(nx)
+        q_y = self.axes[1].position_mm(ny)
         if self.have_ctrl:
             self.dq_x, self.dq_y = q_x - self.q_x, q_y - self.q_y
             self.t_run_us += self.dt_us

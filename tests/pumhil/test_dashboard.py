@@ -25,12 +25,13 @@ TITLES = ("pumhil · live", "Tracking (µm)", "Adaptive estimates", "Drives", "B
 
 
 def spec(**kw) -> DashSpec:
-    from pumhil.ops.report import initial_estimates
+    from pumhil.config import load_stage
+    from pumhil.controllers.telemetry import initial_estimates
 
     base = dict(snapshot_ring="none", loop_pid=0, run_dir="/nonexistent", experiment="circle-10hz",
                 controller="asmc", mode="simulator, real time", duration_s=4.0, evaluation_start_s=2.0,
                 evaluation_end_s=None, node_ids=(1, 2), bitrate=1e6,
-                initial_estimates=initial_estimates("asmc"))
+                initial_estimates=initial_estimates("asmc", load_stage()))
     base.update(kw)
     return DashSpec(**base)
 

@@ -190,7 +190,7 @@ def test_xy_path_only_when_both_axes_move():
 
 
 def test_labels_of_the_estimates():
-    from pumhil.ops.report import estimate_label
+    from pumhil.controllers.telemetry import estimate_label
 
     assert estimate_label("theta_x_a1_per_s") == "X a₁ (1/s)"
     assert estimate_label("theta_x_f2c2_mm_s2") == "X f₂+c₂ (mm/s²)"

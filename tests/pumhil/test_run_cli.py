@@ -164,12 +164,21 @@ def test_operator_stop_disables_the_drives_and_exits_130(tmp_path, how):
     assert snap["phase"] == 2 and snap["safety"] == 0 and abs(snap["err_x_um"]) < 200
     assert snap["nmt_x"] == snap["nmt_y"] == 0x05            # operational, by heartbeat
     assert snap["frames_sent"] > 3 * 300 and snap["frames_received"] > 2 * 300  # >= 0.3 s of cycles
+    # when the disable went out, by the loop's own clock (the machine's monotonic clock, as
+    # t_sig): a listener's frames arrive in batches, its stamps are late by up to one
+    from pumhil.ops.recorder import load_records
+
+    cols, d = load_records(out / "records.csv")
+    c = {n: i for i, n in enumerate(cols)}
+    off = d[(d[:, c["cw_x"]] == 0) & (d[:, c["t_rpdo_ns"]] > t_sig)]
+    assert len(off), "no disable after the signal"
+    assert off[0, c["t_rpdo_ns"]] - t_sig < 20e6  # (signal delivery + one or two periods)
     for node in (1, 2):
         rp = _rpdos(frames, node)
         assert rp[-1][1:] == (0x0000, 0), rp[-3:]  # last RPDO: disable voltage, 0 mV
-        first_disable = next(t for t, cw, mv in rp if t > t_sig and cw == 0)
-        assert first_disable - t_sig < 20e6  # (signal delivery + one or two periods)
-        sw_after = [sw for t, sw in _statuswords(frames, node) if t > first_disable]
+        i_off = max(i for i, (_, cw, mv) in enumerate(rp) if cw != 0) + 1
+        first_disable = rp[i_off][0]
+        sw_after = [sw for t, sw in _statuswords(frames, node) if t >= first_disable]
         assert any(sw & 0x4F == 0x40 for sw in sw_after), [hex(s) for s in sw_after]  # disabled
     m = metrics(out)
     assert m["status"] == "stopped" and m["exit_code"] == 130 and m["stop"]["reason"] == "operator"
