@@ -51,6 +51,7 @@ The command is saturated to ``±u_max_v``; no anti-windup (the paper has none).
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable, Sized
 from dataclasses import dataclass
 
 from .base import (
@@ -76,10 +77,11 @@ def _check_bounds(name: str, value: object, n: int) -> tuple[float, ...] | None:
     """``None`` or ``n`` non-NaN floats (``±inf`` allowed: an open side)."""
     if value is None:
         return None
-    if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or len(value) != n:  # type: ignore[arg-type]
+    if (isinstance(value, (str, bytes)) or not isinstance(value, Sized)
+            or not isinstance(value, Iterable) or len(value) != n):
         raise ValueError(f"{name} must be None or a sequence of {n} numbers, got {value!r}")
     out = []
-    for i, v in enumerate(value):  # type: ignore[attr-defined]
+    for i, v in enumerate(value):
         if isinstance(v, bool):
             raise ValueError(f"{name}[{i}] must be a number, got {v!r}")
         try:
@@ -131,12 +133,14 @@ class AsmcParams:
         v["gamma_y"] = check_vector("gamma_y", self.gamma_y, 4, nonnegative=True)
         # None stays None (resolved from ``models`` by initial_theta), so that
         # dataclasses.replace(params, models=...) follows the new models.
-        if self.theta0_x is not None:
-            v["theta0_x"] = check_vector("theta0_x", self.theta0_x, 5)
-        if self.theta0_y is not None:
-            v["theta0_y"] = check_vector("theta0_y", self.theta0_y, 4)
-        t0 = self._initial_theta(models, v.get("theta0_x"), v.get("theta0_y"))
-        init = {"x": t0[0], "y": t0[1]}
+        theta0_x = None if self.theta0_x is None else check_vector("theta0_x", self.theta0_x, 5)
+        theta0_y = None if self.theta0_y is None else check_vector("theta0_y", self.theta0_y, 4)
+        if theta0_x is not None:
+            v["theta0_x"] = theta0_x
+        if theta0_y is not None:
+            v["theta0_y"] = theta0_y
+        init_x, init_y = self._initial_theta(models, theta0_x, theta0_y)
+        init = {"x": init_x, "y": init_y}
         u_max = check_finite("u_max_v", self.u_max_v)
         if not u_max > 0.0:
             raise ValueError(f"u_max_v must be > 0 V, got {self.u_max_v!r}")
@@ -174,11 +178,13 @@ class AsmcParams:
 
     @staticmethod
     def _initial_theta(
-        models: tuple[AxisModel, AxisModel], t0x: object, t0y: object
+        models: tuple[AxisModel, AxisModel],
+        t0x: tuple[float, ...] | None,
+        t0y: tuple[float, ...] | None,
     ) -> tuple[tuple[float, ...], tuple[float, ...]]:
         mx, my = models
-        x = (mx.a1, mx.a0, 0.0, 0.0, 0.0) if t0x is None else tuple(t0x)  # type: ignore[arg-type]
-        y = (my.a1, my.a0, 0.0, 0.0) if t0y is None else tuple(t0y)  # type: ignore[arg-type]
+        x = (mx.a1, mx.a0, 0.0, 0.0, 0.0) if t0x is None else tuple(t0x)
+        y = (my.a1, my.a0, 0.0, 0.0) if t0y is None else tuple(t0y)
         return x, y
 
     def initial_theta(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
@@ -199,6 +205,7 @@ class AsmcParams:
             gamma_y=(10.0, 10.0, 1000.0, 10.0),
         )
         base.update(kwargs)
+        # keywords of any type: __post_init__ checks every field and names a wrong one
         return cls(**base)  # type: ignore[arg-type]
 
 
@@ -228,8 +235,11 @@ class AsmcController(Controller):
         self._theta0_y = t0y_init
         bl = p.boundary_layer_mm_s
         self._inv_bl = None if bl is None else (1.0 / bl[0], 1.0 / bl[1])
-        self._proj_x = None if p.theta_min_x is None else (p.theta_min_x, p.theta_max_x)
-        self._proj_y = None if p.theta_min_y is None else (p.theta_min_y, p.theta_max_y)
+        # both bounds of an axis or neither (__post_init__ checks that they go together)
+        self._proj_x = (None if p.theta_min_x is None or p.theta_max_x is None
+                        else (p.theta_min_x, p.theta_max_x))
+        self._proj_y = (None if p.theta_min_y is None or p.theta_max_y is None
+                        else (p.theta_min_y, p.theta_max_y))
         self._u_max = p.u_max_v
         self._lead_s = p.delay_compensation_s
         self.reset((0.0, 0.0))
@@ -276,25 +286,25 @@ class AsmcController(Controller):
         # (18), (20): explicit Euler over the period that just ended.
         tx = self._theta_x
         ty = self._theta_y
-        g = self._grad_x
-        tx[0] -= dt_s * g[0]
-        tx[1] -= dt_s * g[1]
-        tx[2] -= dt_s * g[2]
-        tx[3] -= dt_s * g[3]
-        tx[4] -= dt_s * g[4]
-        g = self._grad_y
-        ty[0] -= dt_s * g[0]
-        ty[1] -= dt_s * g[1]
-        ty[2] -= dt_s * g[2]
-        ty[3] -= dt_s * g[3]
+        gx = self._grad_x
+        tx[0] -= dt_s * gx[0]
+        tx[1] -= dt_s * gx[1]
+        tx[2] -= dt_s * gx[2]
+        tx[3] -= dt_s * gx[3]
+        tx[4] -= dt_s * gx[4]
+        gy = self._grad_y
+        ty[0] -= dt_s * gy[0]
+        ty[1] -= dt_s * gy[1]
+        ty[2] -= dt_s * gy[2]
+        ty[3] -= dt_s * gy[3]
         if self._proj_x is not None:
-            lo, hi = self._proj_x
+            lo_x, hi_x = self._proj_x
             for i in range(5):
-                tx[i] = min(max(tx[i], lo[i]), hi[i])
+                tx[i] = min(max(tx[i], lo_x[i]), hi_x[i])
         if self._proj_y is not None:
-            lo, hi = self._proj_y
+            lo_y, hi_y = self._proj_y
             for i in range(4):
-                ty[i] = min(max(ty[i], lo[i]), hi[i])
+                ty[i] = min(max(ty[i], lo_y[i]), hi_y[i])
 
         k1, k2, ks, beta = self._k1, self._k2, self._ks, self._beta
         # (13), (14)

@@ -24,7 +24,7 @@ def build_velocity_estimator(stage: StageConfig) -> VelocityEstimator:
     return VelocityEstimator(cutoff_hz=stage.controllers.velocity_lowpass_hz)
 
 
-def __getattr__(name: str):
+def __getattr__(name: str) -> tuple[str, ...]:
     # CONTROLLER_CHOICES, for callers not yet on registry.names(): computed when asked, so it
     # includes the plugins installed now
     if name == "CONTROLLER_CHOICES":

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
+from collections.abc import Iterable, Sized
 from dataclasses import dataclass
 
 
@@ -100,6 +101,8 @@ def check_finite(name: str, value: object) -> float:
     if isinstance(value, bool):
         raise ValueError(f"{name} must be a finite number, got {value!r}")
     try:
+        # float() itself decides what converts (numbers, numeric strings, numpy scalars);
+        # whatever it rejects becomes the ValueError below.
         v = float(value)  # type: ignore[arg-type]
     except (TypeError, ValueError):
         raise ValueError(f"{name} must be a finite number, got {value!r}") from None
@@ -121,11 +124,11 @@ def check_vector(
     ``positive`` requires every element ``> 0``; ``nonnegative`` requires ``>= 0``. The message
     names the parameter, the element index and the offending value.
     """
-    if isinstance(value, (str, bytes)) or not hasattr(value, "__len__"):
+    if isinstance(value, (str, bytes)) or not isinstance(value, Sized) or not isinstance(value, Iterable):
         raise ValueError(f"{name} must be a sequence of {n} numbers, got {value!r}")
-    if len(value) != n:  # type: ignore[arg-type]
-        raise ValueError(f"{name} must have {n} elements, got {len(value)}: {value!r}")  # type: ignore[arg-type]
-    out = tuple(check_finite(f"{name}[{i}]", v) for i, v in enumerate(value))  # type: ignore[attr-defined]
+    if len(value) != n:
+        raise ValueError(f"{name} must have {n} elements, got {len(value)}: {value!r}")
+    out = tuple(check_finite(f"{name}[{i}]", v) for i, v in enumerate(value))
     for i, v in enumerate(out):
         if positive and not v > 0.0:
             raise ValueError(f"{name}[{i}] must be > 0, got {v!r}")
@@ -136,10 +139,11 @@ def check_vector(
 
 def check_models(name: str, models: object) -> tuple[AxisModel, AxisModel]:
     """Two :class:`AxisModel` ``(x, y)`` with finite coefficients and ``b0 > 0``."""
-    if isinstance(models, AxisModel) or not hasattr(models, "__len__") or len(models) != 2:  # type: ignore[arg-type]
+    if (isinstance(models, AxisModel) or not isinstance(models, Sized)
+            or not isinstance(models, Iterable) or len(models) != 2):
         raise ValueError(f"{name} must be a pair (x, y) of AxisModel, got {models!r}")
     out = []
-    for axis, m in zip(("x", "y"), models):  # type: ignore[call-overload]
+    for axis, m in zip(("x", "y"), models):
         if not isinstance(m, AxisModel):
             raise ValueError(f"{name}[{axis}] must be an AxisModel, got {m!r}")
         b0 = check_finite(f"{name}[{axis}].b0", m.b0)

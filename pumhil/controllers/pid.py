@@ -96,14 +96,14 @@ class PidParams:
         **kwargs: float,
     ) -> PidParams:
         """PID equal to ASMC's linear feedback: ``kd = k1 + ks, kp = k2 + ks k1, ki = ks k2``."""
-        k1 = check_vector("k1", k1, 2, positive=True)
-        k2 = check_vector("k2", k2, 2, positive=True)
-        ks = check_vector("ks", ks, 2, nonnegative=True)
+        k1_ = check_vector("k1", k1, 2, positive=True)
+        k2_ = check_vector("k2", k2, 2, positive=True)
+        ks_ = check_vector("ks", ks, 2, nonnegative=True)
         return cls(
             models=models,
-            kp=(k2[0] + ks[0] * k1[0], k2[1] + ks[1] * k1[1]),
-            ki=(ks[0] * k2[0], ks[1] * k2[1]),
-            kd=(k1[0] + ks[0], k1[1] + ks[1]),
+            kp=(k2_[0] + ks_[0] * k1_[0], k2_[1] + ks_[1] * k1_[1]),
+            ki=(ks_[0] * k2_[0], ks_[1] * k2_[1]),
+            kd=(k1_[0] + ks_[0], k1_[1] + ks_[1]),
             **kwargs,
         )
 

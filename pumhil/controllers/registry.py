@@ -49,7 +49,7 @@ import threading
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, TypeVar, cast
 
 from .asmc import AsmcController, AsmcParams
 from .base import AxisModel, Controller, Reference
@@ -57,7 +57,13 @@ from .pid import PidController, PidParams
 from .smc_eso import SmcEsoController, SmcEsoParams
 
 if TYPE_CHECKING:  # pragma: no cover - the stage config is only passed through
+    from _typeshed import DataclassInstance
+
     from pumhil.config import StageConfig
+    from pumhil.config.stage import ControllersConfig
+
+_P = TypeVar("_P", bound="DataclassInstance")
+_Pair = tuple[float, float]
 
 __all__ = [
     "DEFAULT",
@@ -130,8 +136,10 @@ def axis_models(stage: StageConfig) -> tuple[AxisModel, AxisModel]:
     return (AxisModel(ax.x.b0, ax.x.a1, ax.x.a0), AxisModel(ax.y.b0, ax.y.a1, ax.y.a0))
 
 
-def _projection_bounds(nominal: tuple[float, ...], n_model: int, width: float, friction: float):
-    lo, hi = [], []
+def _projection_bounds(nominal: tuple[float, ...], n_model: int, width: float,
+                       friction: float) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    lo: list[float] = []
+    hi: list[float] = []
     for i, v in enumerate(nominal):
         if i < n_model:
             lo.append(v - width * abs(v))
@@ -142,13 +150,16 @@ def _projection_bounds(nominal: tuple[float, ...], n_model: int, width: float, f
     return tuple(lo), tuple(hi)
 
 
-def _params(name: str, ptype: type, params: Any, overrides: dict[str, Any], default: Callable[[], Any]):
+def _params(name: str, ptype: type[_P], given: object, overrides: dict[str, Any],
+            default: Callable[[], _P]) -> _P:
     """The parameters of a built-in: given, or ``default()``, with ``overrides`` applied (the
     dataclass validates them again)."""
-    if params is None:
+    if given is None:
         params = default()
-    elif not isinstance(params, ptype):
-        raise TypeError(f"controller {name!r} takes {ptype.__name__}, got {type(params).__name__}")
+    elif not isinstance(given, ptype):
+        raise TypeError(f"controller {name!r} takes {ptype.__name__}, got {type(given).__name__}")
+    else:
+        params = given
     if overrides:
         fields = {f.name for f in dataclasses.fields(ptype)}
         bad = sorted(set(overrides) - fields)
@@ -159,7 +170,8 @@ def _params(name: str, ptype: type, params: Any, overrides: dict[str, Any], defa
     return params
 
 
-def _shared(stage: StageConfig):
+def _shared(stage: StageConfig) -> tuple[ControllersConfig, tuple[AxisModel, AxisModel], _Pair, _Pair,
+                                         _Pair, _Pair, float, float]:
     c = stage.controllers
     k1, k2, ks = c.feedback.resolved()
     beta = (c.feedback.beta.x, c.feedback.beta.y)
@@ -190,7 +202,7 @@ def _build_smc_eso(stage: StageConfig | None, params: SmcEsoParams | None = None
     return SmcEsoController(_params("smc_eso", SmcEsoParams, params, overrides, from_stage))
 
 
-def _asmc_factory(name: str, coupling: bool):
+def _asmc_factory(name: str, coupling: bool) -> Callable[..., AsmcController]:
     def build_asmc(stage: StageConfig | None, params: AsmcParams | None = None,
                    **overrides: Any) -> AsmcController:
         def from_stage() -> AsmcParams:
@@ -254,7 +266,7 @@ def param_types() -> dict[str, type]:
 @dataclass
 class _Plugin:
     info: ControllerInfo
-    entry_point: Any                        # importlib.metadata.EntryPoint
+    entry_point: _md.EntryPoint
     loaded: Callable[..., Any] | None = None
     checked: bool = False                   # a built instance passed the interface check
     clash: tuple[str, ...] = ()             # other distributions registering the same name
@@ -409,7 +421,7 @@ def _load(name: str, p: _Plugin) -> Callable[..., Any]:
         return p.loaded
     where = f"controller {name!r} ({p.info.origin})"
     try:
-        obj = p.entry_point.load()
+        obj: object = p.entry_point.load()
     except Exception as exc:  # any failure of someone else's import
         raise ControllerPluginError(f"{where} failed to import: {type(exc).__name__}: {exc}") from exc
     if inspect.isclass(obj):
@@ -511,7 +523,8 @@ def build(name: str, stage: StageConfig | None = None, /, **options: Any) -> Con
             ctrl.name = name
         except AttributeError:
             pass
-    return ctrl  # type: ignore[no-any-return]
+    # a plugin's object: it need not subclass Controller, it has the interface (checked above)
+    return cast(Controller, ctrl)
 
 
 def _call(where: str, factory: Callable[..., Any], stage: Any, opts: dict[str, Any]) -> Any:

@@ -288,6 +288,7 @@ class SmcEsoParams:
         wc = PAPER_WC_RAD_S
         base: dict[str, object] = dict(models=PAPER_MODELS, k1=wc, k2=wc, ks=wc, beta=(0.001, 0.001))
         base.update(kwargs)
+        # keywords of any type: __post_init__ checks every field and names a wrong one
         return cls(**base)  # type: ignore[arg-type]
 
 
