@@ -43,6 +43,11 @@ def _env() -> dict:
     return e
 
 
+def _take_terminal() -> None:
+    """In the child, after setsid: stdin (the pty) becomes the session's controlling terminal."""
+    fcntl.ioctl(0, termios.TIOCSCTTY, 0)
+
+
 def run_once(args, out: Path, dashboard: bool) -> tuple[dict, str]:
     cmd = [sys.executable, "-m", "pumhil", "run", args.experiment, "--controller", args.controller,
            "--sim", "--duration", str(args.duration), "--no-report", "--out", str(out)]
@@ -55,8 +60,10 @@ def run_once(args, out: Path, dashboard: bool) -> tuple[dict, str]:
     else:
         master, slave = pty.openpty()
         fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 50, 160, 0, 0))
+        # a session of its own with the pty as its controlling terminal, in its foreground:
+        # otherwise pumhil run is not in the terminal's foreground group and shows plain lines
         p = subprocess.Popen(cmd, cwd=ROOT, env=_env(), stdin=slave, stdout=slave, stderr=slave,
-                             start_new_session=True)
+                             start_new_session=True, preexec_fn=_take_terminal)
         os.close(slave)
         chunks: list[bytes] = []
 
