@@ -7,9 +7,8 @@ stop, 4 bus or node failure, 5 host failure (a full disk, a closed stdout), 130 
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
-
-from pumhil.config.schema import ConfigError
 
 from pumhil.exitcodes import (EXIT_BAD_INPUT, EXIT_BUS_FAILURE, EXIT_HOST_FAILURE,  # noqa: F401
                               EXIT_OK, EXIT_OPERATOR_STOP, EXIT_SAFETY_STOP)
@@ -105,6 +104,8 @@ def _compare_controllers(experiments: list[str] | None, controllers: list[str], 
         try:
             registry.build(name, stage)  # a plugin is imported and checked once, here
         except ValueError as exc:
+            from pumhil.config.schema import ConfigError
+
             raise ConfigError("--controller", name, str(exc)) from None
     cmp.stage_truth(stage)
     if experiments:
@@ -324,14 +325,25 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt(signal.Signals(signum).name)
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    # From the first line on, every stop signal ends a command cleanly (exit 130): until a
+    # command installs its own handlers (pumhil run's safe stop), as Ctrl-C does by default.
+    # The imports come after, so that a signal while they load is caught too.
+    for sig in (signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT):
+        signal.signal(sig, _interrupt)
     try:
-        return args.func(args)
-    except ConfigError as exc:
-        print(f"pumhil: error: {exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+        from pumhil.config.schema import ConfigError
+
+        args = build_parser().parse_args(argv)
+        try:
+            return int(args.func(args))
+        except ConfigError as exc:
+            print(f"pumhil: error: {exc}", file=sys.stderr)
+            return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         return EXIT_OPERATOR_STOP
 

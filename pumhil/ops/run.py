@@ -622,7 +622,8 @@ class _Run:
         w_conn.close()
         if lc.realtime and not plan.lockstep:
             self.made_way = _make_way(lc.cpu)
-        self.beater = Beater(self.link).start()  # off the loop's CPU, as made way above
+        self.beater = Beater(self.link, wakeup_fd=self.signals.wakeup_fd,  # off the loop's CPU
+                             stop_code=int(Reason.OPERATOR)).start()
         self.out.say(f"pumhil: {plan.experiment.name} with {plan.controller} ({self.mode}), "
                      f"loop pid {self.proc.pid}, folder {plan.out_dir}")
         self.dash = dash_mod.maybe_start(plan, self.snap_ring.name, self.proc.pid)

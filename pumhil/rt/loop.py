@@ -34,20 +34,25 @@ import sys
 import time
 import traceback
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from pumhil.config import Experiment, StageConfig
-from pumhil.rt.drives import BusLost, Drives, first_line, open_bus
+from pumhil.controllers.base import Controller
 from pumhil.motion.leadin import lead_in_us, min_jerk
-from pumhil.rt.parentlink import ParentLink, StopWatch
 from pumhil.protocol.codec import next_sync_counter
 from pumhil.protocol.definitions import Controlword, NmtCommand
+from pumhil.rt.drives import BusLost, BusStats, Drives, first_line, open_bus
+from pumhil.rt.osrt import set_parent_death_signal, set_timer_slack_ns, setup_realtime
+from pumhil.rt.parentlink import ParentLink, StopWatch
 from pumhil.rt.records import BASE_COLUMNS
 from pumhil.rt.ring import ShmRing
-from pumhil.rt.osrt import set_parent_death_signal, set_timer_slack_ns, setup_realtime
-from pumhil.rt.step import ControlStep
 from pumhil.rt.safety import Reason, Supervisor
 from pumhil.rt.snapshot import FIELDS as SNAPSHOT_FIELDS
+from pumhil.rt.step import ControlStep
+
+if TYPE_CHECKING:
+    from multiprocessing.connection import Connection
+    from types import FrameType
 
 __all__ = ["LoopSpec", "LoopResult", "process_main", "run_loop", "setup_realtime",
            "set_timer_slack_ns", "min_jerk", "lead_in_us"]
@@ -79,13 +84,13 @@ class LoopSpec:
 class LoopResult:
     exit_code: int = 0
     status: str = "ok"                 # ok | stopped | fault
-    stop: dict | None = None           # pumhil.rt.safety.Trip.as_dict()
+    stop: dict[str, object] | None = None  # pumhil.rt.safety.Trip.as_dict()
     cycles: int = 0
     experiment_cycles: int = 0
     overruns: int = 0
     overrun_t_ns: list[int] = field(default_factory=list)
     missing_cycles: int = 0
-    bus: dict = field(default_factory=dict)
+    bus: BusStats = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
     events: list[str] = field(default_factory=list)
     t_start_ns: int = 0
@@ -98,7 +103,7 @@ class LoopResult:
     #: the full text of a library's error whose first line is in ``stop`` (for the run's log)
     error_detail: str = ""
 
-    def as_dict(self) -> dict:
+    def as_dict(self) -> dict[str, object]:
         return dict(self.__dict__)
 
 
@@ -109,7 +114,7 @@ class _Stop(Exception):
 # ---------------------------------------------------------------------------- the lifecycle
 
 
-def run_loop(spec: LoopSpec, stop_flag: list) -> LoopResult:
+def run_loop(spec: LoopSpec, stop_flag: list[str | None]) -> LoopResult:
     """The whole lifecycle in this process. ``stop_flag[0]`` is set by the signal handlers
     (the signal's name); checked every cycle and in every wait."""
     from pumhil.controllers.assembly import build_controller, build_velocity_estimator
@@ -211,7 +216,7 @@ def _start_nodes(spec: LoopSpec, drives: Drives, sup: Supervisor, watch: StopWat
     # in lockstep this waits for a process to come up, not a protocol timeout: a loaded
     # machine may take longer than the drives' boot-up would
     wait_s = sc.heartbeat_timeout_s if not spec.lockstep else max(sc.heartbeat_timeout_s, 10.0)
-    stopped: list = [None]
+    stopped: list[tuple[int, str] | None] = [None]
 
     def should_stop() -> bool:
         stopped[0] = watch.cause(_mono())
@@ -346,7 +351,7 @@ class _Meter:
 
 
 def _cycles(spec: LoopSpec, res: LoopResult, sup: Supervisor, drives: Drives, step: ControlStep,
-            ctrl: Any, rec: ShmRing, snap: ShmRing, watch: StopWatch) -> None:
+            ctrl: Controller, rec: ShmRing, snap: ShmRing, watch: StopWatch) -> None:
     """The cycle loop proper: wait, read, step, write, record."""
     lc = spec.stage.loop
     clock = _Clock(spec, drives)
@@ -354,7 +359,7 @@ def _cycles(spec: LoopSpec, res: LoopResult, sup: Supervisor, drives: Drives, st
     win_ns = int((lc.lockstep_sample_timeout_s if spec.lockstep else lc.sample_timeout_s) * 1e9)
     snap_every = max(1, int(round(1.0 / (lc.snapshot_hz * lc.period_s))))
     tel_fn = ctrl.telemetry if ctrl.telemetry_names() else None
-    tel: tuple = (_NAN,) * len(ctrl.telemetry_names())
+    tel: tuple[float, ...] = (_NAN,) * len(ctrl.telemetry_names())
     fresh, t_rx = drives.fresh, drives.t_rx_ns
     counter, cycle = 1, 0
     while not step.done:
@@ -371,8 +376,8 @@ def _cycles(spec: LoopSpec, res: LoopResult, sup: Supervisor, drives: Drives, st
         t_now = clock.now()
         if not (fresh[0] and fresh[1]) and drives.closed():
             raise BusLost("the bus connection was closed by the other end")
+        meter.bus_load(cycle, t_now, drives)  # before the step: a trip zeroes this cycle's command
         step.cycle(drives, t_now)
-        meter.bus_load(cycle, t_now, drives)
         t_ctrl = _mono()
         lost, t_rpdo = _send(drives, step)
         if step.tel_due and tel_fn is not None:  # after the RPDOs: off the sample-to-command path
@@ -425,12 +430,12 @@ def _snapshot(snap: ShmRing, step: ControlStep, drives: Drives, sup: Supervisor,
 _STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT)
 
 
-def process_main(spec: LoopSpec, conn) -> None:
+def process_main(spec: LoopSpec, conn: Connection[dict[str, object], object]) -> None:
     """Entry of the spawned loop process: runs the loop, sends the :class:`LoopResult` as a
     dict through ``conn``, exits with its exit code."""
-    stop_flag: list = [None]
+    stop_flag: list[str | None] = [None]
 
-    def on_signal(signum, frame):
+    def on_signal(signum: int, frame: FrameType | None) -> None:
         stop_flag[0] = signal.Signals(signum).name
 
     for sig in _STOP_SIGNALS:

@@ -31,7 +31,7 @@ class ParentLink:
         self.parent_pid = parent_pid
 
     @classmethod
-    def create(cls, ctx: Any) -> "ParentLink":
+    def create(cls, ctx: Any) -> ParentLink:
         words = ctx.RawArray("q", 2) if ctx is not None else RawArray("q", 2)
         link = cls(words, os.getpid())
         link.beat()
@@ -57,10 +57,10 @@ class ParentLink:
     def parent_alive(self) -> bool:
         return os.getppid() == self.parent_pid
 
-    def __getstate__(self) -> dict:
+    def __getstate__(self) -> dict[str, Any]:
         return {"w": self._w, "pid": self.parent_pid}
 
-    def __setstate__(self, state: dict) -> None:
+    def __setstate__(self, state: dict[str, Any]) -> None:
         self._w, self.parent_pid = state["w"], state["pid"]
 
 
@@ -77,7 +77,7 @@ class StopWatch:
     #: getppid() is a system call: asked every this many checks (a few periods).
     PPID_EVERY = 8
 
-    def __init__(self, stop_flag: list, link: ParentLink | None, timeout_s: float):
+    def __init__(self, stop_flag: list[str | None], link: ParentLink | None, timeout_s: float):
         self.stop_flag = stop_flag
         self.link = link
         self.timeout_ns = int(timeout_s * 1e9)
@@ -131,17 +131,24 @@ class Beater:
     shows progress (:meth:`progress`) within ``stall_s``, so a parent whose supervision hangs
     still goes silent, and a stopped or dead one at once."""
 
-    def __init__(self, link: ParentLink, period_s: float = 0.01, stall_s: float = 5.0):
+    def __init__(self, link: ParentLink, period_s: float = 0.01, stall_s: float = 5.0,
+                 wakeup_fd: int = -1, stop_code: int = 0):
         import threading
 
         self.link = link
         self.period_s = period_s
+        # The signal wake-up fd (signal.set_wakeup_fd): the C-level handler writes the
+        # signal's number there at once, whichever thread took it. Python runs the handler
+        # itself only in the main thread, which a loaded machine can keep waiting for the
+        # niced parent's turn; this thread runs first and passes the stop on.
+        self.wakeup_fd = wakeup_fd
+        self.stop_code = stop_code
         self.stall_ns = int(stall_s * 1e9)
         self._last = time.monotonic_ns()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="pumhil-parent-beat", daemon=True)
 
-    def start(self) -> "Beater":
+    def start(self) -> Beater:
         self._thread.start()
         return self
 
@@ -159,6 +166,24 @@ class Beater:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
         except (OSError, AttributeError):
             pass  # not permitted: a normal thread, still not behind the main thread's work
-        while not self._stop.wait(self.period_s):
+        import select
+
+        fds = [self.wakeup_fd] if self.wakeup_fd >= 0 else []
+        while not self._stop.is_set():
+            ready = select.select(fds, [], [], self.period_s)[0] if fds else self._sleep()
+            if ready:
+                self._pass_on_signals()
             if time.monotonic_ns() - self._last < self.stall_ns:
                 self.link.beat()
+
+    def _sleep(self) -> list[int]:
+        self._stop.wait(self.period_s)
+        return []
+
+    def _pass_on_signals(self) -> None:
+        try:
+            data = os.read(self.wakeup_fd, 64)
+        except (BlockingIOError, OSError):
+            return
+        for signum in data:
+            self.link.request_stop(encode_request(self.stop_code, signum))

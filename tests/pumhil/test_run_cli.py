@@ -145,8 +145,8 @@ def test_operator_stop_disables_the_drives_and_exits_130(tmp_path, how):
         port = int(wait_for_line(p, "python-can:").split("port=")[1].split()[0])
     lis = Listener(port)
     try:
-        wait_for_line(p, "experiment t=")  # one second into the run
-        snap = _read_snapshot(out)
+        wait_for_line(p, "experiment t=")
+        snap = _read_snapshot(out, min_cycle=400)  # well into the experiment
         t_sig = time.monotonic_ns()
         if how == "ctrl-c":
             os.killpg(p.pid, signal.SIGINT)
@@ -188,16 +188,17 @@ def test_operator_stop_disables_the_drives_and_exits_130(tmp_path, how):
     assert len(lines) - 1 == m["records"]["written"] == m["timing"]["cycles"]
 
 
-def _read_snapshot(folder):
+def _read_snapshot(folder, min_cycle: int = 0):
+    """The latest snapshot, once the loop has run ``min_cycle`` cycles."""
     from pumhil.rt.snapshot import SnapshotReader
 
     name = json.loads((folder / "snapshot.json").read_text())["shm"]
     reader = SnapshotReader(name)
     try:
-        end = time.monotonic() + 2
+        end = time.monotonic() + 10
         while time.monotonic() < end:
             s = reader.latest()
-            if s is not None:
+            if s is not None and s["cycle"] >= min_cycle:
                 return s
             time.sleep(0.02)
     finally:

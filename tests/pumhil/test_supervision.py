@@ -178,16 +178,34 @@ def test_a_stop_signal_as_the_loop_starts_is_never_lost(tmp_path, sig):
 
 
 def test_a_signal_while_validating_exits_130_without_a_traceback(tmp_path):
-    # SIGINT lands in the validation of the fault spec (a subprocess of ~0.5 s)
+    """SIGINT while the fault spec is validated (by a ``firmware_sim --check`` subprocess):
+    nothing has started, exit 130, one line."""
     p = subprocess.Popen([sys.executable, "-m", "pumhil", "run", *LONG, "--sim-fault",
                           "drop:frame=tpdo,axis=x,at=1.0", "--out", str(tmp_path / "run")],
                          cwd=ROOT, env=env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                          text=True, start_new_session=True)
-    time.sleep(0.6)
+    end = time.monotonic() + 60
+    while time.monotonic() < end and not _child_running(p.pid, "--check"):
+        time.sleep(0.005)
     os.killpg(p.pid, signal.SIGINT)
     out, err = p.communicate(timeout=60)
     assert p.returncode == 130, (out, err)
     assert "Traceback" not in err
+    assert not (tmp_path / "run" / "records.csv").exists()
+
+
+def _child_running(pid: int, needle: str) -> bool:
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            stat = (d / "stat").read_text().split(") ", 1)[1].split()
+            cmd = (d / "cmdline").read_bytes().decode(errors="replace")
+        except OSError:
+            continue
+        if int(stat[1]) == pid and needle in cmd:
+            return True
+    return False
 
 
 # ---------------------------------------------------------------------------- the parent
