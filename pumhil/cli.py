@@ -10,8 +10,14 @@ import argparse
 import signal
 import sys
 
-from pumhil.exitcodes import (EXIT_BAD_INPUT, EXIT_BUS_FAILURE, EXIT_HOST_FAILURE,  # noqa: F401
-                              EXIT_OK, EXIT_OPERATOR_STOP, EXIT_SAFETY_STOP)
+from pumhil.exitcodes import (  # noqa: F401
+    EXIT_BAD_INPUT,
+    EXIT_BUS_FAILURE,
+    EXIT_HOST_FAILURE,
+    EXIT_OK,
+    EXIT_OPERATOR_STOP,
+    EXIT_SAFETY_STOP,
+)
 
 
 def add_bus_flags(p: argparse.ArgumentParser) -> None:
@@ -77,8 +83,8 @@ def cmd_compare(args) -> int:
 
 
 def _compare_job(work: tuple) -> tuple[str, str, dict, bool]:
-    from pumhil.offline import compare as cmp
     from pumhil.config import load_experiment, load_stage
+    from pumhil.offline import compare as cmp
 
     exp_path, controller, stage_path, overrides, latency_s = work
     stage = load_stage(stage_path, overrides)
@@ -94,9 +100,9 @@ def _compare_controllers(experiments: list[str] | None, controllers: list[str], 
     (Here until compare.compare takes the controllers itself.)"""
     from concurrent.futures import ProcessPoolExecutor
 
-    from pumhil.offline import compare as cmp
     from pumhil.config import list_experiments, load_experiment, load_stage
     from pumhil.controllers import registry
+    from pumhil.offline import compare as cmp
 
     stage = load_stage(stage_path, overrides)
     names = list(dict.fromkeys(controllers))

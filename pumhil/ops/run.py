@@ -26,19 +26,26 @@ import os
 import signal
 import sys
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import yaml
 
 from pumhil.config import Experiment, StageConfig, load_experiment, load_stage
+from pumhil.config.schema import ConfigError, to_plain
+from pumhil.exitcodes import (
+    EXIT_BAD_INPUT,
+    EXIT_BUS_FAILURE,
+    EXIT_HOST_FAILURE,
+    EXIT_OK,
+    EXIT_OPERATOR_STOP,
+    EXIT_SAFETY_STOP,
+)
 from pumhil.rt.drives import first_line
-from pumhil.exitcodes import (EXIT_BAD_INPUT, EXIT_BUS_FAILURE, EXIT_HOST_FAILURE, EXIT_OK,
-                              EXIT_OPERATOR_STOP, EXIT_SAFETY_STOP)
 from pumhil.rt.parentlink import Beater, ParentLink, encode_request
 from pumhil.rt.safety import Reason
-from pumhil.config.schema import ConfigError, to_plain
 
 __all__ = ["RunPlan", "prepare", "execute", "resolve_bus_kwargs", "lockstep_latency_s",
            "StopSignals", "Interrupted", "EXIT_BAD_INPUT", "EXIT_SAFETY_STOP"]
@@ -116,7 +123,7 @@ def resolve_bus_kwargs(stage: StageConfig, args: Any) -> dict[str, Any]:
 
 
 def _default_out(exp: str, controller: str) -> Path:
-    stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+    stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%dT%H%M%SZ")
     return Path("runs") / f"{stamp}-{exp}-{controller}"
 
 
@@ -334,7 +341,7 @@ class StopSignals:
         self._wake_r = self._wake_w = -1
         self._prev_wake = -1
 
-    def install(self) -> "StopSignals":
+    def install(self) -> StopSignals:
         for sig in STOP_SIGNALS:
             self._prev[sig] = signal.signal(sig, self._on_signal)
         # Python runs a handler in the main thread only; a signal the kernel hands to another
