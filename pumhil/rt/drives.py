@@ -23,10 +23,12 @@ import errno
 import logging
 import socket
 import time
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import can
 
+from pumhil.protocol.cobid import cob_id
 from pumhil.protocol.codec import (
     FrameError,
     decode_emcy,
@@ -35,7 +37,6 @@ from pumhil.protocol.codec import (
     encode_nmt,
     encode_rpdo,
 )
-from pumhil.protocol.cobid import cob_id
 from pumhil.protocol.definitions import Function, NmtCommand
 from pumhil.protocol.timing import frame_bits
 
@@ -43,6 +44,9 @@ __all__ = ["BusLost", "first_line", "Drives", "open_bus", "quiet_python_can", "t
            "EMCY", "HEARTBEAT"]
 
 TPDO, EMCY, HEARTBEAT = 1, 2, 3
+
+#: :meth:`Drives.stats`: frame and error counters, the foreign ids seen, the last error.
+BusStats = dict[str, int | str | dict[str, int]]
 
 _mono = time.monotonic_ns
 #: Longest single ``bus.recv`` wait: a closed socketcand connection makes recv spin, so long
@@ -342,7 +346,7 @@ class Drives:
         except Exception:  # noqa: BLE001 - closing a dead connection may fail any way
             pass
 
-    def stats(self) -> dict[str, int | str]:
+    def stats(self) -> BusStats:
         return {"frames_sent": self.frames_sent, "frames_received": self.frames_received,
                 "frames_other": self.frames_other, "malformed": self.malformed,
                 "late_tpdos": self.late_tpdos, "duplicate_tpdos": self.duplicate_tpdos,

@@ -29,7 +29,8 @@ def set_timer_slack_ns(ns: int) -> bool:
     """prctl(PR_SET_TIMERSLACK) for the calling thread. A normal task's sleeps end up to 50 us
     late by default (merged wake-ups); SCHED_FIFO tasks have none. Needs no privilege."""
     try:
-        return libc().prctl(_PR_SET_TIMERSLACK, ctypes.c_ulong(ns), 0, 0, 0) == 0
+        rc: int = libc().prctl(_PR_SET_TIMERSLACK, ctypes.c_ulong(ns), 0, 0, 0)
+        return rc == 0
     except (OSError, AttributeError):
         return False
 
@@ -37,7 +38,8 @@ def set_timer_slack_ns(ns: int) -> bool:
 def set_parent_death_signal(sig: int = signal.SIGTERM) -> bool:
     """If the parent dies (even by SIGKILL) this process gets ``sig``."""
     try:
-        return libc().prctl(_PR_SET_PDEATHSIG, int(sig), 0, 0, 0) == 0
+        rc: int = libc().prctl(_PR_SET_PDEATHSIG, int(sig), 0, 0, 0)
+        return rc == 0
     except (OSError, AttributeError):
         return False
 

@@ -34,10 +34,12 @@ import os
 import re
 import secrets
 import struct
+from collections.abc import Sequence
 from multiprocessing import shared_memory
 from pathlib import Path
 
 import numpy as np
+import numpy.typing as npt
 
 __all__ = ["ShmRing"]
 
@@ -58,22 +60,22 @@ class ShmRing:
     def __init__(self, shm: shared_memory.SharedMemory, owner: bool):
         self.shm = shm
         self.owner = owner
-        buf = shm.buf
-        self._buf = buf
-        self.width = _I64.unpack_from(buf, _WIDTH)[0]
-        self.capacity = _I64.unpack_from(buf, _CAP)[0]
-        self._row = struct.Struct("<%dd" % self.width)
+        buf = _buffer(shm)
+        self._buf: memoryview = buf
+        self.width: int = _I64.unpack_from(buf, _WIDTH)[0]
+        self.capacity: int = _I64.unpack_from(buf, _CAP)[0]
+        self._row = struct.Struct(f"<{self.width}d")
         self._row_bytes = 8 * self.width
-        self.rows = np.ndarray((self.capacity, self.width), dtype=np.float64, buffer=buf,
-                               offset=_HEADER)
+        self.rows: npt.NDArray[np.float64] = np.ndarray(
+            (self.capacity, self.width), dtype=np.float64, buffer=buf, offset=_HEADER)
         # writer-side caches (only the writer uses them)
-        self._w = _I64.unpack_from(buf, _W)[0]
-        self._dropped = _I64.unpack_from(buf, _DROP)[0]
-        self._r_seen = _I64.unpack_from(buf, _R)[0]
+        self._w: int = _I64.unpack_from(buf, _W)[0]
+        self._dropped: int = _I64.unpack_from(buf, _DROP)[0]
+        self._r_seen: int = _I64.unpack_from(buf, _R)[0]
 
     # ------------------------------------------------------------------ set-up
     @classmethod
-    def create(cls, width: int, capacity: int, purpose: str = "ring") -> "ShmRing":
+    def create(cls, width: int, capacity: int, purpose: str = "ring") -> ShmRing:
         """A new ring owned by this process; first removes dead runs' blocks."""
         if width < 1 or capacity < 2:
             raise ValueError(f"width >= 1 and capacity >= 2 needed, got {width}, {capacity}")
@@ -85,13 +87,14 @@ class ShmRing:
                                          name=name)
         _untrack(shm)  # the owner unlinks in close(); see _untrack
         _owned.add(shm.name)
-        shm.buf[:_HEADER] = bytes(_HEADER)
-        _I64.pack_into(shm.buf, _WIDTH, width)
-        _I64.pack_into(shm.buf, _CAP, capacity)
+        buf = _buffer(shm)
+        buf[:_HEADER] = bytes(_HEADER)
+        _I64.pack_into(buf, _WIDTH, width)
+        _I64.pack_into(buf, _CAP, capacity)
         return cls(shm, owner=True)
 
     @classmethod
-    def attach(cls, name: str) -> "ShmRing":
+    def attach(cls, name: str) -> ShmRing:
         shm = shared_memory.SharedMemory(name=name)
         _untrack(shm)
         return cls(shm, owner=False)
@@ -101,18 +104,21 @@ class ShmRing:
         return self.shm.name
 
     def close(self) -> None:
-        self.rows = None  # release the numpy view before the buffer
-        self._buf = None
+        # release the numpy view and the memoryview before the block (using the ring after
+        # close() is an AttributeError)
+        vars(self).pop("rows", None)
+        vars(self).pop("_buf", None)
         try:
             self.shm.close()
         except BufferError:
             pass
         if self.owner:
+            # _name: the POSIX name with its leading "/" (as shm_unlink wants it); not in the stubs
             _unlink(self.shm._name)  # type: ignore[attr-defined]
             _owned.discard(self.shm.name)
 
     # ------------------------------------------------------------------ writer
-    def push(self, values) -> bool:
+    def push(self, values: Sequence[float]) -> bool:
         """Store one row (a sequence of ``width`` floats); False (and counted) if full."""
         w = self._w
         if w - self._r_seen >= self.capacity:
@@ -132,11 +138,13 @@ class ShmRing:
 
     @property
     def written(self) -> int:
-        return _I64.unpack_from(self._buf, _W)[0]
+        w: int = _I64.unpack_from(self._buf, _W)[0]
+        return w
 
     @property
     def dropped(self) -> int:
-        return _I64.unpack_from(self._buf, _DROP)[0]
+        d: int = _I64.unpack_from(self._buf, _DROP)[0]
+        return d
 
     @property
     def closed(self) -> bool:
@@ -144,12 +152,14 @@ class ShmRing:
 
     # ------------------------------------------------------------------ reader
     def pending(self) -> int:
-        return _I64.unpack_from(self._buf, _W)[0] - _I64.unpack_from(self._buf, _R)[0]
+        w: int = _I64.unpack_from(self._buf, _W)[0]
+        r: int = _I64.unpack_from(self._buf, _R)[0]
+        return w - r
 
-    def pop_all(self, limit: int | None = None) -> np.ndarray:
+    def pop_all(self, limit: int | None = None) -> npt.NDArray[np.float64]:
         """Every row written and not yet read (a copy, oldest first), then frees them."""
-        w = _I64.unpack_from(self._buf, _W)[0]
-        r = _I64.unpack_from(self._buf, _R)[0]
+        w: int = _I64.unpack_from(self._buf, _W)[0]
+        r: int = _I64.unpack_from(self._buf, _R)[0]
         n = w - r
         if limit is not None and n > limit:
             n = limit
@@ -165,15 +175,22 @@ class ShmRing:
         _I64.pack_into(self._buf, _R, r + n)
         return out
 
-    def latest(self) -> np.ndarray | None:
+    def latest(self) -> npt.NDArray[np.float64] | None:
         """The newest row (a copy) and drop everything older: for snapshot readers."""
-        w = _I64.unpack_from(self._buf, _W)[0]
-        r = _I64.unpack_from(self._buf, _R)[0]
+        w: int = _I64.unpack_from(self._buf, _W)[0]
+        r: int = _I64.unpack_from(self._buf, _R)[0]
         if w <= r:
             return None
-        row = self.rows[(w - 1) % self.capacity].copy()
+        row: npt.NDArray[np.float64] = self.rows[(w - 1) % self.capacity].copy()
         _I64.pack_into(self._buf, _R, w)
         return row
+
+
+def _buffer(shm: shared_memory.SharedMemory) -> memoryview:
+    buf = shm.buf
+    if buf is None:  # only after shm.close()
+        raise ValueError(f"shared memory block {shm.name} is closed")
+    return buf
 
 
 def _untrack(shm: shared_memory.SharedMemory) -> None:
@@ -187,6 +204,7 @@ def _untrack(shm: shared_memory.SharedMemory) -> None:
     try:
         from multiprocessing import resource_tracker
 
+        # registered under _name (with the leading "/"), which the stubs do not have
         resource_tracker.unregister(shm._name, "shared_memory")  # type: ignore[attr-defined]
     except Exception:  # noqa: BLE001 - best effort, only a warning at exit otherwise
         pass

@@ -115,7 +115,7 @@ class Trip:
     def exit_code(self) -> int:
         return self.reason.exit_code
 
-    def as_dict(self) -> dict:
+    def as_dict(self) -> dict[str, object]:
         return {"reason": self.reason.label, "code": int(self.reason), "text": self.text,
                 "t_ns": self.t_ns, "axis": self.axis, "value": self.value,
                 "exit_code": self.exit_code}
@@ -191,7 +191,8 @@ class Supervisor:
                      rx: float | None = None, ry: float | None = None) -> Trip | None:
         """Soft stroke, stopping distance, velocity, encoder jump and (given a reference)
         following error, both axes. ``dq*``: position change since the previous sample;
-        ``periods``: how many periods that sample interval spans (1 normally)."""
+        ``periods``: how many periods that sample interval spans (1 normally). The reference
+        is both ``rx`` and ``ry``; ``rx=None`` leaves the following error unchecked."""
         if self.trip is not None:
             return self.trip
         soft = self._soft
@@ -216,7 +217,7 @@ class Supervisor:
                                  f"{ax}: at {v:+.1f} mm/s from {q:+.4f} mm the axis would "
                                  f"stop at {stop_at:+.4f} mm, outside ±{soft:g} mm",
                                  t_ns, i, stop_at)
-        if rx is not None:
+        if rx is not None and ry is not None:
             for i, e in ((0, qx - rx), (1, qy - ry)):
                 if e > self._ferr or e < -self._ferr:
                     return self._set(Reason.FOLLOWING_ERROR,

@@ -20,10 +20,11 @@ clock: each control sample advances them by its true period.
 from __future__ import annotations
 
 import sys
-from typing import Any, Protocol
+from typing import Protocol
 
 from pumhil.config import Experiment, StageConfig
-from pumhil.controllers.base import Reference
+from pumhil.controllers.base import Controller, Reference
+from pumhil.controllers.velocity import VelocityEstimator
 from pumhil.motion.leadin import lead_in_us, min_jerk
 from pumhil.protocol.cia402 import next_controlword_to_enable, state_of
 from pumhil.protocol.codec import unwrap_counts, wrap_delta_u16
@@ -67,8 +68,8 @@ class ControlStep:
     RPDO pair goes out this cycle), :attr:`cw_x`, :attr:`u_x_v`, :attr:`cw_y`, :attr:`u_y_v`,
     :attr:`tel_due` (the controller updated: read its telemetry), :attr:`done`."""
 
-    def __init__(self, stage: StageConfig, experiment: Experiment, controller: Any,
-                 velocity: Any, supervisor: Supervisor, duration_s: float):
+    def __init__(self, stage: StageConfig, experiment: Experiment, controller: Controller,
+                 velocity: VelocityEstimator, supervisor: Supervisor, duration_s: float):
         lc, sc, ax, ay = stage.loop, stage.safety, stage.axes.x, stage.axes.y
         self.loop_cfg = lc
         self.ctrl, self.vel, self.sup = controller, velocity, supervisor
@@ -319,7 +320,7 @@ class ControlStep:
             return self.t_ph_us * 1e-6
         return _NAN
 
-    def fields(self) -> tuple:
+    def fields(self) -> tuple[float, ...]:
         """This cycle's values of :data:`CONTROL_FIELDS`."""
         r = self.ref
         return (self.cycle_no, self.rec_phase, self.rec_t_exp_s, self.t_run_us * 1e-6, self.dt_s,
