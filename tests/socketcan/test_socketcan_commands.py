@@ -65,11 +65,12 @@ def test_accept_commissioning_on_vcan0(tmp_path):
     p = pumhil("accept", "configs/acceptance/commissioning.yaml", "--sim", "--sim-bus",
                "socketcan", "-c", "vcan0", "--out", str(out), "--junit",
                str(tmp_path / "commissioning.xml"), *GUEST_SETS)
-    stdout, stderr = p.communicate(timeout=560)
-    assert p.returncode == 0, stdout[-4000:] + stderr[-2000:]
+    _, stderr = p.communicate(timeout=560)
     doc = json.loads((out / "accept.json").read_text())
-    steps = doc["steps"]
-    assert len(steps) == 8 and all(s["status"] == "passed" for s in steps), steps
+    failed = [(s["name"], s["status"], s["reason"], [c for c in s["checks"] if not c["passed"]])
+              for s in doc["steps"] if s["status"] != "passed"]
+    assert p.returncode == 0 and not failed, (failed, stderr[-2000:])
+    assert len(doc["steps"]) == 8
     sims = sorted(out.glob("*/sim.log"))
     assert len(sims) >= 8
     for log in sims:

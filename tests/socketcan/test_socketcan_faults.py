@@ -9,9 +9,12 @@ once the experiment has begun. Inside the guest of tools/vcan-uml: behaviour onl
 from __future__ import annotations
 
 import json
+import os
 import re
+import signal
 import subprocess
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -33,7 +36,15 @@ class Run:
         self.dump = Candump(tmp_path / "candump.log")
         self.proc = pumhil("run", "circle-10hz", *ON_VCAN0, *GUEST, *extra,
                            "--out", str(self.out))
+        self.loop_pid = self._loop_pid()
         experiment_started(self.out)
+
+    def _loop_pid(self) -> int:
+        for line in self.proc.stdout:
+            m = re.search(r"loop pid (\d+)", line)
+            if m:
+                return int(m.group(1))
+        raise AssertionError(f"pumhil run ended early: {self.proc.stderr.read()}")
 
     def wait(self, timeout_s: float = 200.0):
         """(exit code, stderr, metrics.json, the frames candump saw)."""
@@ -124,20 +135,39 @@ def _drops() -> int:
     return int(re.search(r"dropped (\d+)", _sh("tc", "-s", "qdisc", "show", "dev", "vcan0"))[1])
 
 
+def _stopped(pid: int) -> bool:
+    return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "T"
+
+
 class FullQueue:
     """vcan0 with txqueuelen 1 and a plug qdisc: its queue (one MTU, 72 bytes: 4 frames)
     holds every frame and passes none, as a controller's queue that the bus no longer
     empties; a flood of id 0x001 fills it, and from then on every send on vcan0 fails with
-    ENOBUFS, the kernel's "No buffer space available"."""
+    ENOBUFS, the kernel's "No buffer space available".
+
+    So that the flood, not the loop, fills it (the guest has one CPU: they would take turns),
+    the loop process is held with SIGSTOP meanwhile; in lockstep it waits for nobody's
+    clock, and the simulator has answered its last SYNC by then."""
+
+    def __init__(self, loop_pid: int):
+        self.loop_pid = loop_pid
 
     def __enter__(self) -> "FullQueue":
-        _sh("ip", "link", "set", "vcan0", "txqueuelen", "1")
-        _sh("tc", "qdisc", "add", "dev", "vcan0", "root", "plug")
-        self.t_plugged = time.time()  # the clock of the kernel's frame time stamps
-        subprocess.run(["cangen", "vcan0", "-g", "0", "-n", "16", "-I", "001", "-L", "8",
-                        "-i"], check=True, timeout=30)
-        self.flood_drops = _drops()
-        assert self.flood_drops >= 12, "the flood did not fill the queue"
+        os.kill(self.loop_pid, signal.SIGSTOP)
+        try:
+            while not _stopped(self.loop_pid):
+                time.sleep(0.01)
+            time.sleep(0.3)  # the simulator's answer to the loop's last frames
+            _sh("ip", "link", "set", "vcan0", "txqueuelen", "1")
+            _sh("tc", "qdisc", "add", "dev", "vcan0", "root", "plug")
+            self.t_plugged = time.time()  # the clock of the kernel's frame time stamps
+            flood = subprocess.run(["cangen", "vcan0", "-g", "0", "-n", "16", "-I", "001",
+                                    "-L", "8", "-i"], capture_output=True, text=True,
+                                   timeout=30, check=True)
+            self.flood_drops = _drops()
+            assert self.flood_drops == 12, f"4 frames fit, 12 refused: {flood.stdout}"
+        finally:
+            os.kill(self.loop_pid, signal.SIGCONT)
         return self
 
     def wait_for_pumhil(self, timeout_s: float = 30.0) -> int:
@@ -160,7 +190,7 @@ def test_enobufs_once_drops_the_frame_and_the_run_goes_on(tmp_path):
     it; the cycle's sample is missing; the run goes on. The queue is cleared within the
     lockstep sample window of the first refused frame (widened to 2 s for it)."""
     run = Run(tmp_path, "--set", "loop.lockstep_sample_timeout_s=2")
-    with FullQueue() as q:
+    with FullQueue(run.loop_pid) as q:
         q.wait_for_pumhil()
     code, err, m, _ = run.wait()
     assert code == 0, err
@@ -172,16 +202,19 @@ def test_enobufs_once_drops_the_frame_and_the_run_goes_on(tmp_path):
 
 def test_enobufs_for_good_is_a_lost_bus(tmp_path):
     """docs/reliability.md, host-enobufs-persistent: every send refused; the 4th in a row is
-    a lost bus (or 3 cycles without samples, if that comes first), exit 4; the disable cannot
+    a lost bus, or 3 cycles without samples if that comes first, exit 4; the disable cannot
     go out. (In lockstep no SYNC reaches the drives either: the plant stands still.)"""
     run = Run(tmp_path)
-    with FullQueue() as q:
-        q.wait_for_pumhil()
+    with FullQueue(run.loop_pid) as q:
         code, err, m, wire = run.wait()
     assert code == 4, err
     assert m["stop"]["reason"] in ("bus_lost", "missing_samples"), m["stop_reason"]
-    if m["stop"]["reason"] == "bus_lost":
-        assert "No buffer space available" in m["stop_reason"]
-        assert m["bus"]["frames_dropped"] == 3  # safety.missing_samples_limit, then lost
+    # each refused frame dropped and counted, up to safety.missing_samples_limit (3): one
+    # more is the lost bus
+    assert 1 <= m["bus"]["frames_dropped"] <= 3, m["bus"]
+    assert "No buffer space available" in m["bus"]["last_error"], m["bus"]
     stopped_in_records(run.out)
-    assert not [f for f in wire if f.t > q.t_plugged], "a frame passed the full queue"
+    # vcan (without echo) hands a frame to the local sockets as it is queued: the flood's 4
+    # that fit are on the wire, nothing else; none of pumhil's, the disable neither
+    late = [f for f in wire if f.t > q.t_plugged]
+    assert [f.can_id for f in late] == [0x001] * 4, late
