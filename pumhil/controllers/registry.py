@@ -287,6 +287,11 @@ def _dist_of(ep: Any) -> str:
         return "an unknown distribution"
 
 
+def _entry_points() -> list[_md.EntryPoint]:
+    """The installed distributions' entry points of :data:`GROUP` (metadata only)."""
+    return list(_md.entry_points(group=GROUP))
+
+
 def _discover() -> dict[str, _Plugin]:
     global _plugins
     with _lock:
@@ -295,7 +300,7 @@ def _discover() -> dict[str, _Plugin]:
         found: dict[str, _Plugin] = {}
         problems: list[str] = []
         try:
-            eps = list(_md.entry_points(group=GROUP))
+            eps = _entry_points()
         except Exception as exc:  # noqa: BLE001 - broken metadata must not hide the built-ins
             eps = []
             problems.append(f"reading the {GROUP!r} entry points failed: {type(exc).__name__}: {exc}")

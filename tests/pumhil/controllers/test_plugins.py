@@ -126,8 +126,7 @@ def plugins(tmp_path, monkeypatch):
     def install(eps: dict[str, str] | list[tuple[str, str]]):
         items = eps.items() if isinstance(eps, dict) else eps
         found = [md.EntryPoint(n, v, registry.GROUP) for n, v in items]
-        monkeypatch.setattr(registry._md, "entry_points",
-                            lambda group=None: [e for e in found if e.group == group])
+        monkeypatch.setattr(registry, "_entry_points", lambda: list(found))
         registry.refresh()
 
     yield install
