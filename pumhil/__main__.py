@@ -1,3 +1,5 @@
-from pumhil.cli import main
 import sys
+
+from pumhil.cli import main
+
 sys.exit(main())

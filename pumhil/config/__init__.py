@@ -5,11 +5,27 @@ dataclass validation, ``inputs`` the strict, bounded YAML reader, ``docgen`` the
 reference tables. The names the rest of pumhil uses are re-exported here.
 """
 
-from pumhil.config.stage import (DEFAULT_STAGE, EXPERIMENTS_DIR, PACKAGE_ROOT, REPO_CONFIGS,
-                                 TRAJECTORY_KINDS, AxisConfig, Axes, BusConfig,
-                                 ControllersConfig, Experiment, Limits, LoopConfig,
-                                 SafetyConfig, SimulationConfig, StageConfig, experiment_path,
-                                 list_experiments, load_experiment, load_stage)
+from pumhil.config.stage import (
+    DEFAULT_STAGE,
+    EXPERIMENTS_DIR,
+    PACKAGE_ROOT,
+    REPO_CONFIGS,
+    TRAJECTORY_KINDS,
+    Axes,
+    AxisConfig,
+    BusConfig,
+    ControllersConfig,
+    Experiment,
+    Limits,
+    LoopConfig,
+    SafetyConfig,
+    SimulationConfig,
+    StageConfig,
+    experiment_path,
+    list_experiments,
+    load_experiment,
+    load_stage,
+)
 
 __all__ = ["DEFAULT_STAGE", "EXPERIMENTS_DIR", "PACKAGE_ROOT", "REPO_CONFIGS", "TRAJECTORY_KINDS",
            "AxisConfig", "Axes", "BusConfig", "ControllersConfig", "Experiment", "Limits",

@@ -83,12 +83,12 @@ def _check_number(value: Any, source: str, path: str, f: dataclasses.Field | Non
 def _convert(tp: Any, value: Any, source: str, path: str, f: dataclasses.Field | None) -> Any:
     origin = get_origin(tp)
     if origin in (typing.Union, types.UnionType):
-        args = [a for a in get_args(tp) if a is not type(None)]
+        members = [a for a in get_args(tp) if a is not type(None)]
         if value is None:
             if type(None) in get_args(tp):
                 return None
             raise ConfigError(source, path, "a value is required, got null")
-        return _convert(args[0], value, source, path, f)
+        return _convert(members[0], value, source, path, f)
     if value is None:
         raise ConfigError(source, path, "a value is required, got null")
     if origin is Literal:
@@ -97,7 +97,7 @@ def _convert(tp: Any, value: Any, source: str, path: str, f: dataclasses.Field |
             hint = _did_you_mean(str(value), [str(c) for c in choices])
             raise ConfigError(source, path, f"expected one of {', '.join(map(str, choices))}, got {value!r}{hint}")
         return value
-    if dataclasses.is_dataclass(tp):
+    if isinstance(tp, type) and dataclasses.is_dataclass(tp):
         return build(tp, value, source, path)
     if origin is tuple:
         args = get_args(tp)
@@ -296,7 +296,7 @@ def reference_rows(cls: type, prefix: str = "") -> list[tuple[str, str, str, str
     for f in dataclasses.fields(cls):
         key = _join(prefix, f.name)
         tp = _strip_optional(hints[f.name])
-        if dataclasses.is_dataclass(tp):
+        if isinstance(tp, type) and dataclasses.is_dataclass(tp):
             rows.append((key, "section", "", f.metadata.get("doc", "")))
             rows.extend(reference_rows(tp, key))
             continue

@@ -18,7 +18,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-from pumhil.motion import trajectories as tr
 from pumhil.config.schema import (
     ConfigError,
     FieldError,
@@ -27,6 +26,7 @@ from pumhil.config.schema import (
     read_yaml,
     spec,
 )
+from pumhil.motion import trajectories as tr
 
 PACKAGE_ROOT = Path(__file__).resolve().parents[1]
 REPO_CONFIGS = PACKAGE_ROOT.parent / "configs"
@@ -73,18 +73,22 @@ class Axes:
 @dataclass(frozen=True, kw_only=True)
 class Limits:
     hard_stroke_mm: float = spec(10.0, doc="mechanical stroke of each axis, ±mm", min=0, exclusive_min=True)
-    soft_stroke_mm: float = spec(9.5, doc="soft stroke limit, ±mm; trajectories and the supervisor stay inside", min=0, exclusive_min=True)
+    soft_stroke_mm: float = spec(9.5, min=0, exclusive_min=True,
+                                 doc="soft stroke limit, ±mm; trajectories and the supervisor stay inside")
     velocity_mm_s: float = spec(100.0, doc="velocity limit, mm/s", min=0, exclusive_min=True)
     acceleration_mm_s2: float = spec(5000.0, doc="reference acceleration limit, mm/s^2", min=0, exclusive_min=True)
     command_v: float = spec(10.0, doc="command saturation, ±V", min=0, exclusive_min=True, max=10.0)
     slew_v_per_s: float = spec(20000.0, doc="command slew-rate limit, V/s", min=0, exclusive_min=True)
     following_error_mm: float = spec(0.2, doc="following-error limit, mm", min=0, exclusive_min=True)
-    encoder_jump_mm: float = spec(0.5, doc="an encoder step larger than this in one period is a fault, mm", min=0, exclusive_min=True)
-    braking_mm_s2: float = spec(2000.0, doc="deceleration assumed in the stopping-distance check, mm/s^2", min=0, exclusive_min=True)
+    encoder_jump_mm: float = spec(0.5, min=0, exclusive_min=True,
+                                  doc="an encoder step larger than this in one period is a fault, mm")
+    braking_mm_s2: float = spec(2000.0, min=0, exclusive_min=True,
+                                doc="deceleration assumed in the stopping-distance check, mm/s^2")
 
     def validate(self):
         if self.soft_stroke_mm >= self.hard_stroke_mm:
-            raise FieldError("soft_stroke_mm", f"must be inside the hard stroke ±{self.hard_stroke_mm:g} mm, got {self.soft_stroke_mm!r}")
+            raise FieldError("soft_stroke_mm", f"must be inside the hard stroke ±{self.hard_stroke_mm:g} mm, "
+                                               f"got {self.soft_stroke_mm!r}")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -95,12 +99,12 @@ class PerAxis:
 
 @dataclass(frozen=True, kw_only=True)
 class FeedbackGains:
-    bandwidth_hz: PerAxis = spec(default_factory=lambda: PerAxis(100.0, 80.0),
+    bandwidth_hz: PerAxis = spec(default_factory=lambda: PerAxis(x=100.0, y=80.0),
                                  doc="w_c/(2 pi) per axis: k1 = k2 = ks = w_c as in section 4.3")
     k1: PerAxis | None = spec(None, doc="override k1 of eq (14), rad/s")
     k2: PerAxis | None = spec(None, doc="override k2 of eq (14), rad/s^2")
     ks: PerAxis | None = spec(None, doc="override ks of eq (15), 1/s")
-    beta: PerAxis = spec(default_factory=lambda: PerAxis(0.001, 0.001), doc="switching gain beta of eq (15)")
+    beta: PerAxis = spec(default_factory=lambda: PerAxis(x=0.001, y=0.001), doc="switching gain beta of eq (15)")
 
     def resolved(self) -> tuple[tuple[float, float], tuple[float, float], tuple[float, float]]:
         """(k1, k2, ks) as (x, y) tuples."""
@@ -129,9 +133,12 @@ class AsmcOptions:
         (10.0, 10.0, 1000.0, 10.0), doc="Gamma_y of eq (18) for [a_y1, a_y0, f_y1, f_y2]", min=0)
     coupling_adaptation: bool = spec(True, doc="adapt the coupling coefficient c1 (section 5.1 case 2)")
     projection: bool = spec(False, doc="project the estimates onto [theta_min, theta_max] (off in the paper)")
-    projection_width: float = spec(0.5, doc="projection bounds: identified value ±width*|value|, friction within ±projection_friction_mm_s2", min=0)
+    projection_width: float = spec(0.5, min=0,
+                                   doc="projection bounds: identified value ±width*|value|, friction within "
+                                       "±projection_friction_mm_s2")
     projection_friction_mm_s2: float = spec(5000.0, doc="bound on friction/coupling/offset estimates, mm/s^2", min=0)
-    boundary_layer: float | None = spec(None, doc="replace sign(sigma) by sat(sigma/phi) with this phi (off in the paper)", min=0, exclusive_min=True)
+    boundary_layer: float | None = spec(None, min=0, exclusive_min=True,
+                                        doc="replace sign(sigma) by sat(sigma/phi) with this phi (off in the paper)")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -144,13 +151,18 @@ class ControllersConfig:
     feedback: FeedbackGains = spec(default_factory=FeedbackGains, doc="gains shared by all three controllers")
     asmc: AsmcOptions = spec(default_factory=AsmcOptions, doc="ASMC adaptation")
     smc_eso: SmcEsoOptions = spec(default_factory=SmcEsoOptions, doc="SMC-ESO observer")
-    velocity_lowpass_hz: float | None = spec(None, doc="first-order low-pass on the velocity estimate (off: plain backward difference)", min=0, exclusive_min=True)
-    delay_compensation_s: float = spec(0.0, doc="predict the state this far ahead (the sample-to-actuation latency), s", min=0, max=0.005)
+    velocity_lowpass_hz: float | None = spec(None, min=0, exclusive_min=True,
+                                             doc="first-order low-pass on the velocity estimate (off: plain backward "
+                                                 "difference)")
+    delay_compensation_s: float = spec(0.0, min=0, max=0.005,
+                                       doc="predict the state this far ahead (the sample-to-actuation latency), s")
 
 
 @dataclass(frozen=True, kw_only=True)
 class SimulationConfig:
-    latency_s: float = spec(5e-5, doc="offline sample-to-actuation latency; 50 µs models the paper's dSPACE DS1104 (analog I/O, compute well inside the period)", min=0, max=0.001)
+    latency_s: float = spec(5e-5, min=0, max=0.001,
+                            doc="offline sample-to-actuation latency; 50 µs models the paper's dSPACE DS1104 (analog "
+                                "I/O, compute well inside the period)")
     seed: int = spec(0, doc="seed of the simulated stage's noise", min=0)
     truth: str | None = spec(None, doc="simulator truth file (default: firmware_sim's own truth.yaml)")
 
@@ -161,12 +173,19 @@ class BusConfig:
     configuration (``~/.canrc``, ``CAN_INTERFACE``, ``CAN_CHANNEL``, ``CAN_BITRATE``); the
     command line (``-i``, ``-c``, ``-b``, ``--bus-kwargs``) overrides both."""
 
-    interface: str | None = spec(None, doc="python-can interface (socketcan, socketcand, pcan, kvaser, ...); null: python-can's config/env")
-    channel: str | None = spec(None, doc="channel, e.g. can0 (socketcan) or vcan0 (socketcand); null: python-can's config/env")
-    bitrate: int | None = spec(None, doc="bit/s given to the interface and used for the bus-load estimate (null: python-can's config, else 1 Mbit/s assumed)", min=1, max=8_000_000)
+    interface: str | None = spec(None,
+                                 doc="python-can interface (socketcan, socketcand, pcan, kvaser, ...); null: "
+                                     "python-can's config/env")
+    channel: str | None = spec(None,
+                               doc="channel, e.g. can0 (socketcan) or vcan0 (socketcand); null: python-can's "
+                                   "config/env")
+    bitrate: int | None = spec(None, min=1, max=8_000_000,
+                               doc="bit/s given to the interface and used for the bus-load estimate (null: "
+                                   "python-can's config, else 1 Mbit/s assumed)")
     host: str | None = spec(None, doc="socketcand server address")
     port: int | None = spec(None, doc="socketcand server port", min=1, max=65535)
-    kwargs: dict[str, Any] = spec(default_factory=dict, doc="further keyword arguments of can.Bus (e.g. tcp_tune: true)")
+    kwargs: dict[str, Any] = spec(default_factory=dict,
+                                  doc="further keyword arguments of can.Bus (e.g. tcp_tune: true)")
 
     def validate(self):
         if self.interface is not None:
@@ -189,30 +208,46 @@ class LoopConfig:
     """The 1 kHz loop of ``pumhil run`` (pumhil/rt/loop.py)."""
 
     period_s: float = spec(0.001, doc="SYNC period, s (the drives' 1 kHz)", min=0.0002, max=0.01)
-    spin_s: float = spec(200e-6, doc="busy-wait this long before each deadline instead of sleeping, s", min=0, max=0.002)
-    sample_timeout_s: float = spec(600e-6, doc="wait this long after SYNC for both TPDOs, s (a later one counts as missing)", min=50e-6, max=0.01)
-    lockstep_sample_timeout_s: float = spec(0.5, doc="--lockstep: wait this long for the simulator's TPDOs, s", min=0.001, max=10.0)
-    host_time_s: float = spec(200e-6, doc="--sim --lockstep: the host time of the simulator's latency model, s", min=0, max=0.001)
-    realtime: bool = spec(True, doc="ask for SCHED_FIFO, CPU affinity and mlockall (a one-line warning where not permitted)")
+    spin_s: float = spec(200e-6, min=0, max=0.002,
+                         doc="busy-wait this long before each deadline instead of sleeping, s")
+    sample_timeout_s: float = spec(600e-6, min=50e-6, max=0.01,
+                                   doc="wait this long after SYNC for both TPDOs, s (a later one counts as missing)")
+    lockstep_sample_timeout_s: float = spec(0.5, min=0.001, max=10.0,
+                                            doc="--lockstep: wait this long for the simulator's TPDOs, s")
+    host_time_s: float = spec(200e-6, min=0, max=0.001,
+                              doc="--sim --lockstep: the host time of the simulator's latency model, s")
+    realtime: bool = spec(True,
+                          doc="ask for SCHED_FIFO, CPU affinity and mlockall (a one-line warning where not permitted)")
     priority: int = spec(80, doc="SCHED_FIFO priority of the loop process", min=1, max=99)
-    scheduler: Literal["fifo", "other"] = spec("fifo", doc="fifo: SCHED_FIFO at priority where permitted; other: the normal scheduler, still pinned, locked and without timer slack (where real-time priority is not wanted or not granted)")
+    scheduler: Literal["fifo", "other"] = spec("fifo",
+                                               doc="fifo: SCHED_FIFO at priority where permitted; other: the normal "
+                                                   "scheduler, still pinned, locked and without timer slack (where "
+                                                   "real-time priority is not wanted or not granted)")
     cpu: int | None = spec(None, doc="CPU the loop is pinned to (null: the last CPU)", min=0)
-    sim_realtime: bool = spec(True, doc="--sim: run the simulator SCHED_FIFO at priority-1 on another CPU, where permitted (also with scheduler other: the simulated drives stand for hardware, which answers on time whatever the host's scheduling)")
+    sim_realtime: bool = spec(True,
+                              doc="--sim: run the simulator SCHED_FIFO at priority-1 on another CPU, where permitted "
+                                  "(also with scheduler other: the simulated drives stand for hardware, which answers "
+                                  "on time whatever the host's scheduling)")
     enable_timeout_s: float = spec(0.5, doc="CiA 402 enable sequence must finish within this, s", min=0.01, max=10.0)
-    lead_in_speed_mm_s: float = spec(2.0, doc="mean speed of the minimum-jerk move to the trajectory's start, mm/s", min=0, exclusive_min=True, max=50.0)
+    lead_in_speed_mm_s: float = spec(2.0, min=0, exclusive_min=True, max=50.0,
+                                     doc="mean speed of the minimum-jerk move to the trajectory's start, mm/s")
     lead_in_min_s: float = spec(0.1, doc="shortest move to the start, s", min=0, max=10.0)
     lead_in_tolerance_mm: float = spec(0.001, doc="closer than this to the start: no move", min=0, max=0.1)
     ramp_down_s: float = spec(0.05, doc="commands ramp to zero over this after the experiment, s", min=0, max=5.0)
-    disable_wait_s: float = spec(0.02, doc="after a stop, wait this long for the drives to report disabled, s", min=0, max=1.0)
+    disable_wait_s: float = spec(0.02, min=0, max=1.0,
+                                 doc="after a stop, wait this long for the drives to report disabled, s")
     snapshot_hz: float = spec(15.0, doc="rate of the snapshots published for a dashboard", min=0.5, max=100.0)
-    record_ring_rows: int = spec(16384, doc="capacity of the loop-to-recorder ring, cycles (full: records dropped and counted)", min=16, max=10_000_000)
+    record_ring_rows: int = spec(16384, min=16, max=10_000_000,
+                                 doc="capacity of the loop-to-recorder ring, cycles (full: records dropped and "
+                                     "counted)")
     flush_interval_s: float = spec(0.1, doc="the recorder flushes the CSV at least this often, s", min=0.005, max=0.1)
 
     def validate(self):
         if self.spin_s >= self.period_s:
             raise FieldError("spin_s", f"must be shorter than the period {self.period_s:g} s, got {self.spin_s!r}")
         if self.sample_timeout_s >= self.period_s:
-            raise FieldError("sample_timeout_s", f"must be shorter than the period {self.period_s:g} s, got {self.sample_timeout_s!r}")
+            raise FieldError("sample_timeout_s", f"must be shorter than the period {self.period_s:g} s, "
+                                                 f"got {self.sample_timeout_s!r}")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -220,16 +255,29 @@ class SafetyConfig:
     """Timing-related limits of the safety supervisor (pumhil/rt/safety.py); the motion limits are
     under ``limits:``."""
 
-    heartbeat_timeout_s: float = spec(1.0, doc="at start-up, every configured node must send a heartbeat within this, s", min=0.05, max=60.0)
+    heartbeat_timeout_s: float = spec(1.0, min=0.05, max=60.0,
+                                      doc="at start-up, every configured node must send a heartbeat within this, s")
     heartbeat_period_s: float = spec(0.1, doc="the drives' heartbeat producer period, s", min=0.001, max=10.0)
     heartbeat_loss_periods: float = spec(3.0, doc="no heartbeat for this many periods: node lost", min=1.0, max=100.0)
-    missing_samples_limit: int = spec(3, doc="this many consecutive cycles without a (fresh) TPDO of a drive: bus or node lost", min=1, max=1000)
-    max_consecutive_overruns: int = spec(5, doc="more consecutive late cycles than this: safety stop", min=0, max=100000)
-    late_threshold_s: float = spec(500e-6, doc="a cycle whose SYNC goes out later than this after its deadline is late (an overrun)", min=0, max=0.01)
-    reset_faults_on_start: bool = spec(True, doc="at start-up, reset a latched drive fault (e.g. the watchdog of an aborted run) once, with a warning")
-    bus_load_limit: float = spec(0.9, doc="bus load (from the traffic seen, every id) above this share of the bit rate: a warning, and a stop if it lasts bus_load_time_s", min=0.05, max=10.0)
-    bus_load_time_s: float = spec(0.2, doc="bus load above bus_load_limit for this long: safety stop, s", min=0.01, max=60.0)
-    parent_timeout_s: float = spec(0.25, doc="the loop stops the drives when pumhil run's heartbeat is older than this, s (a stopped or hung parent; a dead one is seen within a period)", min=0.01, max=10.0)
+    missing_samples_limit: int = spec(3, min=1, max=1000,
+                                      doc="this many consecutive cycles without a (fresh) TPDO of a drive: bus or node"
+                                          " lost")
+    max_consecutive_overruns: int = spec(5, min=0, max=100000,
+                                         doc="more consecutive late cycles than this: safety stop")
+    late_threshold_s: float = spec(500e-6, min=0, max=0.01,
+                                   doc="a cycle whose SYNC goes out later than this after its deadline is late (an "
+                                       "overrun)")
+    reset_faults_on_start: bool = spec(True,
+                                       doc="at start-up, reset a latched drive fault (e.g. the watchdog of an aborted "
+                                           "run) once, with a warning")
+    bus_load_limit: float = spec(0.9, min=0.05, max=10.0,
+                                 doc="bus load (from the traffic seen, every id) above this share of the bit rate: a "
+                                     "warning, and a stop if it lasts bus_load_time_s")
+    bus_load_time_s: float = spec(0.2, min=0.01, max=60.0,
+                                  doc="bus load above bus_load_limit for this long: safety stop, s")
+    parent_timeout_s: float = spec(0.25, min=0.01, max=10.0,
+                                   doc="the loop stops the drives when pumhil run's heartbeat is older than this, s (a"
+                                       " stopped or hung parent; a dead one is seen within a period)")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -378,7 +426,8 @@ class _ExperimentFile:
     evaluation: Evaluation = spec(doc="window of eq (33)")
     disturbance: Disturbances = spec(default_factory=Disturbances, doc="input disturbance added by the host, V")
     paper: PaperRef | None = spec(None, doc="the paper's numbers to compare with")
-    variants: tuple[Literal["asmc_no_coupling"], ...] = spec((), doc="extra controller variants to compare (section 5.1)")
+    variants: tuple[Literal["asmc_no_coupling"], ...] = spec((),
+                                                             doc="extra controller variants to compare (section 5.1)")
 
 
 EXPERIMENTS_DIR = REPO_CONFIGS / "experiments"

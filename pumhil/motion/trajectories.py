@@ -25,8 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pumhil.controllers.base import Reference
 from pumhil.config.inputs import InputError, decode, open_regular
+from pumhil.controllers.base import Reference
 
 TWO_PI = 2.0 * math.pi
 MAX_DURATION_S = 3600.0     # the longest experiment, and the longest span of a CSV path
@@ -182,7 +182,7 @@ class Triangle(Trajectory):
         v = [0.0, 0.0]
         a = [0.0, 0.0]
         p[self.index], v[self.index], a[self.index] = q, qd, qdd
-        return Reference(tuple(p), tuple(v), tuple(a))
+        return Reference((p[0], p[1]), (v[0], v[1]), (a[0], a[1]))
 
 
 def min_jerk(s: float) -> tuple[float, float, float]:
@@ -255,7 +255,7 @@ class Tabulated(Trajectory):
             x, y, vx, vy, ax, ay = f[0:6]
             return Reference((x, y), (vx, vy), (ax, ay))
         if t_s >= tl[-1]:
-            return Reference(tuple(f[-6:-4]), (0.0, 0.0), (0.0, 0.0))
+            return Reference((f[-6], f[-5]), (0.0, 0.0), (0.0, 0.0))
         i = bisect.bisect_right(tl, t_s) - 1
         w = (t_s - tl[i]) / (tl[i + 1] - tl[i])
         x, y, vx, vy, ax, ay, x1, y1, vx1, vy1, ax1, ay1 = f[6 * i:6 * i + 12]

@@ -24,19 +24,18 @@ from pathlib import Path
 
 import numpy as np
 
+from firmware_sim.plant import StagePlant
+from firmware_sim.truth import TruthConfigError, load_truth
+from pumhil.config import Experiment, StageConfig, list_experiments, load_experiment, load_stage
+from pumhil.config.schema import ConfigError
 from pumhil.controllers.assembly import build_controller, build_velocity_estimator
-from pumhil.config import Experiment, StageConfig, load_experiment, list_experiments, load_stage
 from pumhil.motion.metrics import windowed_metrics
 from pumhil.offline.paper import CONTROLLER_NAMES, paper_cell
 from pumhil.protocol.cia402 import STATUSWORD_BASE, State, apply_controlword
 from pumhil.protocol.codec import command_mv
 from pumhil.rt.phases import Phase
-from pumhil.rt.step import ControlStep
 from pumhil.rt.safety import Supervisor
-from pumhil.config.schema import ConfigError
-
-from firmware_sim.plant import StagePlant
-from firmware_sim.truth import TruthConfigError, load_truth
+from pumhil.rt.step import ControlStep
 
 PERIOD_S = 0.001
 

@@ -46,8 +46,8 @@ def _mark(run: dict, text: str) -> str:
 
 
 def table1(doc: dict) -> Table | None:
-    rows = [(f, doc.get(f"circle-{f}hz")) for f in ("1", "5", "10")]
-    rows = [(f, d) for f, d in rows if d]
+    found = [(f, doc.get(f"circle-{f}hz")) for f in ("1", "5", "10")]
+    rows = [(f, d) for f, d in found if d]
     ctrls = _paper_ctrls(d for _, d in rows)
     if not ctrls:
         return None
@@ -82,8 +82,8 @@ def _paper_ctrls(docs) -> tuple[str, ...]:
 
 
 def _x_only_table(doc: dict, prefix: str, freqs: tuple[str, ...], title: str) -> Table | None:
-    present = [(f, doc.get(f"{prefix}-{f}hz")) for f in freqs]
-    present = [(f, d) for f, d in present if d]
+    found = [(f, doc.get(f"{prefix}-{f}hz")) for f in freqs]
+    present = [(f, d) for f, d in found if d]
     ctrls = _paper_ctrls(d for _, d in present)
     if not ctrls:
         return None
@@ -105,7 +105,7 @@ def _x_only_table(doc: dict, prefix: str, freqs: tuple[str, ...], title: str) ->
 def table4(doc: dict) -> Table | None:
     d = doc.get("specified-motion")
     ctrls = _paper_ctrls([d] if d else [])
-    if not ctrls:
+    if not d or not ctrls:
         return None
     t = Table(title="Table 4 — specified motion: ours (paper), µm", show_lines=True)
     t.add_column("Errors")

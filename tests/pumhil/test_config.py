@@ -32,8 +32,10 @@ def test_shipped_configs_load():
 
 @pytest.mark.parametrize("mutate, key, fragment", [
     (lambda d: d["limits"].update(soft_strok_mm=9.0), "limits.soft_strok_mm", "did you mean 'soft_stroke_mm'"),
-    (lambda d: d["limits"].update(soft_stroke_mm="wide"), "limits.soft_stroke_mm", "expected a finite number, got 'wide'"),
-    (lambda d: d["limits"].update(soft_stroke_mm="9.5 mm"), "limits.soft_stroke_mm", "got '9.5 mm'"),  # no units in values
+    (lambda d: d["limits"].update(soft_stroke_mm="wide"), "limits.soft_stroke_mm",
+     "expected a finite number, got 'wide'"),
+    # no units in values
+    (lambda d: d["limits"].update(soft_stroke_mm="9.5 mm"), "limits.soft_stroke_mm", "got '9.5 mm'"),
     (lambda d: d["limits"].update(soft_stroke_mm=float("nan")), "limits.soft_stroke_mm", "got nan"),
     (lambda d: d["limits"].update(velocity_mm_s=float("inf")), "limits.velocity_mm_s", "got inf"),
     (lambda d: d["limits"].update(soft_stroke_mm=10.5), "limits.soft_stroke_mm", "inside the hard stroke"),
@@ -80,6 +82,14 @@ def test_overrides_are_validated_like_the_file():
         load_stage(overrides=["limits.soft_stroke_mm"])
 
 
+def test_feedback_gains_left_out_take_their_documented_defaults(tmp_path):
+    # PerAxis is keyword-only: the defaults were built positionally and raised TypeError
+    p = write_stage(tmp_path, lambda d: [d["controllers"]["feedback"].pop(k) for k in ("bandwidth_hz", "beta")])
+    fb = load_stage(p).controllers.feedback
+    assert (fb.bandwidth_hz.x, fb.bandwidth_hz.y) == (100.0, 80.0)
+    assert (fb.beta.x, fb.beta.y) == (0.001, 0.001)
+
+
 def write_exp(tmp_path, text, name="exp.yaml"):
     p = tmp_path / name
     p.write_text(text)
@@ -89,7 +99,8 @@ def write_exp(tmp_path, text, name="exp.yaml"):
 @pytest.mark.parametrize("text, key, fragment", [
     ("duration_s: 2\ntrajectory: {kind: circel, amplitude_mm: 1, frequency_hz: 1}\nevaluation: {start_s: 1}\n",
      "trajectory.kind", "did you mean 'circle'"),
-    ("duration_s: 2\ntrajectory: {kind: circle, amplitude_mm: 1, frequency_hz: 1, fade_in: 1}\nevaluation: {start_s: 1}\n",
+    ("duration_s: 2\ntrajectory: {kind: circle, amplitude_mm: 1, frequency_hz: 1, fade_in: 1}\n"
+     "evaluation: {start_s: 1}\n",
      "trajectory.fade_in", "did you mean 'fade_in_s'"),
     ("duration_s: 2\ntrajectory: {kind: circle, amplitude_mm: 1}\nevaluation: {start_s: 1}\n",
      "trajectory.frequency_hz", "missing"),
@@ -168,8 +179,8 @@ def test_a_clash_with_an_overridden_value_names_the_file_and_the_set():
 
 
 def test_the_acceptance_loader_is_strict_and_keeps_lines():
-    from pumhil.ops.accept import _Loader
     from pumhil.config.inputs import InputError, load_yaml
+    from pumhil.ops.accept import _Loader
 
     d = load_yaml("a: &a {x: 1, y: 2e-3}\nb:\n  <<: *a\n  x: 3\n", _Loader)
     assert d["b"] == {"x": 3, "y": 0.002} and d["b"].line_of("x") == 4 and d.line_of("b") == 2
