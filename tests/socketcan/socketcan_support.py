@@ -17,10 +17,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(ROOT / "tests" / "pumhil"))
-
-from procs import env  # noqa: E402
+from procs import ROOT, env
 
 #: The simulated drives on vcan0, the loop on python-can's socketcan interface.
 ON_VCAN0 = ("--sim", "--sim-bus", "socketcan", "-c", "vcan0")

@@ -11,12 +11,10 @@ import subprocess
 import sys
 
 import pytest
-
+from procs import env, no_leftover_processes  # noqa: F401
 from socketcan_support import GUEST_SETS, ROOT, pumhil
 
-from procs import env, no_leftover_processes  # noqa: F401  (tests/pumhil, on sys.path since above)
-
-pytestmark = [pytest.mark.socketcan, pytest.mark.process,
+pytestmark = [pytest.mark.socketcan,
               pytest.mark.usefixtures("no_leftover_processes")]
 
 CHECK = ("check", "-i", "socketcan", "-c", "vcan0", "-b", "1000000", "--listen", "1")

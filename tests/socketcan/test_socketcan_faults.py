@@ -18,13 +18,19 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from procs import no_leftover_processes  # noqa: F401
+from socketcan_support import (
+    GUEST,
+    ON_VCAN0,
+    Candump,
+    assert_stop_sequence,
+    cansend,
+    experiment_started,
+    metrics,
+    pumhil,
+)
 
-from socketcan_support import GUEST, ON_VCAN0, Candump, assert_stop_sequence, cansend, \
-    experiment_started, metrics, pumhil
-
-from procs import no_leftover_processes  # noqa: F401  (tests/pumhil, on sys.path since above)
-
-pytestmark = [pytest.mark.socketcan, pytest.mark.process, pytest.mark.timeout(300),
+pytestmark = [pytest.mark.socketcan, pytest.mark.timeout(300),
               pytest.mark.usefixtures("no_leftover_processes")]
 
 
@@ -152,7 +158,7 @@ class FullQueue:
     def __init__(self, loop_pid: int):
         self.loop_pid = loop_pid
 
-    def __enter__(self) -> "FullQueue":
+    def __enter__(self) -> FullQueue:
         os.kill(self.loop_pid, signal.SIGSTOP)
         try:
             while not _stopped(self.loop_pid):

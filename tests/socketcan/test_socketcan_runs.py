@@ -8,13 +8,10 @@ only."""
 from __future__ import annotations
 
 import pytest
+from procs import no_leftover_processes  # noqa: F401
+from socketcan_support import GUEST, ON_VCAN0, Candump, assert_stop_sequence, metrics, read_log, run
 
-from socketcan_support import GUEST, ON_VCAN0, Candump, assert_stop_sequence, metrics, \
-    read_log, run
-
-from procs import no_leftover_processes  # noqa: F401  (tests/pumhil, on sys.path since above)
-
-pytestmark = [pytest.mark.socketcan, pytest.mark.process, pytest.mark.timeout(400),
+pytestmark = [pytest.mark.socketcan, pytest.mark.timeout(400),
               pytest.mark.usefixtures("no_leftover_processes")]
 
 TRACKING = (("x", "rms_um"), ("x", "max_um"), ("y", "rms_um"), ("y", "max_um"), ("ae_um",))
