@@ -176,6 +176,12 @@ def cmd_check(args) -> int:
     return check.main(args)
 
 
+def cmd_latency(args) -> int:
+    from pumhil.ops import latency
+
+    return latency.main(args)
+
+
 def cmd_sim(args) -> int:
     """``pumhil sim [firmware_sim flags]``: exec ``python -m firmware_sim`` (the one place the
     CLI touches the simulator, as a process)."""
@@ -258,6 +264,16 @@ def _add_report_check_parsers(sub) -> None:
     _add_stage_args(p)
     add_bus_flags(p)
     p.set_defaults(func=cmd_check)
+
+    p = sub.add_parser("latency", help="can this PC hold 1 kHz? a bare periodic loop at the loop's settings",
+                       description="Run a bare periodic loop with the loop's own settings (loop.cpu, "
+                                   "scheduler, priority, spin) and report its wake-up lateness, the VM's "
+                                   "steal time and the longest stall against the sample window and the "
+                                   "drives' watchdog, with a verdict and the fix. Exit 0: ok, 4: not.")
+    p.add_argument("--seconds", type=float, default=10.0, metavar="S", help="how long (default 10 s)")
+    p.add_argument("--json", metavar="FILE", help="also write the figures as JSON")
+    _add_stage_args(p)
+    p.set_defaults(func=cmd_latency)
 
 
 def cmd_budget(args) -> int:
