@@ -226,7 +226,7 @@ def sim_fault_args(args: Any, truth: str | None = None) -> tuple[str, ...]:
     ffile = getattr(args, "sim_faults", None)
     key = "--sim-fault" if faults else "--sim-faults"
     if (faults or ffile) and not args.sim:
-        raise ConfigError(key, faults[0] if faults else ffile,
+        raise ConfigError(key, faults[0] if faults else str(ffile),
                           "fault injection is the simulator's: add --sim")
     out: list[str] = []
     if ffile:  # the simulator reads it (a missing file, a FIFO...: its message)
