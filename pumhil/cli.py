@@ -56,11 +56,8 @@ def cmd_compare(args) -> int:
     from pumhil.offline.tables import print_tables
 
     latency = None if args.latency_us is None else args.latency_us * 1e-6
-    if args.controller:
-        results = _compare_controllers(args.experiment or None, args.controller, args.stage,
-                                       args.overrides, latency, args.jobs)
-    else:
-        results = cmp.compare(args.experiment or None, args.stage, args.overrides, latency, jobs=args.jobs)
+    results = cmp.compare(args.experiment or None, args.stage, args.overrides, latency,
+                          jobs=args.jobs, controllers=args.controller or None)
     doc = cmp.with_paper(results, args.stage, args.experiment)
     print_tables(doc, Console(width=max(160, Console().width)))
     if args.json:
@@ -80,54 +77,6 @@ def cmd_compare(args) -> int:
         n = sum(len(f) for f in made.values())
         print(f"wrote {n} figures and {args.figures}/summary.md")
     return EXIT_OK
-
-
-def _compare_job(work: tuple) -> tuple[str, str, dict, bool]:
-    from pumhil.config import load_experiment, load_stage
-    from pumhil.offline import compare as cmp
-
-    exp_path, controller, stage_path, overrides, latency_s = work
-    stage = load_stage(stage_path, overrides)
-    run = cmp.simulate(load_experiment(exp_path, stage.limits), controller, stage, latency_s=latency_s)
-    return run.experiment, controller, run.metrics, run.diverged
-
-
-def _compare_controllers(experiments: list[str] | None, controllers: list[str], stage_path: str | None,
-                         overrides: list[str], latency_s: float | None, jobs: int) -> dict:
-    """``pumhil compare --controller NAME...``: :func:`pumhil.offline.compare.compare` for the named
-    controllers only (any registered one, plugins too), in the same shape. Every name, the
-    stage, the truth and the experiments are validated before any simulation starts.
-    (Here until compare.compare takes the controllers itself.)"""
-    from concurrent.futures import ProcessPoolExecutor
-
-    from pumhil.config import list_experiments, load_experiment, load_stage
-    from pumhil.controllers import registry
-    from pumhil.offline import compare as cmp
-
-    stage = load_stage(stage_path, overrides)
-    names = list(dict.fromkeys(controllers))
-    for name in names:
-        try:
-            registry.build(name, stage)  # a plugin is imported and checked once, here
-        except ValueError as exc:
-            from pumhil.config.schema import ConfigError
-
-            raise ConfigError("--controller", name, str(exc)) from None
-    cmp.stage_truth(stage)
-    if experiments:
-        exps = [load_experiment(n, stage.limits) for n in experiments]
-    else:  # as compare(): the paper's experiments
-        exps = [e for e in (load_experiment(n, stage.limits) for n in list_experiments()) if e.paper]
-    work = [(e.source, c, stage_path, overrides, latency_s) for e in exps for c in names]
-    if jobs > 1 and len(work) > 1:
-        with ProcessPoolExecutor(max_workers=jobs) as pool:
-            results = list(pool.map(_compare_job, work))
-    else:
-        results = [_compare_job(w) for w in work]
-    out: dict[str, dict] = {e.name: {} for e in exps}
-    for name, controller, metrics, diverged in results:
-        out[name][controller] = {**metrics, "diverged": diverged}
-    return out
 
 
 def cmd_sweep(args) -> int:

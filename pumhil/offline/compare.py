@@ -313,20 +313,30 @@ def _job(args):
 
 
 def compare(experiments: list[str] | None = None, stage_path: str | None = None,
-            overrides: list[str] | None = None, latency_s: float | None = None, jobs: int = 2) -> dict:
-    """Every experiment with every controller. Returns ``{experiment: {controller: metrics}}``.
+            overrides: list[str] | None = None, latency_s: float | None = None, jobs: int = 2,
+            controllers: list[str] | None = None) -> dict:
+    """Every experiment with every controller (the paper's, or ``controllers``: any registered
+    name, plug-ins too). Returns ``{experiment: {controller: metrics}}``.
 
-    Experiments are validated (limits included) before any simulation starts.
+    Controllers, the truth and the experiments (limits included) are validated before any
+    simulation starts.
     """
     stage = load_stage(stage_path, overrides)
+    names = list(dict.fromkeys(controllers or ()))
+    for name in names:
+        try:
+            build_controller(name, stage)  # a plugin is imported and checked once, here
+        except ValueError as exc:
+            raise ConfigError("--controller", name, str(exc)) from None
     stage_truth(stage)  # a bad truth file: one clear error here, not one per worker
     if experiments:
         exps = [load_experiment(n, stage.limits) for n in experiments]
     else:
         # By default the paper's experiments: those that name a table to compare with.
         exps = [e for e in (load_experiment(n, stage.limits) for n in list_experiments()) if e.paper]
-    work = [(e.source, c, stage_path, overrides, latency_s) for e in exps for c in controllers_for(e)]
-    if jobs > 1:
+    work = [(e.source, c, stage_path, overrides, latency_s) for e in exps
+            for c in (names or controllers_for(e))]
+    if jobs > 1 and len(work) > 1:
         with ProcessPoolExecutor(max_workers=jobs) as pool:
             results = list(pool.map(_job, work))
     else:
