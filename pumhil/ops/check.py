@@ -23,16 +23,13 @@ What it looks at, in order:
 
 from __future__ import annotations
 
-import ctypes
-import ctypes.util
-import math
 import os
 import socket
 import subprocess
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -242,7 +239,7 @@ class Checker:
         elif state in ("ERROR-PASSIVE", "ERROR-WARNING"):
             self.add(f"channel {ch}", WARNING, f"{ch} controller state {state}: bus errors "
                      f"(termination, a node at another bit rate, no other node acking?)",
-                     f"check 120 Ω termination at both ends (60 Ω across CAN_H-CAN_L, power off)")
+                     "check 120 Ω termination at both ends (60 Ω across CAN_H-CAN_L, power off)")
         else:
             self.add(f"channel {ch}", OK, f"{ch} up at {bt or '?'} bit/s, state {state or '?'}")
         if qlen is not None and int(qlen) < 100:
@@ -354,13 +351,13 @@ class Checker:
             self.add("experiments", OK, f"all {len(names)} experiments fit the limits", kind="config")
 
     def check_latency(self) -> None:
-        from pumhil.offline import budget
         from pumhil.controllers import registry
+        from pumhil.offline import budget
 
         lc = self.stage.loop
         fd = self.fd
         data_br = (self.data_bitrate or 5_000_000) if fd else None
-        label = (f"CAN FD {self.bitrate / 1e6:g}/{data_br / 1e6:g} Mbit/s" if fd
+        label = (f"CAN FD {self.bitrate / 1e6:g}/{data_br / 1e6:g} Mbit/s" if data_br is not None
                  else f"classic CAN {self.bitrate / 1e6:g} Mbit/s")
         from pumhil.protocol.timing import cycle_budget
 
@@ -432,6 +429,8 @@ class Checker:
             # python-can's client retries a refused connection for 10 s, logging each try
             host, port = kw.get("host"), kw.get("port")
             try:
+                if port is None:
+                    raise ValueError("no port given")
                 socket.create_connection((host, int(port)), timeout=1.0).close()
             except (OSError, TypeError, ValueError) as exc:
                 self.add("bus", ERROR, f"the bus is unreachable: no socketcand server at "
@@ -554,8 +553,8 @@ class Checker:
         import can
 
         from pumhil.protocol.cia402 import decode_statusword
-        from pumhil.protocol.codec import FrameError, decode_tpdo, encode_nmt, encode_sync
         from pumhil.protocol.cobid import cob_id
+        from pumhil.protocol.codec import FrameError, decode_tpdo, encode_nmt, encode_sync
         from pumhil.protocol.definitions import Function, NmtCommand, NmtState, State
 
         ax = self.stage.axes
@@ -570,7 +569,7 @@ class Checker:
 
         restore: list[tuple[int, NmtCommand]] = []
         try:
-            for n, a, _ in nodes:
+            for n, _, _ in nodes:
                 st = self.heartbeats[n][-1][1]
                 if st == NmtState.OPERATIONAL:
                     continue
@@ -581,7 +580,7 @@ class Checker:
                 time.sleep(0.02)
             got: dict[int, tuple[int, int, int]] = {}
             want = {cob_id(Function.TPDO1, n): n for n, _, _ in nodes}
-            for attempt in range(3):
+            for _ in range(3):
                 send(cob_id(Function.SYNC), encode_sync(1))
                 end = time.monotonic() + 0.1
                 while time.monotonic() < end and len(got) < len(nodes):
@@ -765,8 +764,8 @@ def main(args) -> int:
                 return EXIT_BUS_FAILURE
             sim_note = f"the simulator, pid {sim.pid}"
         else:
-            from pumhil.ops.run import resolve_bus_kwargs
             from pumhil.config.schema import ConfigError
+            from pumhil.ops.run import resolve_bus_kwargs
 
             try:
                 bus_kwargs = resolve_bus_kwargs(stage, args)

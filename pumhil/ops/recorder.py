@@ -113,7 +113,7 @@ class RunningMetrics:
         if n == 0:
             return [None for _ in qs]
         cum = np.cumsum(h)
-        out = []
+        out: list[float | None] = []
         for q in qs:
             if q >= 100:
                 out.append(round(self.vmax[name], 2))
@@ -161,7 +161,7 @@ class Recorder:
                     if v != v:
                         parts.append("nan")
                     elif integer:
-                        parts.append("%d" % v)
+                        parts.append(str(int(v)))
                     else:
                         parts.append(repr(v))
                 lines.append(",".join(parts))
@@ -211,7 +211,7 @@ def compute_metrics(columns: tuple[str, ...] | None, data: np.ndarray | None, *,
 
     doc: dict[str, Any] = {}
     end = evaluation_end_s
-    window = {"start_s": evaluation_start_s, "end_s": end, "n_samples": 0}
+    window: dict[str, float | str | None] = {"start_s": evaluation_start_s, "end_s": end, "n_samples": 0}
     if running is not None:
         c: dict[str, int] = {}
         data = np.empty((0, 0))
@@ -219,6 +219,8 @@ def compute_metrics(columns: tuple[str, ...] | None, data: np.ndarray | None, *,
         m = running.eq33()
         exp = data
     else:
+        if columns is None or data is None:
+            raise ValueError("compute_metrics needs the recorded rows (columns, data) or running")
         c = {name: i for i, name in enumerate(columns)}
         n = len(data)
         phase = data[:, c["phase"]] if n else np.empty(0)

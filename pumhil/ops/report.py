@@ -29,18 +29,18 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 import numpy as np
-
-from pumhil.controllers.telemetry import estimate_label
-from pumhil.controllers.telemetry import initial_estimates as _initial_estimates
-from pumhil.controllers.telemetry import is_estimate as _is_estimate
 import yaml
 
 from pumhil.controllers import registry
+from pumhil.controllers.telemetry import estimate_label
+from pumhil.controllers.telemetry import initial_estimates as _initial_estimates
+from pumhil.controllers.telemetry import is_estimate as _is_estimate
 
 __all__ = ["Series", "RunData", "load_run", "run_series", "report_run", "compare_figures",
            "figure_position", "figure_error", "figure_xy", "figure_timing", "figure_estimates",
@@ -257,12 +257,12 @@ def figure_position(series: list[Series], experiment: str, window: tuple[float, 
             ax = axes[row][col]
             for s in series:
                 t = s.t_s
-                m = slice(None) if col == 0 else (t >= zoom[0]) & (t <= zoom[1])
+                m = slice(None) if col == 0 or zoom is None else (t >= zoom[0]) & (t <= zoom[1])
                 ax.plot(t[m], k * s.pos_mm[m, row], color=s.colour, lw=1.0,
                         label=f"{s.label} measured")
             if ref_s is not None:
                 t = ref_s.t_s
-                m = slice(None) if col == 0 else (t >= zoom[0]) & (t <= zoom[1])
+                m = slice(None) if col == 0 or zoom is None else (t >= zoom[0]) & (t <= zoom[1])
                 ax.plot(t[m], k * ref_s.ref_mm[m, row], color="0.55", lw=2.6, label="reference",
                         zorder=1)
             if col == 0:
@@ -273,7 +273,7 @@ def figure_position(series: list[Series], experiment: str, window: tuple[float, 
             if row == 1:
                 ax.set_xlabel("time t (s)")
             if row == 0:
-                ax.set_title("whole experiment (grey: evaluation window)" if col == 0
+                ax.set_title("whole experiment (grey: evaluation window)" if col == 0 or zoom is None
                              else f"last two periods, {zoom[0]:.2f}–{zoom[1]:.2f} s", fontsize=10)
     h, lab = axes[0][0].get_legend_handles_labels()
     fig.legend(h, lab, loc="outside lower center", ncols=len(lab), fontsize=9, frameon=False)
@@ -540,7 +540,7 @@ def run_summary_md(run: RunData, figures: dict[str, Path]) -> str:
     lines.append("")
     ev = m.get("evaluation") or {}
     start, end = run.evaluation
-    lines += [f"## Tracking, eq (33)", "",
+    lines += ["## Tracking, eq (33)", "",
               f"Evaluation window t ≥ {start:g} s" + (f" and < {end:g} s" if end is not None else "")
               + f", {ev.get('n_samples', 0)} samples."
               + (f" {ev['note']}." if ev.get("note") else ""), ""]
@@ -548,7 +548,8 @@ def run_summary_md(run: RunData, figures: dict[str, Path]) -> str:
     lines += metrics_table(m, paper)
     if paper:
         p = (run.config.get("experiment") or {}).get("paper") or {}
-        lines += ["", f"Paper: {_TABLE_NAMES.get(p.get('table'), p.get('table'))}"
+        table = p.get("table")
+        lines += ["", f"Paper: {_TABLE_NAMES.get(table, table) if isinstance(table, str) else table}"
                   + (f", {p.get('key')} Hz" if p.get("key") else "") + f", {ctrl} (Ming et al. 2021)."]
     t = m.get("timing") or {}
     if t:
@@ -634,8 +635,8 @@ def report_run(run_dir: str | Path, out_dir: str | Path | None = None) -> dict[s
 
 
 def _simulate_job(args):
-    from pumhil.offline import compare as cmp
     from pumhil.config import load_experiment, load_stage
+    from pumhil.offline import compare as cmp
 
     exp_path, controller, stage_path, overrides, latency_s = args
     stage = load_stage(stage_path, overrides)
@@ -651,7 +652,6 @@ def compare_figures(doc: dict, out_dir: str | Path, stage_path: str | None = Non
     controller overlaid, and ``summary.md``. Returns ``{experiment: {kind: path}}``."""
     from concurrent.futures import ProcessPoolExecutor
 
-    from pumhil.offline import compare as cmp
     from pumhil.config import load_experiment, load_stage
     from pumhil.offline.tables import markdown_tables
 
@@ -699,6 +699,13 @@ def _plain_traj(exp) -> dict:
     return {"frequency_hz": getattr(s, "frequency_hz", None), "kind": type(s).__name__}
 
 
+def _ours_theirs(m: dict, p: dict, ax: str, k: str) -> str:
+    """One cell of the compare summary: ours, and the paper's in brackets."""
+    ours = (m.get(ax) or {}).get(k)
+    theirs = (p.get(ax) or {}).get(k) if p else None
+    return _f(ours) + (f" ({_f(theirs)})" if theirs is not None else "")
+
+
 def compare_summary_md(doc: dict, exps: dict, made: dict[str, dict[str, Path]], note: str,
                        table_md: str) -> str:
     lines = ["# pumhil compare: the paper's experiments, simulated", "",
@@ -715,16 +722,11 @@ def compare_summary_md(doc: dict, exps: dict, made: dict[str, dict[str, Path]], 
         lines += ["| controller | X μe | X Me | Y μe | Y Me | Ae |", "|---|---:|---:|---:|---:|---:|"]
         for c, m in per.items():
             p = m.get("paper") or {}
-
-            def cell(ax, k):
-                ours = (m.get(ax) or {}).get(k)
-                theirs = ((p or {}).get(ax) or {}).get(k) if p else None
-                return _f(ours) + (f" ({_f(theirs)})" if theirs is not None else "")
-
             ae_p = p.get("ae_um") if p else None
+            cells = " | ".join(_ours_theirs(m, p, ax, k)
+                               for ax, k in (("x", "rms_um"), ("x", "max_um"), ("y", "rms_um"), ("y", "max_um")))
             lines.append(f"| {registry.label(c)}{' (unstable)' if m.get('diverged') else ''} | "
-                         f"{cell('x', 'rms_um')} | {cell('x', 'max_um')} | {cell('y', 'rms_um')} | "
-                         f"{cell('y', 'max_um')} | {_f(m.get('ae_um'))}"
+                         f"{cells} | {_f(m.get('ae_um'))}"
                          + (f" ({_f(ae_p)})" if ae_p is not None else "") + " |")
         lines += ["", "ours (paper), µm.", ""]
         for kind, path in figs.items():
@@ -744,7 +746,7 @@ def main(args) -> int:
 
         print(f"pumhil report: error: {exc}", file=sys.stderr)
         return 2
-    for kind, p in made.items():
+    for p in made.values():
         print(f"wrote {p}")
     return 0
 

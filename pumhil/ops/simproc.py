@@ -30,6 +30,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import Any, TextIO
 
 import yaml
 
@@ -135,7 +136,7 @@ def _preexec(realtime_priority: int | None, cpus: set[int] | None):
 class Simulator:
     """One ``python -m firmware_sim`` on a free loopback port, or on a kernel CAN channel."""
 
-    _live: list["Simulator"] = []
+    _live: list[Simulator] = []
 
     def __init__(self, *, lockstep: bool, node_ids: tuple[int, int], host_time_s: float,
                  log_path: Path, config_dir: Path, realtime_priority: int | None = None,
@@ -154,7 +155,7 @@ class Simulator:
         self.socketcan_channel = socketcan_channel
         self.proc: subprocess.Popen | None = None
         self.bus_kwargs: dict | None = None
-        self._log = None
+        self._log: TextIO | None = None
         self._reader: threading.Thread | None = None
         self.stats_line = ""
 
@@ -164,7 +165,7 @@ class Simulator:
 
     def _config_file(self) -> Path:
         src = sim_yaml_path()
-        data = {}
+        data: dict[str, Any] = {}
         if src is not None:
             data = yaml.safe_load(src.read_text()) or {}
         clock = dict(data.get("clock") or {})
@@ -187,9 +188,9 @@ class Simulator:
         if self.seed is not None:
             cmd += ["--seed", str(self.seed)]
         cmd += self.extra_args
-        self._log = open(self.log_path, "w", encoding="utf-8")
+        self._log = log = open(self.log_path, "w", encoding="utf-8")
         self.proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                                     stderr=self._log, text=True, bufsize=1,
+                                     stderr=log, text=True, bufsize=1,
                                      start_new_session=True,
                                      preexec_fn=_preexec(self.realtime_priority, self.cpus))
         Simulator._live.append(self)
@@ -205,7 +206,7 @@ class Simulator:
                 line = self.proc.stdout.readline()
                 if not line:
                     break
-                self._log.write(line)
+                log.write(line)
                 if line.startswith("python-can:"):
                     self.bus_kwargs = _parse_ready(line)
                     break
@@ -221,7 +222,7 @@ class Simulator:
         return dict(self.bus_kwargs)
 
     def _drain(self) -> None:
-        assert self.proc is not None and self.proc.stdout is not None
+        assert self.proc is not None and self.proc.stdout is not None and self._log is not None
         for line in self.proc.stdout:
             if line.startswith("firmware_sim stats:"):
                 self.stats_line = line.strip()
