@@ -58,17 +58,23 @@ def test_check_finds_the_simulated_drives_on_vcan0(tmp_path):
 @pytest.mark.timeout(600)
 def test_accept_commissioning_on_vcan0(tmp_path):
     """The commissioning script, every step with its own simulator on vcan0 and the loop on
-    python-can's socketcan interface: every check passes (exit 0)."""
+    python-can's socketcan interface: every check passes but the wall-clock timing thresholds
+    of its experiment step (lateness and host time p99 <= 200 µs, for the real stage), which
+    here measure the guest (docs/benchmarks.md) and pass only where it happens to be fast."""
     out = tmp_path / "accept"
     p = pumhil("accept", "configs/acceptance/commissioning.yaml", "--sim", "--sim-bus",
                "socketcan", "-c", "vcan0", "--out", str(out), "--junit",
                str(tmp_path / "commissioning.xml"), *GUEST_SETS)
     _, stderr = p.communicate(timeout=560)
     doc = json.loads((out / "accept.json").read_text())
-    failed = [(s["name"], s["status"], s["reason"], [c for c in s["checks"] if not c["passed"]])
-              for s in doc["steps"] if s["status"] != "passed"]
-    assert p.returncode == 0 and not failed, (failed, stderr[-2000:])
-    assert len(doc["steps"]) == 8
+    assert len(doc["steps"]) == 8 and all(s["checks"] for s in doc["steps"]), doc
+    failed = [(s["name"], c["name"], c["measured"]) for s in doc["steps"] for c in s["checks"]
+              if not c["passed"]]
+    wall_clock = [f for f in failed if f[1] in ("timing.lateness_p99_us", "timing.host_p99_us")]
+    assert failed == wall_clock, (failed, stderr[-2000:])
+    assert p.returncode == (1 if failed else 0), stderr[-2000:]
+    for s in doc["steps"]:
+        assert s["status"] == ("failed" if any(f[0] == s["name"] for f in failed) else "passed")
     sims = sorted(out.glob("*/sim.log"))
     assert len(sims) >= 8
     for log in sims:
