@@ -89,7 +89,7 @@ def cmd_run(args) -> int:
     from pumhil.ops import run
 
     # From the first line on: a stop signal while validating ends with exit 130 (nothing was
-    # started), one after is a safe stop of the run (pumhil/ops/run.py)
+    # started), one after is a safe stop of the run (pumhil/ops/run/)
     signals = run.StopSignals().install()
     try:
         try:

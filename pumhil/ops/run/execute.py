@@ -1,4 +1,4 @@
-"""``pumhil run``: one experiment at 1 kHz over the CAN bus, leaving a run folder.
+"""``pumhil run``'s execution: the processes and files of one validated :class:`RunPlan`.
 
 Processes::
 
@@ -6,287 +6,45 @@ Processes::
       |-- pumhil-loop (spawned)           pumhil/rt/loop.py: the 1 kHz loop and nothing else
       |-- python -m firmware_sim (--sim)  the simulated drives (its own session)
 
-Order of events: everything is validated first (stage config with ``--set``, experiment and its
-trajectory against the limits, controller, bus settings, output folder) - a bad input exits 2
-before any process starts or any frame is sent. Then the run folder, the simulator (``--sim``),
-the record and snapshot rings, the CSV writer, the trace logger and the loop process. The
-parent drains the record ring into the CSV (flushed at least every 100 ms), prints one
-progress line per second from the snapshot ring, and forwards SIGINT/SIGTERM to the loop,
-which stops the drives within a period or two. When the loop has exited: metrics.json,
-summary.txt, the simulator stopped. The exit code is the loop's (0, 3, 4, 130).
+Order of events: the run folder's config.yaml, the simulator (``--sim``), the record and
+snapshot rings, the CSV writer, the trace logger, the loop process (its own session) and the
+parent's beat thread. The parent drains the record ring into the CSV (flushed at least every
+100 ms), prints one progress line per second from the snapshot ring, and passes stop signals
+to the loop through the parent link (pumhil/rt/parentlink.py). Whatever ends the parent, the
+loop is asked to stop first and its stop sequence runs. When the loop has exited:
+metrics.json, summary.txt, the simulator stopped. The exit code is the loop's (0, 3, 4, 5, 130).
 """
 
 from __future__ import annotations
 
-import contextlib
-import datetime as _dt
 import json
 import multiprocessing as mp
 import os
 import signal
-import sys
 import time
-from collections.abc import Iterator
-from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import yaml
 
-from pumhil.config import Experiment, StageConfig, load_experiment, load_stage
-from pumhil.config.schema import ConfigError, to_plain
-from pumhil.exitcodes import (
-    EXIT_BAD_INPUT,
-    EXIT_BUS_FAILURE,
-    EXIT_HOST_FAILURE,
-    EXIT_OK,
-    EXIT_OPERATOR_STOP,
-    EXIT_SAFETY_STOP,
-)
+from pumhil.config.schema import to_plain
+from pumhil.exitcodes import EXIT_BUS_FAILURE, EXIT_HOST_FAILURE, EXIT_OK, EXIT_OPERATOR_STOP
+from pumhil.ops.run.plan import RunPlan
+from pumhil.ops.run.signals import Output, StopSignals, os_error_text
 from pumhil.rt.drives import first_line
+from pumhil.rt.osrt import set_threads
 from pumhil.rt.parentlink import Beater, ParentLink, encode_request
 from pumhil.rt.safety import Reason
 
-__all__ = ["RunPlan", "prepare", "execute", "resolve_bus_kwargs", "lockstep_latency_s",
-           "StopSignals", "Interrupted", "EXIT_BAD_INPUT", "EXIT_SAFETY_STOP"]
+__all__ = ["execute", "STOP_GRACE_S"]
 
-
-@dataclass
-class RunPlan:
-    stage: StageConfig
-    experiment: Experiment
-    controller: str
-    telemetry_names: tuple[str, ...]
-    sim: bool
-    lockstep: bool
-    duration_s: float | None
-    out_dir: Path
-    bus_kwargs: dict[str, Any] | None    # None with --sim: the simulator's, known once started
-    bitrate: float
-    dashboard: bool
-    quiet: bool = False
-    #: --sim: extra flags of ``python -m firmware_sim`` (fault injection: --fault, --faults)
-    sim_args: tuple[str, ...] = ()
-    #: host-side fault injection: the loop's bus wrapped in pumhil.ops.faultbus with these specs
-    host_faults: tuple[str, ...] = ()
-    #: --sim --sim-bus socketcan: the kernel CAN channel of the simulated drives (None: the
-    #: userspace hub)
-    sim_channel: str | None = None
-
-
-def lockstep_latency_s(stage: StageConfig) -> tuple[float, float]:
-    """Sample-to-actuation latency per axis of a lockstep run: the bus time of the cycle's
-    frames (both TPDOs, then the RPDOs up to the axis') plus the configured host time."""
-    from pumhil.protocol.timing import cycle_budget
-
-    bitrate = stage.bus.bitrate or 1_000_000
-    b = cycle_budget(bitrate, 2, stage.loop.host_time_s, period_s=stage.loop.period_s)
-    return b.latency_s[0], b.latency_s[1]
-
-
-# ---------------------------------------------------------------------------- validation
-
-
-def resolve_bus_kwargs(stage: StageConfig, args: Any) -> dict[str, Any]:
-    """The python-can kwargs without --sim: command line > stage config ``bus:`` >
-    python-can's own config (~/.canrc, CAN_INTERFACE, CAN_CHANNEL, CAN_BITRATE)."""
-    import can
-    import can.util
-
-    b = stage.bus
-    given: dict[str, Any] = {}
-    for key in ("interface", "channel", "bitrate", "host", "port"):
-        v = getattr(b, key)
-        if v is not None:
-            given[key] = v
-    given.update(b.kwargs)
-    for key in ("interface", "channel", "bitrate", "fd", "data_bitrate", "timing"):
-        if key in vars(args):
-            given[key] = getattr(args, key)
-    given.update(getattr(args, "bus_kwargs", None) or {})
-    try:
-        cfg = dict(can.util.load_config(config=given))
-    except (can.CanInterfaceNotImplementedError, ValueError, TypeError) as exc:
-        if given.get("interface") is None:
-            raise ConfigError("bus", "bus.interface",
-                              "no CAN interface configured: use --sim for the simulator, or "
-                              "-i/--interface, bus.interface in the stage config, or "
-                              "CAN_INTERFACE") from None
-        raise ConfigError("bus", "bus", str(exc)) from None
-    if cfg.get("interface") == "socketcand":
-        for key in ("host", "port", "channel"):
-            if cfg.get(key) is None:
-                raise ConfigError("bus", f"bus.{key}", "interface socketcand needs host, port "
-                                  "and channel (bus.host/bus.port/bus.channel or --bus-kwargs)")
-        cfg.setdefault("tcp_tune", True)
-    return {k: v for k, v in cfg.items() if v is not None}
-
-
-def _default_out(exp: str, controller: str) -> Path:
-    stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%dT%H%M%SZ")
-    return Path("runs") / f"{stamp}-{exp}-{controller}"
-
-
-#: The file whose exclusive creation claims a run folder (written in full at the start).
-_CLAIM = "config.yaml"
-
-
-def claim_run_folder(out: Path, default: bool) -> Path:
-    """Create the run folder for this run alone: ``mkdir`` without ``exist_ok``, or - for an
-    empty folder the user made - the exclusive creation of its config.yaml. Two runs given
-    the same ``--out`` cannot both get it; a default name taken in the same second gets a
-    ``-2``, ``-3``, ... suffix."""
-    base = out
-    for n in range(2, 1000):
-        try:
-            out.parent.mkdir(parents=True, exist_ok=True)
-            try:
-                out.mkdir()
-            except FileExistsError:
-                if not out.is_dir() or any(p.name != _CLAIM for p in out.iterdir()):
-                    raise
-            with open(out / _CLAIM, "x", encoding="utf-8"):
-                pass
-            return out
-        except FileExistsError:
-            if not default:
-                raise ConfigError("--out", str(base), "exists and is not an empty folder (or "
-                                  "another run has just claimed it): a run folder is never "
-                                  "overwritten or shared") from None
-            out = base.with_name(f"{base.name}-{n}")
-        except OSError as exc:
-            raise ConfigError("--out", str(base), f"cannot create the run folder: "
-                              f"{_os_error_text(exc)}") from None
-    raise ConfigError("--out", str(base), "no free run folder name")
-
-
-def prepare(args: Any) -> RunPlan:
-    """Validate every input; :class:`ConfigError` (exit 2) before anything is started."""
-    from pumhil.controllers.assembly import build_controller
-
-    stage = load_stage(args.stage, args.overrides)
-    exp = load_experiment(args.experiment, stage.limits)
-    try:
-        ctrl = build_controller(args.controller, stage)
-    except ValueError as exc:
-        raise ConfigError("--controller", args.controller, str(exc)) from None
-    if args.duration is not None and not (args.duration > 0):
-        raise ConfigError("--duration", str(args.duration), "must be > 0 s")
-    if args.lockstep and not args.sim:
-        raise ConfigError("--lockstep", "", "lockstep is for the simulator only: add --sim")
-    bus_kwargs = None
-    bitrate = float(stage.bus.bitrate or 1_000_000)
-    if not args.sim:
-        bus_kwargs = resolve_bus_kwargs(stage, args)
-        if bus_kwargs.get("bitrate"):
-            bitrate = float(bus_kwargs["bitrate"])
-    sim_args = sim_fault_args(args, stage.simulation.truth)
-    from pumhil.ops.simproc import sim_socketcan_channel
-
-    sim_channel = sim_socketcan_channel(args)
-    host_faults = tuple(getattr(args, "host_fault", None) or ())
-    if host_faults:
-        from pumhil.ops.faultbus import HostFaultError, parse_host_faults
-
-        try:
-            parse_host_faults(list(host_faults))
-        except HostFaultError as exc:
-            raise ConfigError("--host-fault", "", str(exc)) from None
-    if not args.sim and bus_kwargs is not None:
-        probe_bus(bus_kwargs, bus_source(stage, args))
-    out = claim_run_folder(Path(args.out) if args.out else _default_out(exp.name, args.controller),
-                           default=not args.out)
-    return RunPlan(stage=stage, experiment=exp, controller=args.controller,
-                   telemetry_names=tuple(ctrl.telemetry_names()), sim=args.sim,
-                   lockstep=args.lockstep, duration_s=args.duration, out_dir=out,
-                   bus_kwargs=bus_kwargs, bitrate=bitrate, dashboard=not args.no_dashboard,
-                   quiet=getattr(args, "quiet", False), sim_args=sim_args,
-                   host_faults=host_faults, sim_channel=sim_channel)
-
-
-def bus_source(stage: StageConfig, args: Any) -> str:
-    """Where the bus settings of a run came from, for messages."""
-    from pumhil.config import DEFAULT_STAGE
-
-    if any(k in vars(args) for k in ("interface", "channel", "bitrate")) \
-            or getattr(args, "bus_kwargs", None):
-        return "command line (-i/-c/-b/--bus-kwargs)"
-    if stage.bus.interface is not None:
-        return str(args.stage) if getattr(args, "stage", None) else str(DEFAULT_STAGE)
-    return "python-can config (~/.canrc, CAN_INTERFACE, CAN_CHANNEL)"
-
-
-def sim_fault_args(args: Any, truth: str | None = None) -> tuple[str, ...]:
-    """``--sim-fault``/``--sim-faults`` as flags of ``python -m firmware_sim``, validated by the
-    simulator itself with the ``truth`` file (``--check``: it parses them and exits) - pumhil
-    never imports it. A bad truth file is blamed on ``simulation.truth``."""
-    from pumhil.ops.simproc import SimulatorError, check_sim_inputs, input_error
-
-    faults = list(getattr(args, "sim_fault", None) or ())
-    ffile = getattr(args, "sim_faults", None)
-    key = "--sim-fault" if faults else "--sim-faults"
-    if (faults or ffile) and not args.sim:
-        raise ConfigError(key, faults[0] if faults else str(ffile),
-                          "fault injection is the simulator's: add --sim")
-    out: list[str] = []
-    if ffile:  # the simulator reads it (a missing file, a FIFO...: its message)
-        out += ["--faults", str(Path(ffile).resolve())]
-    for f in faults:
-        out += ["--fault", f]
-    if not args.sim or not (out or truth):
-        return ()
-    try:
-        check_sim_inputs(out + (["--truth", truth] if truth else []))
-    except SimulatorError as exc:
-        raise input_error(exc, key) from None
-    return tuple(out)
-
-
-def probe_bus(bus_kwargs: dict[str, Any], source: str) -> None:
-    """Open the configured bus once and close it: a bus that cannot be opened (no such
-    interface or channel, nothing listening at a socketcand address) is a bad input, reported
-    before anything starts. Opening sends no frame."""
-    import socket
-
-    from pumhil.rt.drives import open_bus
-
-    shown = " ".join(f"{k}={v}" for k, v in bus_kwargs.items()
-                     if k in ("interface", "inner_interface", "channel", "host", "port"))
-    inner = bus_kwargs.get("inner_interface") or bus_kwargs.get("interface")
-    if inner == "socketcand" and bus_kwargs.get("host") and bus_kwargs.get("port"):
-        # python-can's socketcand client retries a refused connection for 10 s: ask first
-        try:
-            socket.create_connection((bus_kwargs["host"], int(bus_kwargs["port"])), 2.0).close()
-        except OSError as exc:
-            raise ConfigError(source, "bus", f"cannot open the CAN bus ({shown}): no "
-                              f"socketcand server there ({exc.strerror or exc})") from None
-    try:
-        bus = open_bus(bus_kwargs)
-    except Exception as exc:  # noqa: BLE001 - any backend's error: the bus is not there
-        raise ConfigError(source, "bus", f"cannot open the CAN bus ({shown}): "
-                          f"{type(exc).__name__}: {exc}") from None
-    try:
-        bus.shutdown()
-    except Exception:  # noqa: BLE001
-        pass
-
-
-# ---------------------------------------------------------------------------- the run
+#: How long the loop gets for its stop sequence (0 V, disable, NMT stop) once asked, before
+#: it is sent SIGTERM, and SIGKILL only after that: a loop that ignores both is broken, and
+#: the drives' command watchdog is then the backstop.
+STOP_GRACE_S = 5.0
 
 
 #: The nice value of pumhil's own threads during a real-time run (see _make_way).
 _OWN_NICE = 10
-
-
-def _set_threads(cpus: set[int], nice: int) -> None:
-    """CPU affinity and nice value of every thread of this process (on Linux both are per
-    thread; threads started later inherit the starting thread's)."""
-    for tid in os.listdir("/proc/self/task"):
-        try:
-            os.sched_setaffinity(int(tid), cpus)
-            os.setpriority(os.PRIO_PROCESS, int(tid), nice)
-        except OSError:
-            pass  # a thread that just ended, or a nice value only root may lower again
 
 
 def _make_way(cpu: int | None) -> tuple[set[int], int] | None:
@@ -305,146 +63,8 @@ def _make_way(cpu: int | None) -> tuple[set[int], int] | None:
     others = cpus - {loop_cpu}
     if not others or loop_cpu not in cpus:
         return None
-    _set_threads(others, max(nice, _OWN_NICE))
+    set_threads(others, max(nice, _OWN_NICE))
     return cpus, nice
-
-
-# ---------------------------------------------------------------------------- signals, output
-
-#: The signals that stop a run safely, from the start of ``pumhil run`` to its last line.
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT)
-#: How long the loop gets for its stop sequence (0 V, disable, NMT stop) once asked, before
-#: it is sent SIGTERM, and SIGKILL only after that: a loop that ignores both is broken, and
-#: the drives' command watchdog is then the backstop.
-STOP_GRACE_S = 5.0
-
-
-class Interrupted(Exception):
-    """A stop signal while the inputs were being validated: nothing was started."""
-
-    def __init__(self, signum: int):
-        super().__init__(signal.Signals(signum).name)
-        self.signum = signum
-
-
-class StopSignals:
-    """The stop signals' handlers of one ``pumhil run``. Until :meth:`arm` a signal raises
-    :class:`Interrupted` (validation only, nothing to stop). Armed, a signal is recorded and
-    passed to the loop through the parent link: a handler that raised could break off the
-    stop sequence itself."""
-
-    def __init__(self) -> None:
-        self.received: list[int] = []
-        self._link: ParentLink | None = None
-        self._armed = False
-        self._prev: dict[int, Any] = {}
-        self._wake_r = self._wake_w = -1
-        self._prev_wake = -1
-
-    def install(self) -> StopSignals:
-        for sig in STOP_SIGNALS:
-            self._prev[sig] = signal.signal(sig, self._on_signal)
-        # Python runs a handler in the main thread only; a signal the kernel hands to another
-        # thread (the trace logger's, say) would wait for the main thread's next wake-up. The
-        # wake-up fd makes that immediate: the supervision waits on it (:attr:`wakeup_fd`).
-        self._wake_r, self._wake_w = os.pipe2(os.O_NONBLOCK | os.O_CLOEXEC)
-        self._prev_wake = signal.set_wakeup_fd(self._wake_w, warn_on_full_buffer=False)
-        return self
-
-    @property
-    def wakeup_fd(self) -> int:
-        return self._wake_r
-
-    def drain_wakeup(self) -> None:
-        try:
-            while os.read(self._wake_r, 64):
-                pass
-        except OSError:
-            pass
-
-    def restore(self) -> None:
-        for sig, handler in self._prev.items():
-            signal.signal(sig, handler)
-        self._prev.clear()
-        if self._wake_w >= 0:
-            signal.set_wakeup_fd(self._prev_wake)
-            os.close(self._wake_r)
-            os.close(self._wake_w)
-            self._wake_r = self._wake_w = -1
-
-    def arm(self) -> None:
-        self._armed = True
-
-    @contextlib.contextmanager
-    def spawning(self) -> Iterator[None]:
-        """Around the start of a child process: the child inherits the stop signals ignored
-        (until it installs its own handlers, a Ctrl-C to the terminal's group would kill its
-        interpreter start-up with a traceback), while here they are blocked, not lost: Linux
-        keeps a blocked signal pending even when ignored, and it is delivered to this run's
-        handler once the block ends."""
-        old_mask = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
-        saved = {sig: signal.signal(sig, signal.SIG_IGN) for sig in STOP_SIGNALS}
-        try:
-            yield
-        finally:
-            for sig, handler in saved.items():
-                signal.signal(sig, handler)
-            signal.pthread_sigmask(signal.SIG_SETMASK, old_mask)
-
-    def attach(self, link: ParentLink) -> None:
-        """From now on signals reach the loop; one received before is passed on at once."""
-        self._link = link
-        if self.received:
-            link.request_stop(encode_request(Reason.OPERATOR, self.received[0]))
-
-    def _on_signal(self, signum: int, frame: Any) -> None:
-        self.received.append(signum)
-        if not self._armed:
-            raise Interrupted(signum)
-        if self._link is not None:
-            self._link.request_stop(encode_request(Reason.OPERATOR, signum))
-
-
-class Output:
-    """The run's lines on stdout and stderr. A failed write to stdout (a closed pipe, a full
-    disk, a hung-up terminal) must not raise into the run: it is recorded in :attr:`failed`
-    and the run stops safely; stdout then goes to /dev/null so that the interpreter's last
-    flush cannot fail either."""
-
-    def __init__(self, quiet: bool = False):
-        self.quiet = quiet
-        self.failed: str | None = None
-
-    def say(self, msg: str) -> None:
-        if self.quiet or self.failed:
-            return
-        try:
-            print(msg, flush=True)
-        except (OSError, ValueError) as exc:
-            self.failed = f"stdout: {_os_error_text(exc)}"
-            _silence(sys.stdout)
-
-    @staticmethod
-    def warn(msg: str) -> None:
-        try:
-            print(f"pumhil: {msg}", file=sys.stderr, flush=True)
-        except (OSError, ValueError):
-            _silence(sys.stderr)
-
-
-def _os_error_text(exc: BaseException) -> str:
-    if isinstance(exc, OSError) and exc.strerror:
-        return f"{exc.strerror} (errno {exc.errno})"
-    return first_line(exc)
-
-
-def _silence(stream: Any) -> None:
-    try:
-        fd = os.open(os.devnull, os.O_WRONLY)
-        os.dup2(fd, stream.fileno())
-        os.close(fd)
-    except (OSError, ValueError, AttributeError):
-        pass
 
 
 def _progress_line(s: dict, t_wall: float) -> str:
@@ -526,7 +146,7 @@ class _Run:
         """A failure on pumhil's side: recorded, and the loop asked to stop (exit 5)."""
         import traceback
 
-        text = what if exc is None else f"{what}: {_os_error_text(exc)}"
+        text = what if exc is None else f"{what}: {os_error_text(exc)}"
         if self.host_error is None:
             self.host_error = text
         if exc is not None:
@@ -716,7 +336,7 @@ class _Run:
         if self.beater is not None:
             self.beater.stop()
         if self.made_way is not None:
-            _set_threads(*self.made_way)
+            set_threads(*self.made_way)
         for step in (self._collect_result, self._stop_helpers):
             try:
                 step()
@@ -819,7 +439,7 @@ class _Run:
             try:
                 write(out_dir / fname)
             except OSError as exc:
-                failed.append(f"{fname} ({_os_error_text(exc)})")
+                failed.append(f"{fname} ({os_error_text(exc)})")
         if self.dash is not None:
             self.dash.finish(doc)  # its final frame and state line, before the summary
         self._close_shared()
