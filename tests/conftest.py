@@ -38,7 +38,7 @@ def pytest_collection_modifyitems(config, items):
         return  # required: the tests run and fail on their own, with the kernel's reason
     skip = pytest.mark.skip(reason=f"{VCAN_UML_HINT} ({why})")
     for item in items:
-        if "socketcan" in item.keywords:
+        if item.get_closest_marker("socketcan") is not None:
             item.add_marker(skip)
 
 
