@@ -170,7 +170,7 @@ def test_compare_figures(tmp_path, mpl_closed):
 def test_figures_re_simulate_the_same_numbers():
     """compare() returns metrics only; the figures re-simulate: same seed, same numbers."""
     from pumhil.offline import compare
-    from pumhil.ops.report import _simulate_job
+    from pumhil.ops.report.comparison import _simulate_job
 
     doc = compare.compare(["triangle-1hz"], jobs=1)
     from pumhil.config import experiment_path

@@ -1,0 +1,354 @@
+"""The report's figures, one function per kind, each a matplotlib Figure of one or more
+:class:`Series` (a run, or every controller of a ``compare`` experiment overlaid).
+
+Headless: matplotlib's object API on the Agg canvas (no pyplot, no display, no global figure
+state); matplotlib is imported inside the functions, as the figures are drawn.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pumhil.controllers import registry
+from pumhil.controllers.telemetry import estimate_label
+from pumhil.motion.metrics import window_mask
+from pumhil.ops.report.rundata import Series
+
+__all__ = ["figure_position", "figure_error", "figure_xy", "figure_timing", "figure_estimates",
+           "moves_both_axes", "save", "FIGURE_TITLES", "DPI"]
+
+DPI = 120
+#: The figures' titles in the summaries, by kind.
+FIGURE_TITLES = {"position": "Reference and position", "error": "Tracking error",
+                 "xy": "XY path", "timing": "Loop timing", "estimates": "Adaptive estimates"}
+#: The equations of the paper's adaptive estimates, per axis.
+_ESTIMATE_EQ = {"x": "θ_x, eq (20)", "y": "θ_y, eq (18)"}
+
+Window = tuple[float, float | None]
+
+
+def _figure(w: float, h: float) -> Any:
+    from matplotlib.figure import Figure
+
+    return Figure(figsize=(w, h), dpi=DPI, layout="constrained")
+
+
+def save(fig: Any, path: Path) -> Path:
+    """``fig`` as a PNG at ``path``."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    FigureCanvasAgg(fig)
+    fig.savefig(path, dpi=DPI)
+    return path
+
+
+def _heading(experiment: str, what: str, controllers: str, note: str = "") -> str:
+    return f"{experiment} — {controllers}: {what}" + (f" ({note})" if note else "")
+
+
+def _names(series: list[Series]) -> str:
+    return ", ".join(s.label for s in series)
+
+
+def _shade(ax: Any, window: Window, t_max: float) -> None:
+    """The evaluation window, grey behind the lines."""
+    start, end = window
+    end = t_max if end is None else end
+    if end > start:
+        ax.axvspan(start, end, color="0.92", zorder=0, lw=0)
+
+
+def _window_or_all(t_s: np.ndarray, window: Window) -> np.ndarray:
+    """The samples in the evaluation window; all of them if none is."""
+    m = window_mask(t_s, window[0], window[1])
+    return m if m.any() else np.ones(len(t_s), bool)
+
+
+# --------------------------------------------------------------------------- position
+
+
+def _zoom_window(traj: dict[str, Any], t: np.ndarray, eval_end: float | None) -> tuple[float, float] | None:
+    """The last two periods of a periodic reference (None for aperiodic ones)."""
+    f = traj.get("frequency_hz")
+    if not f or not len(t):
+        return None
+    end = float(np.nanmax(t)) if eval_end is None else min(float(eval_end), float(np.nanmax(t)))
+    span = 2.0 / float(f)
+    if span >= 0.5 * (end - float(np.nanmin(t))):
+        return None
+    return end - span, end
+
+
+def _position_unit(ref_s: Series | None, row: int) -> tuple[float, str]:
+    """(scale from mm, unit) of an axis: micrometres for one that holds still, or the plot is
+    all quantisation steps in mm."""
+    span = float(np.ptp(ref_s.ref_mm[:, row])) if ref_s is not None and len(ref_s.t_s) else 0.0
+    return (1000.0, "µm") if span < 0.01 else (1.0, "mm")
+
+
+def _plot_positions(ax: Any, series: list[Series], ref_s: Series | None, row: int, k: float,
+                    view: tuple[float, float] | None) -> None:
+    """Every series' measured position and the reference, all of it or within ``view``."""
+    def shown(t: np.ndarray) -> Any:
+        return slice(None) if view is None else (t >= view[0]) & (t <= view[1])
+
+    for s in series:
+        m = shown(s.t_s)
+        ax.plot(s.t_s[m], k * s.pos_mm[m, row], color=s.colour, lw=1.0, label=f"{s.label} measured")
+    if ref_s is not None:
+        m = shown(ref_s.t_s)
+        ax.plot(ref_s.t_s[m], k * ref_s.ref_mm[m, row], color="0.55", lw=2.6, label="reference",
+                zorder=1)
+
+
+def figure_position(series: list[Series], experiment: str, window: Window, traj: dict[str, Any],
+                    note: str = "") -> Any:
+    """Reference and measured position per axis vs time; a zoom column for periodic refs."""
+    t_all = np.concatenate([s.t_s for s in series]) if series else np.empty(0)
+    zoom = _zoom_window(traj, t_all, window[1])
+    views = [None] if zoom is None else [None, zoom]
+    fig = _figure(12 if zoom else 9, 6.5)
+    axes = fig.subplots(2, len(views), squeeze=False, sharex="col")
+    fig.suptitle(_heading(experiment, "reference and measured position", _names(series), note))
+    ref_s = series[0] if series else None
+    t_max = float(np.nanmax(t_all)) if len(t_all) else 0.0
+    for row, axis in enumerate("xy"):
+        k, unit = _position_unit(ref_s, row)
+        for col, view in enumerate(views):
+            ax = axes[row][col]
+            _plot_positions(ax, series, ref_s, row, k, view)
+            if view is None:
+                _shade(ax, window, t_max)
+                ax.set_ylabel(f"{axis.upper()} position ({unit})"
+                              + ("\n(the reference holds still)" if unit == "µm" else ""))
+            ax.grid(True, alpha=0.3)
+            if row == 1:
+                ax.set_xlabel("time t (s)")
+            if row == 0:
+                ax.set_title("whole experiment (grey: evaluation window)" if view is None
+                             else f"last two periods, {view[0]:.2f}–{view[1]:.2f} s", fontsize=10)
+    h, lab = axes[0][0].get_legend_handles_labels()
+    fig.legend(h, lab, loc="outside lower center", ncols=len(lab), fontsize=9, frameon=False)
+    return fig
+
+
+# --------------------------------------------------------------------------- error
+
+
+def _error_label(s: Series, e: np.ndarray, window: Window) -> str:
+    """A series' legend entry: its eq (33) figures over the evaluation window."""
+    m = window_mask(s.t_s, window[0], window[1]) & np.isfinite(e)
+    if not m.any():
+        return f"{s.label} (no samples in the window)"
+    rms, mx = float(np.sqrt(np.mean(e[m] ** 2))), float(np.max(np.abs(e[m])))
+    return f"{s.label}: µe {rms:.2f} µm, Me {mx:.2f} µm"
+
+
+def _fit_to_window(ax: Any, series: list[Series], window: Window, row: int) -> None:
+    """The y range from the errors in the evaluation window: the fade-in transient can dwarf
+    the steady error."""
+    vals = [s.err_um[window_mask(s.t_s, window[0], window[1]), row] for s in series]
+    vals = [v[np.isfinite(v)] for v in vals if len(v)]
+    vals = [v for v in vals if len(v)]
+    if vals:
+        lim = max(float(np.max(np.abs(v))) for v in vals)
+        if math.isfinite(lim) and lim > 0:
+            ax.set_ylim(-1.6 * lim, 1.6 * lim)
+
+
+def figure_error(series: list[Series], experiment: str, window: Window, note: str = "") -> Any:
+    """Tracking error per axis vs time (µm), with each series' eq (33) figures in the legend."""
+    fig = _figure(10, 6.5)
+    axes = fig.subplots(2, 1, sharex=True)
+    fig.suptitle(_heading(experiment, "tracking error", _names(series), note))
+    t_max = max((float(np.nanmax(s.t_s)) for s in series if len(s.t_s)), default=0.0)
+    for row, axis in enumerate("xy"):
+        ax = axes[row]
+        _shade(ax, window, t_max)
+        for s in series:
+            e = s.err_um[:, row]
+            ax.plot(s.t_s, e, color=s.colour, lw=0.8, label=_error_label(s, e, window))
+        ax.axhline(0.0, color="black", lw=0.6)
+        ax.set_ylabel(f"{axis.upper()} error ${axis}-{axis}_d$ (µm)")
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="upper right", fontsize=8)
+        _fit_to_window(ax, series, window, row)
+    axes[0].set_title(f"grey: evaluation window of eq (33), t ≥ {window[0]:g} s; y range fitted to it",
+                      fontsize=10)
+    axes[1].set_xlabel("time t (s)")
+    return fig
+
+
+# --------------------------------------------------------------------------- XY path
+
+
+def moves_both_axes(series: list[Series]) -> bool:
+    """Any series whose reference moves in X and in Y (an XY path worth drawing)."""
+    for s in series:
+        if len(s.ref_mm) and np.all(np.ptp(s.ref_mm, axis=0) > 1e-3):
+            return True
+    return False
+
+
+def _largest_error(series: list[Series], window: Window) -> float:
+    """The largest composite error (mm) of any series in the evaluation window."""
+    emax = 0.0
+    for s in series:
+        m = _window_or_all(s.t_s, window)
+        e = s.pos_mm[m] - s.ref_mm[m]
+        if len(e) and np.isfinite(e).any():
+            emax = max(emax, float(np.nanmax(np.hypot(e[:, 0], e[:, 1]))))
+    return emax
+
+
+def _magnification(span_mm: float, err_mm: float) -> float:
+    """A round factor that makes the largest error about a tenth of the path's size."""
+    if not (err_mm > 0 and span_mm > 0):
+        return 1.0
+    k = 0.1 * span_mm / err_mm
+    if k <= 1.0:
+        return 1.0
+    p = 10 ** math.floor(math.log10(k))
+    for m in (5, 2, 1):
+        if m * p <= k:
+            return float(m * p)
+    return float(p)
+
+
+def figure_xy(series: list[Series], experiment: str, window: Window, note: str = "") -> Any:
+    """XY path over the evaluation window: reference vs measured (equal aspect), and the
+    measured path with its error magnified so that it is visible at the path's scale."""
+    fig = _figure(12, 6)
+    a1, a2 = fig.subplots(1, 2)
+    fig.suptitle(_heading(experiment, "XY path", _names(series), note))
+    ref = series[0]
+    mr = _window_or_all(ref.t_s, window)
+    span = float(np.max(np.ptp(ref.ref_mm[mr], axis=0))) if mr.any() else 1.0
+    emax = _largest_error(series, window)
+    k = _magnification(span, emax)
+    for ax in (a1, a2):
+        ax.plot(ref.ref_mm[mr, 0], ref.ref_mm[mr, 1], color="black", ls="--", lw=1.0,
+                label="reference", zorder=5)
+    for s in series:
+        m = _window_or_all(s.t_s, window)
+        a1.plot(s.pos_mm[m, 0], s.pos_mm[m, 1], color=s.colour, lw=0.9, label=f"{s.label} measured")
+        mag = s.ref_mm[m] + k * (s.pos_mm[m] - s.ref_mm[m])
+        a2.plot(mag[:, 0], mag[:, 1], color=s.colour, lw=0.8, label=f"{s.label}, error ×{k:g}")
+    for ax, title in ((a1, "reference vs measured"),
+                      (a2, f"error magnified ×{k:g} (largest error {emax * 1000:.1f} µm)")):
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_xlabel("X position (mm)")
+        ax.set_ylabel("Y position (mm)")
+        ax.set_title(title, fontsize=10)
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="upper right", fontsize=8)
+    return fig
+
+
+# --------------------------------------------------------------------------- timing
+
+
+def _histogram(ax: Any, values: np.ndarray, what: str, late_threshold_us: float | None = None) -> None:
+    """One timing figure's histogram (log counts) with its p50, p99 and max marked."""
+    v = np.asarray(values, dtype=float)
+    v = v[np.isfinite(v)]
+    ax.set_xlabel(what)
+    ax.set_ylabel("cycles (log scale)")
+    ax.grid(True, which="both", alpha=0.3)
+    if not len(v):
+        ax.text(0.5, 0.5, "no samples", transform=ax.transAxes, ha="center")
+        return
+    hi = float(np.max(v))
+    lo = min(0.0, float(np.min(v)))
+    bins = np.linspace(lo, hi if hi > lo else lo + 1.0, 80)
+    ax.hist(v, bins=bins, color="tab:blue", alpha=0.8, label=f"{len(v)} cycles")
+    ax.set_yscale("log")
+    p50, p99 = np.percentile(v, (50, 99))
+    ax.axvline(p50, color="tab:green", ls="--", lw=1, label=f"p50 {p50:.1f} µs")
+    ax.axvline(p99, color="tab:orange", ls="--", lw=1, label=f"p99 {p99:.1f} µs")
+    ax.axvline(hi, color="tab:red", ls=":", lw=1, label=f"max {hi:.1f} µs")
+    if late_threshold_us and late_threshold_us <= 1.2 * hi:
+        ax.axvline(late_threshold_us, color="black", lw=1,
+                   label=f"late threshold {late_threshold_us:.0f} µs")
+    ax.legend(loc="upper right", fontsize=8)
+
+
+def figure_timing(lateness_us: np.ndarray, host_us: np.ndarray, experiment: str, controller: str,
+                  note: str = "", late_threshold_us: float | None = None) -> Any:
+    """Histograms of the cycle lateness (SYNC sent − deadline) and the host time (last TPDO
+    received → both RPDOs sent), counts on a log axis."""
+    fig = _figure(12, 4.8)
+    axes = fig.subplots(1, 2)
+    fig.suptitle(_heading(experiment, "loop timing", registry.label(controller), note))
+    _histogram(axes[0], lateness_us, "cycle lateness: SYNC sent − deadline (µs)", late_threshold_us)
+    _histogram(axes[1], host_us, "host time: last TPDO in → both RPDOs out (µs)")
+    return fig
+
+
+# --------------------------------------------------------------------------- estimates
+
+
+def _estimate_axis(name: str) -> str:
+    rest = name[len("a_hat_"):] if name.startswith("a_hat_") else name[len("theta_"):]
+    return rest.split("_", 1)[0]
+
+
+def _estimate_names(series: list[Series]) -> list[str]:
+    """Every series' estimates, in their order of first appearance."""
+    names: list[str] = []
+    for s in series:
+        for n in s.estimates:
+            if n not in names:
+                names.append(n)
+    return names
+
+
+def _plot_estimate(ax: Any, with_est: list[Series], n: str) -> None:
+    """Estimate ``n`` of each series, its initial value dashed (once, if all share it)."""
+    inits = {s.initial[n] for s in with_est if n in s.estimates and n in s.initial}
+    for s in with_est:
+        if n in s.estimates:
+            ax.plot(s.t_s, s.estimates[n], color=s.colour, lw=1.0, label=s.label)
+            if n in s.initial and len(inits) > 1:
+                ax.axhline(s.initial[n], color=s.colour, ls="--", lw=0.8,
+                           label=f"{s.label} initial {s.initial[n]:g}")
+    if len(inits) == 1:
+        v = inits.pop()
+        ax.axhline(v, color="black", ls="--", lw=0.8, label=f"initial {v:g}")
+    ax.set_ylabel(estimate_label(n), fontsize=8)
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="best", fontsize=7)
+
+
+def figure_estimates(series: list[Series], experiment: str, note: str = "") -> Any | None:
+    """Each adaptive estimate over time, one panel each (a column per axis), initial value
+    dashed; None when no series has estimates."""
+    names = _estimate_names(series)
+    if not names:
+        return None
+    cols = sorted({_estimate_axis(n) for n in names})
+    per = {a: [n for n in names if _estimate_axis(n) == a] for a in cols}
+    nrows = max(len(v) for v in per.values())
+    ncols = len(cols)
+    fig = _figure(6 * ncols if ncols > 1 else 9, 1.9 * nrows + 1.2)
+    axes = fig.subplots(nrows, ncols, squeeze=False, sharex=True)
+    with_est = [s for s in series if s.estimates]
+    fig.suptitle(_heading(experiment, "adaptive estimates", _names(with_est), note))
+    for j, a in enumerate(cols):
+        for i in range(nrows):
+            ax = axes[i][j]
+            if i >= len(per[a]):
+                ax.set_visible(False)
+                continue
+            _plot_estimate(ax, with_est, per[a][i])
+            if i == 0:
+                eq = _ESTIMATE_EQ.get(a) if per[a][0].startswith("theta_") else None
+                ax.set_title(f"{a.upper()} axis" + (f" ({eq})" if eq else ""), fontsize=10)
+            if i == len(per[a]) - 1:
+                ax.set_xlabel("time t (s)")
+                ax.tick_params(labelbottom=True)
+    return fig
