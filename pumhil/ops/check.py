@@ -33,11 +33,19 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import can
+
+from pumhil.exitcodes import EXIT_BAD_INPUT, EXIT_BUS_FAILURE, EXIT_OK
+from pumhil.ops import probe
+from pumhil.protocol.cia402 import decode_statusword
+from pumhil.protocol.definitions import NmtCommand, NmtState, State
+
 __all__ = ["Finding", "Checker", "main", "OK", "WARNING", "ERROR", "bringup_fix"]
 
 OK, WARNING, ERROR = "ok", "warning", "error"
 MIN_PYTHON_CAN = (4, 4)
-EXIT_OK, EXIT_BAD_INPUT, EXIT_BUS_FAILURE = 0, 2, 4
+#: SYNCs sent for one encoder reading, until every node has answered one
+ENCODER_ATTEMPTS = 3
 
 
 @dataclass
@@ -449,7 +457,7 @@ class Checker:
         try:
             self.add("bus", OK, f"opened {where}" + (f" ({self.sim_note})" if self.sim_note else ""))
             if self.interface == "socketcand":
-                time.sleep(0.05)  # the server's rawmode grace before frames flow
+                time.sleep(probe.SOCKETCAND_GRACE_S)
             self._listen(bus)
             self._report_nodes()
             if not self.passive:
@@ -460,40 +468,13 @@ class Checker:
             except Exception:  # noqa: BLE001
                 pass
 
-    def _listen(self, bus) -> None:
+    def _listen(self, bus: can.BusABC) -> None:
         """Heartbeats of every node for up to ``listen_s`` (early out once every configured
         node has sent three, which also measures their period)."""
-        from pumhil.protocol.cobid import parse_cob_id
-        from pumhil.protocol.definitions import Function
-
-        want = (self.stage.axes.x.node_id, self.stage.axes.y.node_id)
-        end = time.monotonic() + self.listen_s
-        errors = 0
-        while True:
-            left = end - time.monotonic()
-            if left <= 0:
-                break
-            msg = bus.recv(min(left, 0.05))
-            if msg is None:
-                continue
-            if msg.is_error_frame:
-                errors += 1
-                continue
-            if msg.is_extended_id:
-                self.other_frames["extended"] = self.other_frames.get("extended", 0) + 1
-                continue
-            p = parse_cob_id(msg.arbitration_id)
-            if p is None:
-                self.other_frames[f"0x{msg.arbitration_id:03X}"] = self.other_frames.get(
-                    f"0x{msg.arbitration_id:03X}", 0) + 1
-                continue
-            fn, node = p
-            if fn is Function.HEARTBEAT and node is not None and len(msg.data) == 1:
-                self.heartbeats.setdefault(node, []).append((time.monotonic(), msg.data[0]))
-                if all(len(self.heartbeats.get(n, ())) >= 3 for n in want):
-                    break
-            else:
-                self.other_frames[fn.name] = self.other_frames.get(fn.name, 0) + 1
+        heard = probe.listen(bus, self.listen_s,
+                             enough=(self.stage.axes.x.node_id, self.stage.axes.y.node_id))
+        self.heartbeats, self.other_frames = heard.heartbeats, heard.other_frames
+        errors = heard.error_frames
         if errors:
             self.add("bus errors", WARNING, f"{errors} error frames in {self.listen_s:g} s",
                      "check termination (120 Ω at both ends), wiring (CAN_H, CAN_L, GND) and "
@@ -505,9 +486,6 @@ class Checker:
                      "stop the other pumhil run (or host) first")
 
     def _report_nodes(self) -> None:
-        from pumhil.protocol.definitions import NmtState
-
-        names = {s.value: s.name.lower() for s in NmtState}
         configured = {self.stage.axes.x.node_id: "x", self.stage.axes.y.node_id: "y"}
         others = sorted(n for n in self.heartbeats if n not in configured)
         hb_cfg = self.stage.safety.heartbeat_period_s
@@ -526,9 +504,8 @@ class Checker:
                 continue
             state = seen[-1][1]
             period = ""
-            if len(seen) >= 3:
-                dts = [b[0] - a[0] for a, b in zip(seen, seen[1:])]
-                p = sorted(dts)[len(dts) // 2]
+            p = probe.heartbeat_period_s(seen)
+            if p is not None:
                 period = f", heartbeat every {p * 1000:.0f} ms"
                 if abs(p - hb_cfg) > 0.25 * hb_cfg:
                     self.add(f"heartbeat period {who}", WARNING,
@@ -536,109 +513,83 @@ class Checker:
                              f"{hb_cfg * 1000:.0f} ms", f"--set safety.heartbeat_period_s={p:.3f}",
                              kind="config")
             level = OK
-            text = f"{who}: NMT {names.get(state, f'0x{state:02X}')}{period}"
+            text = f"{who}: NMT {probe.nmt_name(state)}{period}"
             if state == NmtState.STOPPED:
                 level = WARNING
                 text += " (stopped: pumhil run starts it)"
             self.add(f"heartbeat {who}", level, text)
         for n in others:
             self.add(f"node {n}", WARNING, f"node {n} answers but is not configured "
-                     f"(state {names.get(self.heartbeats[n][-1][1], '?')})",
+                     f"(state {probe.nmt_name(self.heartbeats[n][-1][1], '?')})",
                      "a third drive on the bus, or a node id mismatch in the stage config")
 
-    def _read_encoders(self, bus) -> None:
-        """One SYNC, the TPDO of every configured node that answered. A node that is not
-        operational is started (NMT START to that node only) and put back afterwards. No RPDO
-        is sent: the drive stays in SWITCH_ON_DISABLED (or whatever 402 state it is in)."""
-        import can
-
-        from pumhil.protocol.cia402 import decode_statusword
-        from pumhil.protocol.cobid import cob_id
-        from pumhil.protocol.codec import FrameError, decode_tpdo, encode_nmt, encode_sync
-        from pumhil.protocol.definitions import Function, NmtCommand, NmtState, State
-
+    def _read_encoders(self, bus: can.BusABC) -> None:
+        """One SYNC (up to three, until each answers), the TPDO of every configured node that
+        sent a heartbeat (pumhil/ops/probe.py). A node that is not operational is started (NMT
+        START to that node only) and put back afterwards. No RPDO is sent: the drive stays in
+        SWITCH_ON_DISABLED (or whatever 402 state it is in)."""
         ax = self.stage.axes
-        lim = self.stage.limits
         nodes = [(n, a, cfg) for n, a, cfg in ((ax.x.node_id, "x", ax.x), (ax.y.node_id, "y", ax.y))
                  if self.heartbeats.get(n)]
         if not nodes:
             return
-
-        def send(arb: int, data: bytes) -> None:
-            bus.send(can.Message(arbitration_id=arb, data=data, is_extended_id=False))
-
-        restore: list[tuple[int, NmtCommand]] = []
+        failed: list[tuple[int, NmtCommand]] = []
+        got: dict[int, probe.Tpdo] = {}
         try:
-            for n, _, _ in nodes:
-                st = self.heartbeats[n][-1][1]
-                if st == NmtState.OPERATIONAL:
-                    continue
-                send(cob_id(Function.NMT), encode_nmt(NmtCommand.START, n))
-                restore.append((n, NmtCommand.STOP if st == NmtState.STOPPED
-                                else NmtCommand.ENTER_PRE_OPERATIONAL))
-            if restore:
-                time.sleep(0.02)
-            got: dict[int, tuple[int, int, int]] = {}
-            want = {cob_id(Function.TPDO1, n): n for n, _, _ in nodes}
-            for _ in range(3):
-                send(cob_id(Function.SYNC), encode_sync(1))
-                end = time.monotonic() + 0.1
-                while time.monotonic() < end and len(got) < len(nodes):
-                    msg = bus.recv(0.02)
-                    if msg is None or msg.arbitration_id not in want:
-                        continue
-                    try:
-                        got[want[msg.arbitration_id]] = decode_tpdo(msg.data)
-                    except FrameError:
-                        pass
-                if len(got) == len(nodes):
-                    break
-        finally:
-            for n, cmd in restore:
-                try:
-                    send(cob_id(Function.NMT), encode_nmt(cmd, n))
-                except Exception:  # noqa: BLE001 - report below, never leave it running
-                    self.add(f"node {n}", WARNING, f"could not put node {n} back with NMT {cmd.name}",
-                             f"power-cycle the drive or send NMT {cmd.name} (cansend can0 000#{int(cmd):02X}{n:02X})")
+            with probe.operational(bus, {n: self.heartbeats[n][-1][1] for n, _, _ in nodes}, failed):
+                for _ in range(ENCODER_ATTEMPTS):
+                    got.update(probe.sync_round(bus, [n for n, _, _ in nodes if n not in got],
+                                                counter=1, window_s=0.1))
+                    if len(got) == len(nodes):
+                        break
+        finally:  # reported even when the bus failed: never leave a node running unsaid
+            for n, cmd in failed:
+                self.add(f"node {n}", WARNING, f"could not put node {n} back with NMT {cmd.name}",
+                         f"power-cycle the drive or send NMT {cmd.name} (cansend can0 000#{int(cmd):02X}{n:02X})")
         for n, a, cfg in nodes:
-            who = f"node {n} (axis {a})"
-            if n not in got:
-                self.add(f"encoder {a}", ERROR, f"{who}: no TPDO after SYNC (heartbeat seen, "
-                         f"process data not answering)", "check that the drive firmware speaks "
-                         "docs/protocol.md (TPDO1 on SYNC in NMT operational)")
-                continue
-            counts, sw, _ = got[n]
-            q = cfg.position_mm(counts)
-            s = decode_statusword(sw)
-            state = s.state.name.lower()
-            flags = [k for k in ("fault", "watchdog_tripped", "internal_limit", "pos_limit_switch",
-                                 "neg_limit_switch") if getattr(s, k)]
-            text = (f"{who}: position {q:+.4f} mm ({counts} counts), drive {state}, statusword "
-                    f"0x{sw:04X}" + (f" [{', '.join(flags)}]" if flags else ""))
-            if abs(q) > lim.hard_stroke_mm:
-                self.add(f"encoder {a}", ERROR, text + f": outside the ±{lim.hard_stroke_mm:g} mm stroke",
-                         f"check axes.{a}.offset_mm / direction / resolution_um in the stage config",
-                         kind="config")
-            elif abs(q) > lim.soft_stroke_mm:
-                self.add(f"encoder {a}", ERROR, text + f": outside the soft stroke ±{lim.soft_stroke_mm:g} mm "
-                         "(a run would trip at once)", "power off and move the stage by hand toward 0, "
-                         f"or correct axes.{a}.offset_mm")
-            elif s.pos_limit_switch or s.neg_limit_switch:
-                self.add(f"encoder {a}", ERROR, text + ": on a limit switch",
-                         "power off and move the stage off the switch by hand")
-            elif s.state is State.OPERATION_ENABLED:
-                self.add(f"encoder {a}", WARNING, text + ": the drive is enabled (another host in "
-                         "control?)", "stop the other host; pumhil check never enables a drive")
-            elif s.fault:
-                if self.stage.safety.reset_faults_on_start:
-                    self.add(f"encoder {a}", WARNING, text + ": a latched fault (pumhil run resets "
-                             "it once at start, safety.reset_faults_on_start)", "")
-                else:
-                    self.add(f"encoder {a}", ERROR, text + ": a latched fault and "
-                             "safety.reset_faults_on_start is false",
-                             "--set safety.reset_faults_on_start=true, or reset the drive")
+            self._report_encoder(n, a, cfg, got.get(n))
+
+    def _report_encoder(self, n: int, a: str, cfg: Any, tpdo: probe.Tpdo | None) -> None:
+        """One axis's encoder reading as a finding: where it is, and whether a run may start."""
+        lim = self.stage.limits
+        who = f"node {n} (axis {a})"
+        if tpdo is None:
+            self.add(f"encoder {a}", ERROR, f"{who}: no TPDO after SYNC (heartbeat seen, "
+                     f"process data not answering)", "check that the drive firmware speaks "
+                     "docs/protocol.md (TPDO1 on SYNC in NMT operational)")
+            return
+        counts, sw, _ = tpdo
+        q = cfg.position_mm(counts)
+        s = decode_statusword(sw)
+        state = s.state.name.lower()
+        flags = [k for k in ("fault", "watchdog_tripped", "internal_limit", "pos_limit_switch",
+                             "neg_limit_switch") if getattr(s, k)]
+        text = (f"{who}: position {q:+.4f} mm ({counts} counts), drive {state}, statusword "
+                f"0x{sw:04X}" + (f" [{', '.join(flags)}]" if flags else ""))
+        if abs(q) > lim.hard_stroke_mm:
+            self.add(f"encoder {a}", ERROR, text + f": outside the ±{lim.hard_stroke_mm:g} mm stroke",
+                     f"check axes.{a}.offset_mm / direction / resolution_um in the stage config",
+                     kind="config")
+        elif abs(q) > lim.soft_stroke_mm:
+            self.add(f"encoder {a}", ERROR, text + f": outside the soft stroke ±{lim.soft_stroke_mm:g} mm "
+                     "(a run would trip at once)", "power off and move the stage by hand toward 0, "
+                     f"or correct axes.{a}.offset_mm")
+        elif s.pos_limit_switch or s.neg_limit_switch:
+            self.add(f"encoder {a}", ERROR, text + ": on a limit switch",
+                     "power off and move the stage off the switch by hand")
+        elif s.state is State.OPERATION_ENABLED:
+            self.add(f"encoder {a}", WARNING, text + ": the drive is enabled (another host in "
+                     "control?)", "stop the other host; pumhil check never enables a drive")
+        elif s.fault:
+            if self.stage.safety.reset_faults_on_start:
+                self.add(f"encoder {a}", WARNING, text + ": a latched fault (pumhil run resets "
+                         "it once at start, safety.reset_faults_on_start)", "")
             else:
-                self.add(f"encoder {a}", OK, text + f", inside ±{lim.soft_stroke_mm:g} mm")
+                self.add(f"encoder {a}", ERROR, text + ": a latched fault and "
+                         "safety.reset_faults_on_start is false",
+                         "--set safety.reset_faults_on_start=true, or reset the drive")
+        else:
+            self.add(f"encoder {a}", OK, text + f", inside ±{lim.soft_stroke_mm:g} mm")
 
 
 def _try_fifo(priority: int) -> tuple[bool, str]:
