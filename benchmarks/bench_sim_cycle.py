@@ -2,25 +2,25 @@
 
     python benchmarks/bench_sim_cycle.py [--cycles 20000] [--monitor/--no-monitor]
 
-A lockstep run's cycle is serial: the host waits for the TPDOs, the simulator waits for the
-RPDOs and the next SYNC. So the lockstep speed is bounded by (host time + simulator time +
-two process wake-ups) per cycle, and the simulator's part is the largest. This measures that
-part alone: a real ``Hub`` on a loopback port with a plain TCP client (and, with
-``--monitor``, a second client that only listens, as ``pumhil run``'s trace connection does),
-the real ``SimulatedStage`` in lockstep. Each cycle writes a host's two RPDOs and the next
-SYNC in socketcand's wire format, lets the hub handle them exactly as its reactor would
-(read, parse, deliver, step the plant, flush) and reads the TPDOs back.
+A lockstep run's cycle is serial: the host waits for the TPDOs, the simulator waits for
+the RPDOs and the next SYNC. So the lockstep speed is bounded by (host time + simulator
+time + two process wake-ups) per cycle, and the simulator's part is the largest. This
+measures that part alone: a real ``Hub`` and its ``SocketcandServer`` on a loopback port
+with a plain TCP client (and, with ``--monitor``, a second client that only listens, as
+``pumhil run``'s trace connection does), the real ``SimulatedStage`` in lockstep. Each
+cycle writes a host's two RPDOs and the next SYNC in socketcand's wire format, lets the
+hub handle them exactly as its reactor would (read, parse, deliver, step the plant,
+flush) and reads the TPDOs back.
 
 Prints the per-cycle time split into the RPDO part, the SYNC part up to the TPDOs' flush
-(together: the simulator's share of the cycle's critical path) and the work done after the
-flush, while a host would be computing (lockstep look-ahead); p50 and p90 in us. And the
-bound the critical path puts on the lockstep speed (1 ms / its median).
+(together: the simulator's share of the cycle's critical path) and the work done after
+the flush, while a host would be computing (lockstep look-ahead); p50 and p90 in us. And
+the bound the critical path puts on the lockstep speed (1 ms / its median).
 """
 
 from __future__ import annotations
 
 import argparse
-import selectors
 import socket
 import struct
 import sys
@@ -32,9 +32,11 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 
-from firmware_sim.bus import Hub, Reactor  # noqa: E402
 from firmware_sim.bustime import BusTiming  # noqa: E402
 from firmware_sim.config import load_sim_config, with_overrides  # noqa: E402
+from firmware_sim.hub import Hub  # noqa: E402
+from firmware_sim.reactor import Reactor  # noqa: E402
+from firmware_sim.socketcand import SocketcandServer  # noqa: E402
 from firmware_sim.stage import SimulatedStage  # noqa: E402
 
 NODE_X, NODE_Y = 1, 2
@@ -53,12 +55,13 @@ class Harness:
     def __init__(self, monitor: bool):
         cfg = load_sim_config(None)
         cfg = with_overrides(cfg, {"clock.mode": "lockstep", "bus.port": 0,
-                                   "drives.node_ids.x": NODE_X, "drives.node_ids.y": NODE_Y},
-                             source="bench")
+                                   "drives.node_ids.x": NODE_X,
+                                   "drives.node_ids.y": NODE_Y}, source="bench")
         self.reactor = Reactor()
         timing = BusTiming(cfg.bus.bitrate, cfg.bus.fd, cfg.bus.data_bitrate)
-        self.hub = Hub(self.reactor, channel=cfg.bus.channel, timing=timing,
-                       host="127.0.0.1", port=0, rawmode_grace_s=0.0)
+        self.hub = Hub(self.reactor, channel=cfg.bus.channel, timing=timing)
+        self.server = SocketcandServer(self.hub, host="127.0.0.1", port=0,
+                                       rawmode_grace_s=0.0)
         self.stage = SimulatedStage(cfg, self.reactor, self.hub)
         self.stage.start()
         self.host = self._client(cfg.bus.channel)
@@ -66,7 +69,7 @@ class Harness:
         self.counter = 0
 
     def _client(self, channel: str) -> socket.socket:
-        s = socket.create_connection(("127.0.0.1", self.hub.port))
+        s = socket.create_connection(("127.0.0.1", self.server.port))
         s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         self._pump(0.05)
         s.recv(4096)                        # < hi >
@@ -82,8 +85,8 @@ class Harness:
 
     def _handle(self) -> tuple[float, float]:
         """One pass of the reactor over what is readable now, then its after-pass hooks.
-        Returns (time until the hub's flush is done, time of the later hooks): the stage's
-        lockstep look-ahead runs after the flush, while the host computes."""
+        Returns (time until the hub's flush is done, time of the later hooks): the
+        stage's lockstep look-ahead runs after the flush, while the host computes."""
         t0 = time.perf_counter()
         for key, mask in self.reactor.sel.select(0.0):
             self.reactor._call(key.data, mask)
@@ -113,8 +116,9 @@ class Harness:
         return _send_line(0x080, bytes((self.counter,)))
 
     def cycle(self, cw: int, mv: int) -> tuple[float, float, float]:
-        """RPDOs, then SYNC, each handled as the reactor would; returns the RPDO part, the
-        SYNC part up to the TPDOs' flush, and the work after the flush (both passes)."""
+        """RPDOs, then SYNC, each handled as the reactor would; returns the RPDO part,
+        the SYNC part up to the TPDOs' flush, and the work after the flush (both
+        passes)."""
         self.host.sendall(_rpdo(NODE_X, cw, mv) + _rpdo(NODE_Y, cw, -mv))
         a, a_after = self._handle()
         self.host.sendall(self.sync_line())
@@ -136,7 +140,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--cycles", type=int, default=20000)
     ap.add_argument("--no-monitor", dest="monitor", action="store_false",
-                    help="without the listening second client (pumhil run has one: trace.log)")
+                    help="without the listening second client (pumhil run has one: "
+                         "trace.log)")
     args = ap.parse_args()
     h = Harness(args.monitor)
     h.start_drives()
@@ -154,7 +159,8 @@ def main() -> int:
           f"{'on' if args.monitor else 'off'}, drives {enabled}")
     for name, a in (("RPDOs (2 frames)", rp * 1e6), ("SYNC -> TPDOs out", sy * 1e6),
                     ("critical path", tot), ("after the TPDOs", la * 1e6)):
-        print(f"  {name:18s} p50 {np.median(a):7.1f} us   p90 {np.percentile(a, 90):7.1f} us")
+        print(f"  {name:18s} p50 {np.median(a):7.1f} us   "
+              f"p90 {np.percentile(a, 90):7.1f} us")
     print(f"  bound on lockstep speed from the simulator's critical path alone: "
           f"{1000.0 / np.median(tot):.2f}x real time (median)")
     print(f"  plant moved: x {h.stage.max_abs_mm[0] * 1e3:.1f} um, "

@@ -1,8 +1,8 @@
 """``python -m firmware_sim``: the simulated 2-axis C-185 stage on a CAN bus.
 
-Starts the bus (the userspace socketcand hub, or a kernel SocketCAN interface) and the two
-drive nodes, prints one line with the python-can settings that reach them, and runs until
-SIGINT/SIGTERM. On exit it prints one ``firmware_sim stats: {json}`` line.
+Starts the bus (the userspace socketcand hub, or a kernel SocketCAN interface) and the
+two drive nodes, prints one line with the python-can settings that reach them, and runs
+until SIGINT/SIGTERM. On exit it prints one ``firmware_sim stats: {json}`` line.
 
 Exit codes: 0 clean stop, 2 bad configuration / port in use / interface unavailable.
 """
@@ -12,48 +12,65 @@ from __future__ import annotations
 import argparse
 import gc
 import json
+import signal
 import sys
 from typing import Any
 
-from .bus import BusError, Hub, Reactor, SocketCanLink, install_signal_handlers, \
-    socketcan_available
 from .bustime import BusTiming
-from .config import SimConfigError, load_sim_config, with_overrides
-from .faults import FaultSpecError, load_faults_file, parse_cli
+from .config import SimConfig, SimConfigError, load_sim_config, with_overrides
+from .faults import FaultSpec, FaultSpecError, load_faults_file, parse_cli
+from .hub import BusError, Hub
+from .kernel import SocketCanLink, socketcan_available
+from .reactor import Reactor
+from .socketcand import SocketcandServer
 from .truth import TruthConfigError, load_truth
 
 EXIT_USAGE = 2
+
+#: The options that override a config key (the option's value; lockstep: a mode).
+_OVERRIDES = (("interface", "bus.interface"), ("host", "bus.host"),
+              ("port", "bus.port"), ("channel", "bus.channel"),
+              ("bitrate", "bus.bitrate"), ("lockstep", "clock.mode"), ("seed", "seed"),
+              ("node_x", "drives.node_ids.x"), ("node_y", "drives.node_ids.y"))
 
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m firmware_sim",
-        description="Simulated PI C-185 drives (one CAN node per axis) with the stage plant. "
-                    "Serves a socketcand bus on loopback, or joins a kernel CAN interface.")
+        description="Simulated PI C-185 drives (one CAN node per axis) with the stage "
+                    "plant. Serves a socketcand bus on loopback, or joins a kernel CAN "
+                    "interface.")
     p.add_argument("--config", metavar="FILE", help="simulator config (default: "
                    "firmware_sim/sim.yaml)")
     p.add_argument("--truth", metavar="FILE", help="plant truth config (default: "
                    "firmware_sim/truth.yaml)")
     p.add_argument("--interface", metavar="NAME",
-                   help="hub (userspace socketcand server), socketcan (kernel CAN) or auto "
-                        "(socketcan where the kernel has the channel, else hub)")
-    p.add_argument("--host", help="hub listen address (loopback only; default 127.0.0.1)")
-    p.add_argument("--port", type=int, help="hub TCP port (default 29536; 0 = any free port)")
+                   help="hub (userspace socketcand server), socketcan (kernel CAN) or "
+                        "auto (socketcan where the kernel has the channel, else hub)")
+    p.add_argument("--host",
+                   help="hub listen address (loopback only; default 127.0.0.1)")
+    p.add_argument("--port", type=int,
+                   help="hub TCP port (default 29536; 0 = any free port)")
     p.add_argument("--channel", help="channel name (default vcan0)")
     p.add_argument("--bitrate", type=int, help="nominal bit rate of the timing model")
     p.add_argument("--lockstep", action="store_true",
                    help="lockstep clock: each SYNC advances the plant one period")
     p.add_argument("--seed", type=int, help="plant noise seed")
-    p.add_argument("--node-x", type=int, metavar="N", help="node id of the X drive (1..127)")
-    p.add_argument("--node-y", type=int, metavar="N", help="node id of the Y drive (1..127)")
-    p.add_argument("--fault", action="append", default=[], metavar="KIND[:KEY=VALUE,...]",
-                   help="inject a fault (repeatable), e.g. drop:frame=tpdo,axis=x,at=1.0,count=3 "
-                        "or drive_fault:axis=y,at=0.5; kinds and keys: firmware_sim/faults.py")
+    p.add_argument("--node-x", type=int, metavar="N",
+                   help="node id of the X drive (1..127)")
+    p.add_argument("--node-y", type=int, metavar="N",
+                   help="node id of the Y drive (1..127)")
+    p.add_argument("--fault", action="append", default=[],
+                   metavar="KIND[:KEY=VALUE,...]",
+                   help="inject a fault (repeatable), e.g. "
+                        "drop:frame=tpdo,axis=x,at=1.0,count=3 or "
+                        "drive_fault:axis=y,at=0.5; kinds and keys: "
+                        "firmware_sim/faults.py")
     p.add_argument("--faults", metavar="FILE", help="a YAML file with a list of faults "
                    "(added to the config's faults: list)")
     p.add_argument("--check", action="store_true",
-                   help="only validate the configuration, the truth and the faults, print "
-                        "them, exit 0")
+                   help="only validate the configuration, the truth and the faults, "
+                        "print them, exit 0")
     return p
 
 
@@ -62,36 +79,71 @@ def _fail(msg: str) -> int:
     return EXIT_USAGE
 
 
+def _config(args: argparse.Namespace) -> tuple[SimConfig, list[FaultSpec]]:
+    """The configuration with the command line's overrides, and the faults."""
+    cfg = load_sim_config(args.config)
+    ov: dict[str, Any] = {}
+    for opt, key in _OVERRIDES:
+        v = getattr(args, opt)
+        if opt == "lockstep":
+            v = "lockstep" if v else None
+        if v is not None:
+            ov[key] = v
+    if ov:
+        cfg = with_overrides(cfg, ov, source="command line" if args.config is None
+                             else f"{args.config} + command line")
+    faults = list(cfg.faults)
+    if args.faults:
+        faults += load_faults_file(args.faults)
+    faults += [parse_cli(text) for text in args.fault]
+    return cfg, faults
+
+
+def _interface(cfg: SimConfig, args: argparse.Namespace) -> str:
+    """``bus.interface``, with ``auto`` resolved."""
+    if cfg.bus.interface != "auto":
+        return cfg.bus.interface
+    # An explicit hub address means the hub; otherwise the kernel bus if there is one.
+    if args.port is not None or args.host is not None:
+        return "hub"
+    return "socketcan" if socketcan_available(cfg.bus.channel)[0] else "hub"
+
+
+def _open_bus(cfg: SimConfig, interface: str,
+              reactor: Reactor) -> tuple[Hub, SocketcandServer | None, str]:
+    """The hub with its way out (socketcand server or kernel link), and the ready line.
+    Raises BusError (nothing left open)."""
+    b = cfg.bus
+    hub = Hub(reactor, channel=b.channel, timing=BusTiming(b.bitrate, b.fd,
+                                                           b.data_bitrate))
+    try:
+        if interface == "hub":
+            server = SocketcandServer(hub, host=b.host, port=b.port,
+                                      max_clients=b.max_clients)
+            return hub, server, (f"python-can: interface=socketcand host={b.host} "
+                                 f"port={server.port} channel={b.channel}")
+        SocketCanLink(hub, b.channel)
+        return hub, None, f"python-can: interface=socketcan channel={b.channel}"
+    except BusError:
+        hub.close()
+        raise
+
+
+def install_signal_handlers(reactor: Reactor) -> None:
+    """SIGINT/SIGTERM stop ``reactor`` cleanly (its wake-up socket interrupts the
+    select)."""
+    def handler(signum: int, frame: Any) -> None:
+        reactor.stop()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+    signal.set_wakeup_fd(reactor.wakeup_fd(), warn_on_full_buffer=False)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
-        cfg = load_sim_config(args.config)
-        ov: dict[str, Any] = {}
-        if args.interface is not None:
-            ov["bus.interface"] = args.interface
-        if args.host is not None:
-            ov["bus.host"] = args.host
-        if args.port is not None:
-            ov["bus.port"] = args.port
-        if args.channel is not None:
-            ov["bus.channel"] = args.channel
-        if args.bitrate is not None:
-            ov["bus.bitrate"] = args.bitrate
-        if args.lockstep:
-            ov["clock.mode"] = "lockstep"
-        if args.seed is not None:
-            ov["seed"] = args.seed
-        if args.node_x is not None:
-            ov["drives.node_ids.x"] = args.node_x
-        if args.node_y is not None:
-            ov["drives.node_ids.y"] = args.node_y
-        if ov:
-            cfg = with_overrides(cfg, ov, source="command line" if args.config is None
-                                 else f"{args.config} + command line")
-        faults = list(cfg.faults)
-        if args.faults:
-            faults += load_faults_file(args.faults)
-        faults += [parse_cli(text) for text in args.fault]
+        cfg, faults = _config(args)
     except (SimConfigError, FaultSpecError) as exc:
         return _fail(str(exc))
     try:
@@ -99,55 +151,43 @@ def main(argv: list[str] | None = None) -> int:
     except TruthConfigError as exc:
         return _fail(f"truth config: {exc}")
     if args.check:
-        print(f"firmware_sim: configuration ok ({cfg.source}); truth ok ({truth.source}); faults: "
-              + (json.dumps([f.as_dict() for f in faults]) if faults else "none"), flush=True)
+        listed = json.dumps([f.as_dict() for f in faults]) if faults else "none"
+        print(f"firmware_sim: configuration ok ({cfg.source}); "
+              f"truth ok ({truth.source}); faults: {listed}", flush=True)
         return 0
-
-    interface = cfg.bus.interface
-    if interface == "auto":
-        # An explicit hub address means the hub; otherwise the kernel bus if there is one.
-        if args.port is not None or args.host is not None:
-            interface = "hub"
-        else:
-            interface = "socketcan" if socketcan_available(cfg.bus.channel)[0] else "hub"
-
     from .stage import SimulatedStage
 
     reactor = Reactor()
-    timing = BusTiming(cfg.bus.bitrate, cfg.bus.fd, cfg.bus.data_bitrate)
-    hub = None
     try:
-        if interface == "hub":
-            hub = Hub(reactor, channel=cfg.bus.channel, timing=timing, host=cfg.bus.host,
-                      port=cfg.bus.port, max_clients=cfg.bus.max_clients)
-            ready = (f"python-can: interface=socketcand host={cfg.bus.host} port={hub.port} "
-                     f"channel={cfg.bus.channel}")
-        else:
-            hub = Hub(reactor, channel=cfg.bus.channel, timing=timing, port=None)
-            SocketCanLink(hub, cfg.bus.channel)
-            ready = f"python-can: interface=socketcan channel={cfg.bus.channel}"
-        stage = SimulatedStage(cfg, reactor, hub, truth=truth)
+        hub, server, ready = _open_bus(cfg, _interface(cfg, args), reactor)
     except BusError as exc:
-        if hub is not None:
-            hub.close()
         reactor.close()
         return _fail(str(exc))
-
+    stage = SimulatedStage(cfg, reactor, hub, truth=truth)
     injector = None
     if faults:
         from .faults import FaultInjector
 
-        injector = FaultInjector(faults, hub=hub, stage=stage, seed=cfg.seed).install()
+        injector = FaultInjector(faults, hub=hub, stage=stage, server=server,
+                                 seed=cfg.seed).install()
     install_signal_handlers(reactor)
     stage.start()
-    # Everything allocated so far lives for the whole run: keep it out of the collector's
-    # passes, so a collection in the 1 kHz loop only looks at young objects.
+    # Everything allocated so far lives for the whole run: keep it out of the
+    # collector's passes, so a collection in the 1 kHz loop only looks at young objects.
     gc.collect()
     gc.freeze()
     x, y = cfg.drives.node_ids.x, cfg.drives.node_ids.y
     print(ready, flush=True)
     print(f"firmware_sim: nodes x={x} y={y}, clock {cfg.clock.mode}, "
-          f"{cfg.bus.bitrate} bit/s{' FD' if cfg.bus.fd else ''}", file=sys.stderr, flush=True)
+          f"{cfg.bus.bitrate} bit/s{' FD' if cfg.bus.fd else ''}", file=sys.stderr,
+          flush=True)
+    stats = _serve(reactor, hub, stage, injector)
+    print("firmware_sim stats: " + json.dumps(stats, default=str), flush=True)
+    return 0
+
+
+def _serve(reactor: Reactor, hub: Hub, stage: Any, injector: Any) -> dict[str, Any]:
+    """Run until a signal; then the backlogs out, everything closed, the statistics."""
     try:
         reactor.run()
     finally:
@@ -159,8 +199,7 @@ def main(argv: list[str] | None = None) -> int:
             stats["faults"] = injector.stats()
         hub.close()
         reactor.close()
-    print("firmware_sim stats: " + json.dumps(stats, default=str), flush=True)
-    return 0
+    return stats
 
 
 if __name__ == "__main__":

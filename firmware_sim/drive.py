@@ -1,8 +1,8 @@
 """One simulated PI C-185 drive: a CANopen (CiA 301) node with a CiA 402 state machine.
 
-Implemented from docs/protocol-decisions.md, as the firmware would be; it never sees the host's
-code. The node talks to the world through a :class:`DriveIO` (the stage: bus, clock, encoder,
-output stage) so it can also be driven frame by frame in a unit test.
+Implemented from docs/protocol-decisions.md, as the firmware would be; it never sees the
+host's code. The node talks to the world through a :class:`DriveIO` (the stage: bus,
+clock, encoder, output stage) so it can also be driven frame by frame in a unit test.
 
 Frames (node id n; little-endian)::
 
@@ -10,52 +10,60 @@ Frames (node id n; little-endian)::
                                 81 reset node, 82 reset communication
     SYNC      0x080      DLC 1  [counter 1..240]
     EMCY      0x080+n    DLC 8  [code u16, error register u8, source u8, detail i32]
-    TPDO1     0x180+n    DLC 8  [position_counts i32, statusword u16, sample_time_us u16]
+    TPDO1     0x180+n    DLC 8  [position_counts i32, statusword u16,
+                                 sample_time_us u16]
     RPDO1     0x200+n    DLC 4  [controlword u16, command_mv i16]
-    heartbeat 0x700+n    DLC 1  [NMT state]  00 boot-up, 04 stopped, 05 operational, 7F pre-op
+    heartbeat 0x700+n    DLC 1  [NMT state]  00 boot-up, 04 stopped, 05 operational,
+                                7F pre-op
 
 Choices the decisions doc left to the firmware, as docs/protocol.md (the authority) has
 adopted them (its section numbers in brackets where it adds rules):
 
-* EMCY ``source`` is the node id of the drive that raised it. ``detail``: 0x8250 the time since
-  the last valid RPDO in us; 0x8130 the time since the last SYNC in us; 0xFF01/0xFF02 the
-  position in counts when the switch tripped; 0x5000 what the injector passed; 0x0000 zero.
-  Error register: 0x11 (generic + communication) for 0x8250/0x8130, 0x81 (generic +
-  manufacturer) for the limit switches, 0x01 for 0x5000, 0x00 with 0x0000.
-* Statusword values: switch-on-disabled 0x0240, ready to switch on 0x0231, switched on 0x0233,
-  operation enabled 0x0237, fault 0x0208 (bit 9 remote always set; bit 4 voltage enabled and
-  bit 5 quick stop inactive in the three powered states), plus bit 8 while a watchdog fault is
-  latched and bits 11/14/15 while a limit switch is active.
-* Controlword: the CiA 402 command masks. ``0x000F`` from ready to switch on goes straight to
-  operation enabled (402's "switch on + enable operation"). Quick stop (bit 2 = 0) and disable
-  voltage (bit 1 = 0) go to switch-on-disabled with the output at 0. A controlword with bit 7 set
-  is only a fault reset (rising edge, in fault); in other states it does nothing.
-* A limit switch faults the drive when it becomes active in operation enabled. On a switch in
-  any other state, or re-enabled while on one, only commands that drive away from it act.
-* SYNC lost (0x8130): on the real-time clock, an RPDO in operation enabled after SYNCs had
-  run and then stopped for ``watchdog_periods`` periods. If RPDOs stop too, the command watchdog
-  (0x8250) is what trips.
-* Frames not for this node (other nodes' PDOs, heartbeats, EMCYs, SDOs) are ignored silently.
-  Counted as *unknown*: extended ids, unimplemented services addressed to this node (RPDO2..4,
-  SDO), frames in no CANopen function of the predefined set, unknown NMT commands, other
-  producers using this node's TPDO/EMCY/heartbeat ids. Counted as *malformed*: a known id with
-  the wrong DLC, a SYNC counter outside 1..240.
-* EMCY is not sent in NMT stopped (CiA 301); heartbeats are. Once in FAULT, further fault
-  conditions are latched without an EMCY [6.5].
-* Heartbeats run on the wall clock; on the lockstep clock they move to the SYNCs' clock at
-  the first SYNC (:meth:`DriveNode.on_clock`): a lockstep run is a pure simulation.
-* A persisting (injected) hardware fault faults again right after a fault reset (EMCY 0x0000
-  then 0x5000) and after RESET_NODE [6.3, 3.1]; other faults are cleared by either.
+* EMCY ``source`` is the node id of the drive that raised it. ``detail``: 0x8250 the
+  time since the last valid RPDO in us; 0x8130 the time since the last SYNC in us;
+  0xFF01/0xFF02 the position in counts when the switch tripped; 0x5000 what the injector
+  passed; 0x0000 zero. Error register: 0x11 (generic + communication) for 0x8250/0x8130,
+  0x81 (generic + manufacturer) for the limit switches, 0x01 for 0x5000, 0x00 with
+  0x0000.
+* Statusword values: switch-on-disabled 0x0240, ready to switch on 0x0231, switched on
+  0x0233, operation enabled 0x0237, fault 0x0208 (bit 9 remote always set; bit 4 voltage
+  enabled and bit 5 quick stop inactive in the three powered states), plus bit 8 while a
+  watchdog fault is latched and bits 11/14/15 while a limit switch is active.
+* Controlword: the CiA 402 command masks. ``0x000F`` from ready to switch on goes
+  straight to operation enabled (402's "switch on + enable operation"). Quick stop
+  (bit 2 = 0) and disable voltage (bit 1 = 0) go to switch-on-disabled with the output
+  at 0. A controlword with bit 7 set is only a fault reset (rising edge, in fault); in
+  other states it does nothing.
+* A limit switch faults the drive when it becomes active in operation enabled. On a
+  switch in any other state, or re-enabled while on one, only commands that drive away
+  from it act.
+* SYNC lost (0x8130): on the real-time clock, an RPDO in operation enabled after SYNCs
+  had run and then stopped for ``watchdog_periods`` periods. If RPDOs stop too, the
+  command watchdog (0x8250) is what trips.
+* Frames not for this node (other nodes' PDOs, heartbeats, EMCYs, SDOs) are ignored
+  silently. Counted as *unknown*: extended ids, unimplemented services addressed to this
+  node (RPDO2..4, SDO), frames in no CANopen function of the predefined set, unknown NMT
+  commands, other producers using this node's TPDO/EMCY/heartbeat ids. Counted as
+  *malformed*: a known id with the wrong DLC, a SYNC counter outside 1..240.
+* EMCY is not sent in NMT stopped (CiA 301); heartbeats are. Once in FAULT, further
+  fault conditions are latched without an EMCY [6.5].
+* Heartbeats run on the wall clock; on the lockstep clock they move to the SYNCs' clock
+  at the first SYNC (:meth:`DriveNode.on_clock`): a lockstep run is a pure simulation.
+* A persisting (injected) hardware fault faults again right after a fault reset (EMCY
+  0x0000 then 0x5000) and after RESET_NODE [6.3, 3.1]; other faults are cleared by
+  either.
 """
 
 from __future__ import annotations
 
 import enum
 import struct
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
 __all__ = [
+    "CanFrame",
     "DriveIO",
     "DriveNode",
     "DriveParams",
@@ -139,13 +147,13 @@ class State(enum.Enum):
     FAULT = "fault"
 
 
+_SW_POWERED = SW_REMOTE | SW_QUICK_STOP | SW_VOLTAGE | SW_READY
 _SW_OF_STATE = {
-    State.SWITCH_ON_DISABLED: SW_REMOTE | SW_SWITCH_ON_DISABLED,                          # 0x0240
-    State.READY_TO_SWITCH_ON: SW_REMOTE | SW_QUICK_STOP | SW_VOLTAGE | SW_READY,          # 0x0231
-    State.SWITCHED_ON: SW_REMOTE | SW_QUICK_STOP | SW_VOLTAGE | SW_READY | SW_SWITCHED_ON,  # 0x0233
-    State.OPERATION_ENABLED: (SW_REMOTE | SW_QUICK_STOP | SW_VOLTAGE | SW_READY
-                              | SW_SWITCHED_ON | SW_OP_ENABLED),                          # 0x0237
-    State.FAULT: SW_REMOTE | SW_FAULT,                                                    # 0x0208
+    State.SWITCH_ON_DISABLED: SW_REMOTE | SW_SWITCH_ON_DISABLED,             # 0x0240
+    State.READY_TO_SWITCH_ON: _SW_POWERED,                                   # 0x0231
+    State.SWITCHED_ON: _SW_POWERED | SW_SWITCHED_ON,                         # 0x0233
+    State.OPERATION_ENABLED: _SW_POWERED | SW_SWITCHED_ON | SW_OP_ENABLED,   # 0x0237
+    State.FAULT: SW_REMOTE | SW_FAULT,                                       # 0x0208
 }
 _POWERED = (State.READY_TO_SWITCH_ON, State.SWITCHED_ON, State.OPERATION_ENABLED)
 _OPERATIONAL = Nmt.OPERATIONAL
@@ -183,20 +191,42 @@ class DriveParams:
     realtime: bool = True
 
 
-class DriveIO(Protocol):
-    """What a node needs from the stage around it."""
+class CanFrame(Protocol):
+    """A frame off the bus: ``t`` its arrival (wall clock), ``seq`` its bus-wide order
+    (the node hands it back to its DriveIO as it got it)."""
 
+    can_id: int
+    data: bytes
+    extended: bool
+    t: float
+    seq: int
+
+
+class Cancellable(Protocol):
+    def cancel(self) -> None: ...
+
+
+class DriveIO(Protocol):
+    """What a node needs from the stage around it: its only way out.
+
+    The node calls these on every use (it keeps no copies), so a stage may rewire its
+    own DriveIO object, e.g. set ``send`` once the node is attached to a bus."""
+
+    #: Puts a frame on the bus; what it returns is handed back in :meth:`tpdo_sent`.
     def send(self, can_id: int, data: bytes) -> Any: ...
-    def now_us(self) -> int: ...            # the node's world clock (plant time), us
-    def wall(self) -> float: ...            # time.perf_counter() (heartbeats, wall watchdog)
-    def call_at(self, t_wall: float, fn: Any) -> Any: ...  # a timer with .cancel()
+    #: The node's world clock (plant time), us.
+    def now_us(self) -> int: ...
+    #: ``time.perf_counter()``: heartbeats and the wall-clock watchdog.
+    def wall(self) -> float: ...
+    def call_at(self, t_wall: float, fn: Callable[[], None]) -> Cancellable: ...
     #: Encoder counts latched at this SYNC, and the plant time of that sample in us.
-    def sample(self, axis: int, sync: Any) -> tuple[int, int]: ...
-    def tpdo_sent(self, axis: int, sync: Any, tpdo: Any) -> None: ...
+    def sample(self, axis: int, sync: CanFrame) -> tuple[int, int]: ...
+    def tpdo_sent(self, axis: int, sync: CanFrame, tpdo: Any) -> None: ...
     #: The output stage. ``rpdo``: the command acts at that frame's modelled arrival;
     #: ``None``: at once (fault reaction, NMT), dropping commands not yet acted on.
-    def output(self, axis: int, volts: float, rpdo: Any | None) -> None: ...
-    def position_counts(self, axis: int) -> int: ...        # true position, for EMCY detail
+    def output(self, axis: int, volts: float, rpdo: CanFrame | None) -> None: ...
+    #: The true position, for an EMCY's detail.
+    def position_counts(self, axis: int) -> int: ...
 
 
 class DriveNode:
@@ -219,24 +249,23 @@ class DriveNode:
                               0x280 + n, 0x380 + n, 0x480 + n, 0x580 + n}
         self._wd_timeout_s = params.watchdog_periods * params.period_s
         self._wd_periods = params.watchdog_periods
-        self._io_sample = io.sample
-        self._io_send = io.send
-        self._io_tpdo_sent = io.tpdo_sent
         self._hb_period_s = params.heartbeat_ms / 1000.0
         self._hb_period_us = params.heartbeat_ms * 1000
-        #: Lockstep: once SYNCs flow, the heartbeat runs on their clock (:meth:`on_clock`);
-        #: a property of the world, not of the drive's RAM, so it outlasts a reset.
+        #: Lockstep: once SYNCs flow, the heartbeat runs on their clock
+        #: (:meth:`on_clock`); a property of the world, not of the drive's RAM, so it
+        #: outlasts a reset.
         self._hb_on_sync_clock = False
         self._hb_next_us = 0
-        # diagnostics (kept across resets: they belong to the simulator, not the drive's RAM)
+        # diagnostics (kept across resets: they belong to the simulator, not the drive's
+        # RAM)
         self.counters = {"malformed": 0, "unknown": 0, "foreign": 0, "ignored_state": 0,
                          "sync": 0, "tpdo": 0, "rpdo": 0, "emcy": 0, "heartbeat": 0,
                          "sync_gaps": 0, "boot": 0}
         self.emcy_log: list[tuple[int, int, int, int]] = []
         #: Injected hardware causes that persist: code -> (error register, detail).
         self._persistent: dict[int, tuple[int, int]] = {}
-        self._hb_timer: Any = None
-        self._wd_timer: Any = None
+        self._hb_timer: Cancellable | None = None
+        self._wd_timer: Cancellable | None = None
         self.nmt = Nmt.BOOT_UP
         self.state = State.SWITCH_ON_DISABLED
         self.limit = 0  # -1 / 0 / +1: which limit switch is active
@@ -284,7 +313,8 @@ class DriveNode:
             self._hb_timer = self.io.call_at(self._hb_next, self._heartbeat)
 
     def _heartbeat(self) -> None:
-        """The wall-clock heartbeat timer (real time; lockstep before the first SYNC)."""
+        """The wall-clock heartbeat timer (real time; lockstep before the first
+        SYNC)."""
         now = self.io.wall()
         self._send_heartbeat()
         self._hb_next += self._hb_period_s
@@ -293,10 +323,10 @@ class DriveNode:
         self._hb_timer = self.io.call_at(self._hb_next, self._heartbeat)
 
     def on_clock(self, t_us: int) -> None:
-        """Lockstep: the SYNC clock has reached ``t_us`` (called after each SYNC, once every
-        node has seen it). From the first call the heartbeat runs on this clock, one per
-        heartbeat period of plant time, so a slow machine changes nothing; before it, the
-        wall-clock heartbeat lets the host find the node."""
+        """Lockstep: the SYNC clock has reached ``t_us`` (called after each SYNC, once
+        every node has seen it). From the first call the heartbeat runs on this clock,
+        one per heartbeat period of plant time, so a slow machine changes nothing;
+        before it, the wall-clock heartbeat lets the host find the node."""
         if self._hb_period_us <= 0 or not self.powered:
             return
         if not self._hb_on_sync_clock:
@@ -349,13 +379,14 @@ class DriveNode:
         return (self.io.now_us() - self.boot_us) & 0xFFFF
 
     def gate(self, volts: float) -> float:
-        """The output stage: on a limit switch only commands that drive away from it act."""
+        """The output stage: on a limit switch only commands that drive away from it
+        act."""
         if (self.limit > 0 and volts > 0.0) or (self.limit < 0 and volts < 0.0):
             return 0.0
         return volts
 
     # ------------------------------------------------------------------ frames
-    def on_frame(self, f: Any) -> None:
+    def on_frame(self, f: CanFrame) -> None:
         cid = f.can_id
         if f.extended:
             self.counters["unknown"] += 1
@@ -375,13 +406,13 @@ class DriveNode:
             return
         func = cid & 0x780
         node = cid & 0x7F
-        if node != 0 and func in (0x080, 0x180, 0x200, 0x280, 0x300, 0x380, 0x400, 0x480,
-                                  0x500, 0x580, 0x600, 0x700):
+        if node != 0 and func in (0x080, 0x180, 0x200, 0x280, 0x300, 0x380, 0x400,
+                                  0x480, 0x500, 0x580, 0x600, 0x700):
             self.counters["foreign"] += 1
         else:
             self.counters["unknown"] += 1
 
-    def _on_nmt(self, f: Any) -> None:
+    def _on_nmt(self, f: CanFrame) -> None:
         d = f.data
         if len(d) != 2:
             self.counters["malformed"] += 1
@@ -400,7 +431,8 @@ class DriveNode:
             self.nmt = Nmt.PRE_OPERATIONAL
         elif cmd == NMT_RESET_NODE:
             # Latched faults are cleared and their conditions re-evaluated: a persisting
-            # hardware fault faults again; a switch active at initialisation does not fault.
+            # hardware fault faults again; a switch active at initialisation does not
+            # fault.
             self._reset_application()
             self._reset_communication()
             self._refault_persistent()
@@ -419,7 +451,7 @@ class DriveNode:
         self._cancel_wd_timer()
         self._set_output_now(0.0)
 
-    def _on_sync(self, f: Any) -> None:
+    def _on_sync(self, f: CanFrame) -> None:
         # The 1 kHz hot path: kept flat.
         d = f.data
         c = self.counters
@@ -437,19 +469,20 @@ class DriveNode:
         self._last_sync_counter = counter
         self._last_sync_wall = f.t
         # Sample first: the encoder is latched on SYNC reception.
-        counts, t_sample_us = self._io_sample(self.axis, f)
+        io = self.io
+        counts, t_sample_us = io.sample(self.axis, f)
         if self._state is _OP_ENABLED:
             self._sync_seen_enabled = True
             self._syncs_since_rpdo += 1
             if self._syncs_since_rpdo >= self._wd_periods:
                 self._trip_watchdog()
-        tpdo = self._io_send(self.tpdo_id, _pack_tpdo(
+        tpdo = io.send(self.tpdo_id, _pack_tpdo(
             ((counts + 0x80000000) & 0xFFFFFFFF) - 0x80000000, self.statusword,
             (t_sample_us - self.boot_us) & 0xFFFF))
         c["tpdo"] += 1
-        self._io_tpdo_sent(self.axis, f, tpdo)
+        io.tpdo_sent(self.axis, f, tpdo)
 
-    def _on_rpdo(self, f: Any) -> None:
+    def _on_rpdo(self, f: CanFrame) -> None:
         d = f.data
         if len(d) != 4:
             self.counters["malformed"] += 1
@@ -512,7 +545,8 @@ class DriveNode:
     # ------------------------------------------------------------------ faults
     def _fault(self, code: int, register: int, detail: int, *, persistent: bool = False,
                watchdog: bool = False) -> None:
-        # protocol.md 6.5: once in FAULT, further conditions are latched without an EMCY.
+        # protocol.md 6.5: once in FAULT, further conditions are latched without an
+        # EMCY.
         already = self.state is State.FAULT
         self.faults[code] = persistent or self.faults.get(code, False)
         if persistent:
@@ -541,27 +575,39 @@ class DriveNode:
         self._refault_persistent()
 
     def _refault_persistent(self) -> None:
-        """A hardware fault whose cause persists faults again at once (protocol.md 6.3)."""
+        """A hardware fault whose cause persists faults again at once (protocol.md
+        6.3)."""
         for code, (register, detail) in list(self._persistent.items()):
             self._fault(code, register, detail, persistent=True)
 
     def _trip_watchdog(self) -> None:
         dt_us = self.io.now_us() - self._last_rpdo_us
-        self._fault(EMCY_WATCHDOG, ERR_GENERIC | ERR_COMMUNICATION, dt_us, watchdog=True)
+        self._fault(EMCY_WATCHDOG, ERR_GENERIC | ERR_COMMUNICATION, dt_us,
+                    watchdog=True)
 
     def _arm_wd_timer(self) -> None:
         if not self.p.realtime:
             return
         self._cancel_wd_timer()
         self._wd_timer = self.io.call_at(self._last_rpdo_wall + self._wd_timeout_s,
-                                         self._wd_check)
+                                         self.check_watchdog)
 
     def _cancel_wd_timer(self) -> None:
         if self._wd_timer is not None:
             self._wd_timer.cancel()
             self._wd_timer = None
 
-    def _wd_check(self) -> None:
+    @property
+    def watchdog_due(self) -> float | None:
+        """When (wall clock) the command watchdog trips unless an RPDO comes first; None
+        while it does not run (not operation enabled, or no RPDO yet)."""
+        if self._state is not _OP_ENABLED or self._last_rpdo_wall <= 0.0:
+            return None
+        return self._last_rpdo_wall + self._wd_timeout_s
+
+    def check_watchdog(self) -> None:
+        """The watchdog timer: trip if its deadline has passed on the wall clock, else
+        wait for it. A stage that catches up over a stall calls it at the deadline."""
         self._wd_timer = None
         if self.state is not State.OPERATION_ENABLED:
             return
@@ -569,7 +615,7 @@ class DriveNode:
         if self.io.wall() >= due:
             self._trip_watchdog()
         else:
-            self._wd_timer = self.io.call_at(due, self._wd_check)
+            self._wd_timer = self.io.call_at(due, self.check_watchdog)
 
     def on_limit(self, state: int) -> None:
         """The stage: the limit switch input changed to ``state`` (-1, 0, +1)."""
@@ -582,13 +628,14 @@ class DriveNode:
 
     def inject_fault(self, code: int = EMCY_HARDWARE, detail: int = 0, *,
                      register: int = ERR_GENERIC, persistent: bool = False) -> None:
-        """Fault injection (firmware_sim/faults.py): a drive fault now. ``persistent``: the
-        cause stays, so the drive faults again right after each fault reset or RESET_NODE
-        (EMCY 0x0000, then the code again) until :meth:`clear_injected`."""
+        """Fault injection (firmware_sim/faults.py): a drive fault now. ``persistent``:
+        the cause stays, so the drive faults again right after each fault reset or
+        RESET_NODE (EMCY 0x0000, then the code again) until :meth:`clear_injected`."""
         self._fault(code, register, detail, persistent=persistent)
 
     def clear_injected(self, code: int = EMCY_HARDWARE) -> None:
-        """The injected cause is gone: the next fault reset clears the fault for good."""
+        """The injected cause is gone: the next fault reset clears the fault for
+        good."""
         self._persistent.pop(code, None)
         if code in self.faults:
             self.faults[code] = False
@@ -600,7 +647,8 @@ class DriveNode:
 
     # ------------------------------------------------------------------ info
     def snapshot(self) -> dict[str, Any]:
-        return {"node_id": self.node_id, "nmt": self.nmt.name, "state": self.state.value,
+        return {"node_id": self.node_id, "nmt": self.nmt.name,
+                "state": self.state.value,
                 "statusword": f"0x{self.statusword:04X}", "output_v": self.output_v,
                 "limit": self.limit, "faults": [f"0x{c:04X}" for c in self.faults],
                 **self.counters}

@@ -1,53 +1,57 @@
-"""Fault injection: what goes wrong on a real bus and in real drives, on purpose and on time.
+"""Fault injection: what goes wrong on real buses and drives, on purpose and on time.
 
-Configured as a list of fault specs: ``faults:`` in the simulator config, a YAML file given
-with ``--faults FILE`` (a list, or a mapping with a ``faults:`` list) and ``--fault
-KIND[:key=value,...]`` on the command line (``pumhil run --sim --sim-fault ...`` passes them
-through). In YAML a spec is a mapping with ``kind:`` and the same keys.
+Configured as a list of fault specs: ``faults:`` in the simulator config, a YAML file
+given with ``--faults FILE`` (a list, or a mapping with a ``faults:`` list) and
+``--fault KIND[:key=value,...]`` on the command line
+(``pumhil run --sim --sim-fault ...`` passes them through). In YAML a spec is a mapping
+with ``kind:`` and the same keys.
 
-The clock of every fault is the **fault clock**: seconds since the first SYNC the bus carried.
-With the lockstep clock it counts SYNCs (``(n - 1) x period``, exact and repeatable: ``at=1.0``
-is the 1001st SYNC); in real time it is the wall clock since that SYNC. Events fire on the
-first SYNC at or after their time, before that SYNC reaches the drives (so the TPDO of that
-cycle already shows the fault). ``p=`` instead of (or with) ``at=`` makes a fault random: per
-matching frame for the frame faults, per SYNC for the others (seeded by the simulator's seed).
+The clock of every fault is the **fault clock**: seconds since the first SYNC the bus
+carried. With the lockstep clock it counts SYNCs (``(n - 1) x period``, exact and
+repeatable: ``at=1.0`` is the 1001st SYNC); in real time it is the wall clock since that
+SYNC. Events fire on the first SYNC at or after their time, before that SYNC reaches the
+drives (so the TPDO of that cycle already shows the fault). ``p=`` instead of (or with)
+``at=`` makes a fault random: per matching frame for the frame faults, per SYNC for the
+others (seeded by the simulator's seed).
 
-========================  ===============================================================
-``drop``                  matching frames never reach the bus: one (``count=1``, the
-                          default), a burst (``count=N``), all in a window (``for=S``) or
-                          each with probability ``p``
-``delay``                 matching frames reach the bus ``ms=`` later (same selection)
-``reorder``               a matching frame is held back until the next other frame has
-                          passed (e.g. TPDO X after TPDO Y)
-``stuck_encoder``         the axis' encoder repeats its last count (``for=S``, default: to
-                          the end); the stage keeps moving
-``encoder_jump``          the axis' count jumps by ``mm=`` (default 1.0) and stays offset
-``node_reset``            the axis' drive resets (as NMT RESET_NODE): boot-up message,
-                          pre-operational, no TPDO until started again
-``heartbeat_stop``        the axis' heartbeat frames no longer reach the bus (``for=S``)
-``drive_fault``           the axis' drive faults with EMCY ``code=`` (default 0x5000
-                          hardware fault), ``detail=``, ``persistent=true``: re-faults after
-                          every fault reset
-``disconnect``            the userspace bus closes the TCP connection of the client that
-                          sent the SYNC (``who=host``, the default: the host's bus is gone,
-                          other clients such as a trace logger stay) or of every client
-                          (``who=all``)
-``bus_off``               the bus refuses frames: from the TCP clients (``who=host``, the
-                          default: the host's frames are lost, the drives still talk) or
-                          from everyone (``who=all``), for ``for=S`` (default: to the end)
-========================  ===============================================================
+====================  ==================================================================
+``drop``              matching frames never reach the bus: one (``count=1``, the
+                      default), a burst (``count=N``), all in a window (``for=S``) or
+                      each with probability ``p``
+``delay``             matching frames reach the bus ``ms=`` later (same selection)
+``reorder``           a matching frame is held back until the next other frame has
+                      passed (e.g. TPDO X after TPDO Y)
+``stuck_encoder``     the axis' encoder repeats its last count (``for=S``, default: to
+                      the end); the stage keeps moving
+``encoder_jump``      the axis' count jumps by ``mm=`` (default 1.0) and stays offset
+``node_reset``        the axis' drive resets (as NMT RESET_NODE): boot-up message,
+                      pre-operational, no TPDO until started again
+``heartbeat_stop``    the axis' heartbeat frames no longer reach the bus (``for=S``)
+``drive_fault``       the axis' drive faults with EMCY ``code=`` (default 0x5000
+                      hardware fault), ``detail=``, ``persistent=true``: re-faults after
+                      every fault reset
+``disconnect``        the userspace bus closes the TCP connection of the client that
+                      sent the SYNC (``who=host``, the default: the host's bus is gone,
+                      other clients such as a trace logger stay) or of every client
+                      (``who=all``)
+``bus_off``           the bus refuses frames: from the TCP clients (``who=host``, the
+                      default: the host's frames are lost, the drives still talk) or
+                      from everyone (``who=all``), for ``for=S`` (default: to the end)
+====================  ==================================================================
 
-Frame selection (``drop``, ``delay``, ``reorder``): ``frame=`` one of sync, tpdo, rpdo, emcy,
-heartbeat, nmt, any; ``axis=x|y`` narrows the per-node frames to that node; or ``id=0x181``.
+Frame selection (``drop``, ``delay``, ``reorder``): ``frame=`` one of sync, tpdo, rpdo,
+emcy, heartbeat, nmt, any; ``axis=x|y`` narrows the per-node frames to that node; or
+``id=0x181``.
 
-Every activation is logged to stderr (``firmware_sim fault: {json}``, with the monotonic clock
-in ``mono_ns`` so the host's detection time can be measured against it) and listed under
-``faults`` in the simulator's exit statistics.
+Every activation is logged to stderr (``firmware_sim fault: {json}``, with the monotonic
+clock in ``mono_ns`` so the host's detection time can be measured against it) and listed
+under ``faults`` in the simulator's exit statistics.
 
-The simulator's hooks are small: the hub calls :meth:`FaultInjector.on_put` for every frame
-before it goes on the bus (``Hub.fault_filter``), the stage calls :meth:`FaultInjector.on_samples`
-with each SYNC's encoder counts (``SimulatedStage.sample_filter``); events use the drives'
-public API (``DriveNode.inject_fault``, an NMT frame to ``DriveNode.on_frame``).
+The simulator's hooks are small: the hub calls :meth:`FaultInjector.on_put` for every
+frame before it goes on the bus (``Hub.fault_filter``), the stage calls
+:meth:`FaultInjector.on_samples` with each SYNC's encoder counts
+(``SimulatedStage.sample_filter``); events use the drives' public API
+(``DriveNode.inject_fault``, an NMT frame to ``DriveNode.on_frame``).
 """
 
 from __future__ import annotations
@@ -58,12 +62,16 @@ import math
 import random
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-__all__ = ["FaultSpec", "FaultSpecError", "FaultInjector", "KINDS", "parse_cli", "parse_spec",
-           "parse_specs", "load_faults_file"]
+from .hub import Frame
+from .socketcand import Client
+
+__all__ = ["FaultSpec", "FaultSpecError", "FaultInjector", "KINDS", "parse_cli",
+           "parse_spec", "parse_specs", "load_faults_file"]
 
 _perf = time.perf_counter
 
@@ -125,7 +133,8 @@ class FaultSpec:
             if k in ("kind", "source"):
                 continue
             if v != getattr(default, k):
-                d["for" if k == "for_s" else k] = (f"0x{v:04X}" if k in ("code", "id") else v)
+                hexed = k in ("code", "id")
+                d["for" if k == "for_s" else k] = f"0x{v:04X}" if hexed else v
         return d
 
 
@@ -136,8 +145,8 @@ def _err(source: str, key: str, value: Any, why: str) -> FaultSpecError:
     return FaultSpecError(f"{where}fault {key} = {value!r}: {why}")
 
 
-def _num(source: str, key: str, v: Any, *, lo: float | None = None, lo_open: bool = False,
-         hi: float | None = None) -> float:
+def _num(source: str, key: str, v: Any, *, lo: float | None = None,
+         lo_open: bool = False, hi: float | None = None) -> float:
     if isinstance(v, str):
         try:
             v = float(v)
@@ -155,16 +164,19 @@ def _num(source: str, key: str, v: Any, *, lo: float | None = None, lo_open: boo
     return f
 
 
-def _int(source: str, key: str, v: Any, lo: int | None = None, hi: int | None = None) -> int:
+def _int(source: str, key: str, v: Any, lo: int | None = None,
+         hi: int | None = None) -> int:
     if isinstance(v, str):
         try:
             v = int(v, 0)
         except ValueError:
-            raise _err(source, key, v, "expected an integer (decimal or 0x hex)") from None
+            raise _err(source, key, v,
+                       "expected an integer (decimal or 0x hex)") from None
     if isinstance(v, bool) or not isinstance(v, int):
         raise _err(source, key, v, "expected an integer")
     if (lo is not None and v < lo) or (hi is not None and v > hi):
-        raise _err(source, key, v, f"must be {lo}..{hi}" if hi is not None else f"must be >= {lo}")
+        raise _err(source, key, v,
+                   f"must be {lo}..{hi}" if hi is not None else f"must be >= {lo}")
     return v
 
 
@@ -179,20 +191,39 @@ def _choice(source: str, key: str, v: Any, choices: tuple[str, ...]) -> str:
 def _bool(source: str, key: str, v: Any) -> bool:
     if isinstance(v, bool):
         return v
-    if isinstance(v, str) and v.lower() in ("true", "yes", "1", "on", "false", "no", "0", "off"):
-        return v.lower() in ("true", "yes", "1", "on")
+    yes, no = ("true", "yes", "1", "on"), ("false", "no", "0", "off")
+    if isinstance(v, str) and v.lower() in yes + no:
+        return v.lower() in yes
     raise _err(source, key, v, "expected true or false")
+
+
+#: A spec's key -> (its FaultSpec field, the parser of its value).
+_FIELDS: dict[str, tuple[str, Callable[[str, str, Any], Any]]] = {
+    "at": ("at", lambda s, k, v: _num(s, k, v, lo=0.0)),
+    "for": ("for_s", lambda s, k, v: _num(s, k, v, lo=0.0, lo_open=True)),
+    "p": ("p", lambda s, k, v: _num(s, k, v, lo=0.0, lo_open=True, hi=1.0)),
+    "count": ("count", lambda s, k, v: _int(s, k, v, 1, 1_000_000)),
+    "frame": ("frame", lambda s, k, v: _choice(s, k, v, FRAME_KINDS)),
+    "axis": ("axis", lambda s, k, v: _choice(s, k, v, ("x", "y"))),
+    "id": ("id", lambda s, k, v: _int(s, k, v, 0, 0x7FF)),
+    "ms": ("ms", lambda s, k, v: _num(s, k, v, lo=0.0, lo_open=True, hi=10_000.0)),
+    "mm": ("mm", lambda s, k, v: _num(s, k, v, lo=-1000.0, hi=1000.0)),
+    "code": ("code", lambda s, k, v: _int(s, k, v, 0, 0xFFFF)),
+    "detail": ("detail", lambda s, k, v: _int(s, k, v, -(1 << 31), (1 << 31) - 1)),
+    "persistent": ("persistent", _bool),
+    "who": ("who", lambda s, k, v: _choice(s, k, v, ("host", "all"))),
+}
 
 
 def parse_spec(data: Any, source: str = "") -> FaultSpec:
     """One spec from a mapping (YAML, or the key=value pairs of the command line)."""
+    at = f"{source}: " if source else ""
     if not isinstance(data, dict):
-        raise FaultSpecError(f"{source + ': ' if source else ''}a fault must be a mapping with "
-                             f"'kind:', got {data!r}")
+        raise FaultSpecError(f"{at}a fault must be a mapping with 'kind:', "
+                             f"got {data!r}")
     kind = data.get("kind")
     if kind is None:
-        raise FaultSpecError(f"{source + ': ' if source else ''}fault without 'kind' "
-                             f"(one of {', '.join(KINDS)})")
+        raise FaultSpecError(f"{at}fault without 'kind' (one of {', '.join(KINDS)})")
     kind = _choice(source, "kind", kind, tuple(KINDS))
     allowed = KINDS[kind]
     kw: dict[str, Any] = {"kind": kind, "source": source}
@@ -204,48 +235,31 @@ def parse_spec(data: Any, source: str = "") -> FaultSpec:
             extra = f" (did you mean {hint[0]!r}?)" if hint else ""
             raise _err(source, str(key), v, f"unknown key for a {kind} fault{extra}; "
                                             f"known: {', '.join(allowed)}")
-        if key == "at":
-            kw["at"] = _num(source, key, v, lo=0.0)
-        elif key == "for":
-            kw["for_s"] = _num(source, key, v, lo=0.0, lo_open=True)
-        elif key == "p":
-            kw["p"] = _num(source, key, v, lo=0.0, lo_open=True, hi=1.0)
-        elif key == "count":
-            kw["count"] = _int(source, key, v, 1, 1_000_000)
-        elif key == "frame":
-            kw["frame"] = _choice(source, key, v, FRAME_KINDS)
-        elif key == "axis":
-            kw["axis"] = _choice(source, key, v, ("x", "y"))
-        elif key == "id":
-            kw["id"] = _int(source, key, v, 0, 0x7FF)
-        elif key == "ms":
-            kw["ms"] = _num(source, key, v, lo=0.0, lo_open=True, hi=10_000.0)
-        elif key == "mm":
-            kw["mm"] = _num(source, key, v, lo=-1000.0, hi=1000.0)
-        elif key == "code":
-            kw["code"] = _int(source, key, v, 0, 0xFFFF)
-        elif key == "detail":
-            kw["detail"] = _int(source, key, v, -(1 << 31), (1 << 31) - 1)
-        elif key == "persistent":
-            kw["persistent"] = _bool(source, key, v)
-        elif key == "who":
-            kw["who"] = _choice(source, key, v, ("host", "all"))
+        name, parse = _FIELDS[key]
+        kw[name] = parse(source, key, v)
     spec = FaultSpec(**kw)
+    _check_spec(spec, data, source)
+    return spec
+
+
+def _check_spec(spec: FaultSpec, data: dict, source: str) -> None:
+    """What no single key can say wrong: missing keys, keys that do not go together."""
+    at = f"{source}: " if source else ""
+    kind = spec.kind
     if spec.at is None and spec.p is None:
-        raise FaultSpecError(f"{source + ': ' if source else ''}{kind} fault needs at= (s "
-                             f"after the first SYNC) or p= (a probability)")
+        raise FaultSpecError(f"{at}{kind} fault needs at= (s after the first SYNC) or "
+                             f"p= (a probability)")
     if kind == "delay" and "ms" not in data:
-        raise FaultSpecError(f"{source + ': ' if source else ''}delay fault needs ms= "
-                             f"(the delay in milliseconds)")
-    if kind in _FRAME_FAULTS and spec.id is not None and ("frame" in data or "axis" in data):
-        raise FaultSpecError(f"{source + ': ' if source else ''}{kind} fault: give id= or "
-                             f"frame=/axis=, not both")
-    if kind in _FRAME_FAULTS and spec.axis is not None and spec.frame in ("sync", "nmt", "any"):
-        raise _err(source, "axis", spec.axis, f"frame={spec.frame} is not a per-node frame "
-                                              f"(use tpdo, rpdo, emcy or heartbeat)")
+        raise FaultSpecError(f"{at}delay fault needs ms= (the delay in milliseconds)")
+    framed = kind in _FRAME_FAULTS
+    if framed and spec.id is not None and ("frame" in data or "axis" in data):
+        raise FaultSpecError(f"{at}{kind} fault: give id= or frame=/axis=, not both")
+    if framed and spec.axis is not None and spec.frame in ("sync", "nmt", "any"):
+        raise _err(source, "axis", spec.axis,
+                   f"frame={spec.frame} is not a per-node frame (use tpdo, rpdo, emcy "
+                   "or heartbeat)")
     if kind == "drive_fault" and spec.code == 0:
         raise _err(source, "code", "0x0000", "0x0000 is 'no error', not a fault")
-    return spec
 
 
 def parse_cli(text: str, source: str = "--fault") -> FaultSpec:
@@ -266,7 +280,8 @@ def parse_specs(items: Any, source: str) -> tuple[FaultSpec, ...]:
     if items is None:
         return ()
     if not isinstance(items, (list, tuple)):
-        raise FaultSpecError(f"{source}: faults must be a list, got {type(items).__name__}")
+        raise FaultSpecError(
+            f"{source}: faults must be a list, got {type(items).__name__}")
     out = []
     for i, item in enumerate(items):
         where = f"{source}: faults[{i}]"
@@ -290,8 +305,8 @@ def load_faults_file(path: str | Path) -> tuple[FaultSpec, ...]:
     if isinstance(data, dict):
         unknown = set(data) - {"faults"}
         if unknown:
-            raise FaultSpecError(f"{p}: unknown key {sorted(unknown)[0]!r} (a faults file holds "
-                                 f"a list, or a mapping with 'faults:')")
+            raise FaultSpecError(f"{p}: unknown key {sorted(unknown)[0]!r} (a faults "
+                                 f"file holds a list, or a mapping with 'faults:')")
         data = data.get("faults")
     return parse_specs(data, str(p))
 
@@ -301,8 +316,8 @@ def load_faults_file(path: str | Path) -> tuple[FaultSpec, ...]:
 class _State:
     """Per-spec run-time state."""
 
-    __slots__ = ("spec", "ids", "fired", "burst", "active", "until", "held", "hold_timer",
-                 "value", "started")
+    __slots__ = ("spec", "ids", "fired", "burst", "active", "until", "held",
+                 "hold_timer", "value", "started")
 
     def __init__(self, spec: FaultSpec, ids: frozenset[int] | None):
         self.spec = spec
@@ -318,28 +333,34 @@ class _State:
 
 
 class FaultInjector:
-    """Applies the specs to one simulated stage on one hub. :meth:`install` hooks it in."""
+    """Applies the specs to one simulated stage on one hub. :meth:`install` hooks it in.
 
-    def __init__(self, specs: tuple[FaultSpec, ...] | list[FaultSpec], *, hub: Any, stage: Any,
-                 seed: int = 0, log: Any = sys.stderr):
+    ``server``: the hub's socketcand server, whose TCP clients ``disconnect`` closes
+    (None: there are no TCP clients, e.g. on a kernel CAN channel)."""
+
+    def __init__(self, specs: tuple[FaultSpec, ...] | list[FaultSpec], *, hub: Any,
+                 stage: Any, server: Any = None, seed: int = 0, log: Any = sys.stderr):
         self.specs = tuple(specs)
         self.hub = hub
         self.stage = stage
+        self.server = server
         self.lockstep = bool(stage.lockstep)
         self.period_s = stage.period_us * 1e-6
         self.rng = random.Random(seed ^ 0x5EED)
         self.log = log
         self.node_ids = tuple(n.node_id for n in stage.nodes)  # axis order
         self.n_sync = 0
-        self.t0 = None               # perf_counter of the first SYNC
+        self.t0: float | None = None  # perf_counter of the first SYNC
         self.events: list[dict[str, Any]] = []
         self.counts = {"dropped": 0, "delayed": 0, "reordered": 0, "refused": 0,
-                       "stuck_samples": 0, "jumped_samples": 0, "heartbeats_suppressed": 0}
+                       "stuck_samples": 0, "jumped_samples": 0,
+                       "heartbeats_suppressed": 0}
         self.last_heartbeat_mono_ns: dict[int, int] = {}
         self._states = [_State(s, self._ids(s)) for s in self.specs]
         self._frame_states = [s for s in self._states if s.spec.kind in _FRAME_FAULTS]
         self._other = [s for s in self._states if s.spec.kind not in _FRAME_FAULTS]
-        self._skip: Any = None  # the frame being put back on the bus (not filtered again)
+        # The frame being put back on the bus (not filtered again).
+        self._skip: Any = None
 
     # ------------------------------------------------------------------ set-up
     def _ids(self, s: FaultSpec) -> frozenset[int] | None:
@@ -347,7 +368,8 @@ class FaultInjector:
             return None
         if s.id is not None:
             return frozenset((s.id,))
-        nodes = self.node_ids if s.axis is None else (self.node_ids["xy".index(s.axis)],)
+        nodes = (self.node_ids if s.axis is None
+                 else (self.node_ids["xy".index(s.axis)],))
         base = {"tpdo": 0x180, "rpdo": 0x200, "emcy": 0x080, "heartbeat": 0x700}
         if s.frame == "sync":
             return frozenset((0x080,))
@@ -357,7 +379,7 @@ class FaultInjector:
             return frozenset(base[s.frame] + n for n in nodes)
         return None  # any
 
-    def install(self) -> "FaultInjector":
+    def install(self) -> FaultInjector:
         self.hub.fault_filter = self.on_put
         self.stage.sample_filter = self.on_samples
         for s in self.specs:
@@ -390,7 +412,7 @@ class FaultInjector:
             self.events.append(rec)
         self._print(rec)
 
-    # ------------------------------------------------------------------ timing of a spec
+    # ----------------------------------------------------------------- timing of a spec
     def _due(self, st: _State, t: float) -> bool:
         """Whether a (not yet started) event/window/burst starts now."""
         s = st.spec
@@ -402,8 +424,8 @@ class FaultInjector:
 
     # ------------------------------------------------------------------ the bus hook
     def on_put(self, f: Any, src: Any) -> bool:
-        """Called by the hub for every frame before it goes on the bus. True: the injector
-        took it (dropped, delayed or held)."""
+        """Called by the hub for every frame before it goes on the bus. True: the
+        injector took it (dropped, delayed or held)."""
         if f is self._skip:
             self._skip = None
             return False
@@ -464,8 +486,8 @@ class FaultInjector:
                 self._event(st, "held", id=f"0x{cid:03X}")
                 st.held.append((f, src))
                 if st.hold_timer is None:
-                    st.hold_timer = self.hub.reactor.call_at(_perf() + _REORDER_MAX_HOLD_S,
-                                                             lambda st=st: self._release(st))
+                    st.hold_timer = self.hub.reactor.call_at(
+                        _perf() + _REORDER_MAX_HOLD_S, lambda st=st: self._release(st))
                 return True
         if held_release:
             # this frame first, then what was held back
@@ -555,22 +577,21 @@ class FaultInjector:
                 node.inject_fault(s.code, s.detail, persistent=s.persistent)
             elif s.kind == "node_reset":
                 self._event(st, "injected", node=node.node_id)
-                from .bus import Frame
-
                 node.on_frame(Frame(0x000, bytes((0x81, node.node_id)), False, _perf(),
                                     time.time()))
             elif s.kind == "encoder_jump":
-                st.value = (st.value or 0) + int(round(s.mm * self.stage._counts_per_mm))
+                st.value = (st.value or 0) + int(round(s.mm * self.stage.counts_per_mm))
                 self._event(st, "injected", counts=st.value, mm=s.mm)
             elif s.kind == "disconnect":
                 only = src if s.who == "host" and _is_client(src) else None
-                n = self.hub.disconnect_clients("fault injection: disconnect", only)
+                n = 0 if self.server is None else self.server.disconnect_clients(
+                    "fault injection: disconnect", only)
                 self._event(st, "injected", clients=n, who=s.who)
                 consumed = True
         # a window that began at this SYNC may refuse the SYNC itself
         return consumed
 
-    # ------------------------------------------------------------------ the encoder hook
+    # ----------------------------------------------------------------- the encoder hook
     def on_samples(self, counts: tuple[int, int]) -> tuple[int, int]:
         c = [counts[0], counts[1]]
         for st in self._other:
@@ -599,5 +620,5 @@ class FaultInjector:
 
 
 def _is_client(src: Any) -> bool:
-    # TCP clients are the hub's _Client objects; drives are Attachments, links have transmit()
-    return type(src).__name__ == "_Client"
+    """Whether ``src`` is a TCP client (the host), not a drive or the kernel link."""
+    return isinstance(src, Client)

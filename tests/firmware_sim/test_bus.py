@@ -1,6 +1,7 @@
-"""The userspace bus: the socketcand protocol as python-can's client speaks it, bus semantics
-(every member sees the others' frames, never its own), robustness against bad clients, and
-the same exchange over kernel SocketCAN where the kernel has it (skipped otherwise).
+"""The userspace bus: the socketcand protocol as python-can's client speaks it, bus
+semantics (every member sees the others' frames, never its own), robustness against bad
+clients, and the same exchange over kernel SocketCAN where the kernel has it (skipped
+otherwise).
 """
 
 from __future__ import annotations
@@ -16,9 +17,19 @@ import time
 import can
 import pytest
 
-from firmware_sim.bus import Frame, Hub, Reactor, socketcan_available
+from firmware_sim.hub import Frame, Hub
+from firmware_sim.kernel import socketcan_available
+from firmware_sim.reactor import Reactor
+from firmware_sim.socketcand import SocketcandServer
 
-FRAME_RE = re.compile(rb"< frame ([0-9A-F]{3}|[0-9A-F]{8}) (\d+)\.(\d{6}) ([0-9A-F]*) >")
+FRAME_RE = re.compile(
+    rb"< frame ([0-9A-F]{3}|[0-9A-F]{8}) (\d+)\.(\d{6}) ([0-9A-F]*) >")
+
+
+def _served_hub(reactor: Reactor) -> tuple[Hub, SocketcandServer]:
+    """A hub with a socketcand server on any free port, frames not held at rawmode."""
+    hub = Hub(reactor)
+    return hub, SocketcandServer(hub, port=0, rawmode_grace_s=0.0)
 
 
 class Raw:
@@ -41,7 +52,7 @@ class Raw:
         while time.monotonic() < end:
             try:
                 d = self.s.recv(65536)
-            except socket.timeout:
+            except TimeoutError:
                 continue
             if not d:
                 break
@@ -69,11 +80,12 @@ def msg(cid: int, data: bytes | list[int] = b"", ext: bool = False) -> can.Messa
     return can.Message(arbitration_id=cid, data=bytes(data), is_extended_id=ext)
 
 
-# ============================================================================ the protocol
+# ========================================================================= the protocol
 
 @pytest.mark.timeout(30)
 def test_handshake_replies_alone_and_frame_format(sim):
-    raw = Raw(sim.port)                     # asserts "< hi >", "< ok >", "< ok >" exactly
+    # asserts "< hi >", "< ok >", "< ok >" exactly
+    raw = Raw(sim.port)
     host = sim.host_helper()
     host.nmt(0x81)                          # boot-ups, then heartbeats
     frames = raw.frames(0.3)
@@ -111,8 +123,8 @@ def test_two_clients_see_each_other_not_themselves(sim):
 
     got_a = [m for m in recv_all(a, 0.2) if not_heartbeat(m)]
     got_b = [m for m in recv_all(b, 0.2) if not_heartbeat(m)]
-    assert [(m.arbitration_id, bytes(m.data)) for m in got_b] == [(0x123, b"\x01\x02\x03"),
-                                                                  (0x080, b"")]
+    assert [(m.arbitration_id, bytes(m.data)) for m in got_b] == [
+        (0x123, b"\x01\x02\x03"), (0x080, b"")]
     assert [(m.arbitration_id, m.is_extended_id, bytes(m.data)) for m in got_a] == \
         [(0x1ABCDEF0, True, b"\x09")]
 
@@ -127,7 +139,8 @@ def test_several_messages_per_segment_and_split_messages(sim):
     raw.s.sendall(b"5 1 ff >\n< send 7FF 0  >")
     got = [(m.arbitration_id, bytes(m.data)) for m in recv_all(viewer, 0.2)
            if m.arbitration_id < 0x700 or m.arbitration_id == 0x7FF]
-    assert got == [(0x123, b"\x01"), (0x124, b"\x0a\x0b"), (0x125, b"\xff"), (0x7FF, b"")]
+    assert got == [(0x123, b"\x01"), (0x124, b"\x0a\x0b"), (0x125, b"\xff"),
+                   (0x7FF, b"")]
 
 
 @pytest.mark.timeout(30)
@@ -135,9 +148,9 @@ def test_malformed_lines_counted_and_ignored(sim):
     viewer = sim.client()
     raw = Raw(sim.port)
     time.sleep(0.05)
-    bad = [b"< send 123 2 1 >", b"< send 123 9 1 2 3 4 5 6 7 8 9 >", b"< send 800 1 1 >",
-           b"< send xyz 1 1 >", b"< send 123 1 100 >", b"< send >", b"< bogus >",
-           b"garbage outside", b"<>"]
+    bad = [b"< send 123 2 1 >", b"< send 123 9 1 2 3 4 5 6 7 8 9 >",
+           b"< send 800 1 1 >", b"< send xyz 1 1 >", b"< send 123 1 100 >",
+           b"< send >", b"< bogus >", b"garbage outside", b"<>"]
     for line in bad:
         raw.s.sendall(line)
     raw.s.sendall(b"< send 321 1 5 >")
@@ -156,7 +169,8 @@ def test_malformed_lines_counted_and_ignored(sim):
 def test_client_that_disconnects_or_babbles_leaves_the_others_running(sim):
     host = sim.host_helper()
     host.nmt(0x01)
-    # a client that dies mid-line, one that never finishes the handshake, one sending junk
+    # a client that dies mid-line, one that never finishes the handshake, one sending
+    # junk
     r1 = Raw(sim.port)
     r1.s.sendall(b"< send 12")
     r1.s.close()
@@ -182,7 +196,8 @@ def test_can_logger_records_the_bus(sim, tmp_path):
     log = tmp_path / "trace.log"
     cmd = [sys.executable, "-m", "can.logger", "-i", "socketcand", "-c", "vcan0",
            "--bus-kwargs", "host=127.0.0.1", f"port={sim.port}", "-f", str(log)]
-    logger = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    logger = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                              text=True)
     try:
         time.sleep(1.0)
         host = sim.host_helper()
@@ -204,18 +219,19 @@ def test_can_logger_records_the_bus(sim, tmp_path):
     assert re.search(r"vcan0 701#05", text)
 
 
-# ============================================================================ in-process hub
+# ======================================================================= in-process hub
 
 def test_hub_members_see_the_others_frames_in_order():
     r = Reactor()
-    hub = Hub(r, port=None)
+    hub = Hub(r)
     seen: dict[str, list] = {"a": [], "b": [], "c": []}
     a = hub.attach("a", lambda f: seen["a"].append(f.can_id))
 
     def b_reacts(f: Frame) -> None:
         seen["b"].append(f.can_id)
         if f.can_id == 0x080:
-            b.send(0x181, bytes(8))          # sent from inside a delivery: queued, in order
+            # sent from inside a delivery: queued, in order
+            b.send(0x181, bytes(8))
 
     b = hub.attach("b", b_reacts)
     hub.attach("c", lambda f: seen["c"].append(f.can_id), accept=frozenset({0x080}))
@@ -230,7 +246,7 @@ def test_hub_members_see_the_others_frames_in_order():
 
 def test_hub_reject_filter_and_errors_isolated():
     r = Reactor()
-    hub = Hub(r, port=None)
+    hub = Hub(r)
     seen = []
 
     def broken(f: Frame) -> None:
@@ -248,14 +264,14 @@ def test_hub_reject_filter_and_errors_isolated():
 
 
 def test_hub_port_in_use_is_a_clear_error():
-    from firmware_sim.bus import PortInUseError
+    from firmware_sim.socketcand import PortInUseError
     r = Reactor()
     blocker = socket.socket()
     blocker.bind(("127.0.0.1", 0))
     blocker.listen(1)
     port = blocker.getsockname()[1]
     with pytest.raises(PortInUseError, match=f"port {port} .* already in use"):
-        Hub(r, port=port)
+        SocketcandServer(Hub(r), port=port)
     blocker.close()
     r.close()
 
@@ -266,7 +282,8 @@ _CAN_OK, _CAN_WHY = socketcan_available("vcan0")
 
 
 @pytest.mark.socketcan
-@pytest.mark.skipif(not _CAN_OK, reason=f"SocketCAN variant needs kernel CAN: {_CAN_WHY}")
+@pytest.mark.skipif(not _CAN_OK,
+                    reason=f"SocketCAN variant needs kernel CAN: {_CAN_WHY}")
 @pytest.mark.timeout(30)
 def test_socketcan_variant_nodes_on_vcan0(sim_factory):
     """The same exchange with the nodes on the kernel's vcan0 (python-can socketcan)."""
@@ -278,7 +295,8 @@ def test_socketcan_variant_nodes_on_vcan0(sim_factory):
     try:
         host = Host(bus)
         host.nmt(0x81)
-        host.wait_for(lambda m: m.arbitration_id == 0x701 and m.data == b"\x00", 2, "boot-up")
+        host.wait_for(lambda m: m.arbitration_id == 0x701 and m.data == b"\x00", 2,
+                      "boot-up")
         host.nmt(0x01)
         tp = host.cycle()
         assert set(tp) == {1, 2}
@@ -292,15 +310,16 @@ def test_socketcan_probe_gives_a_reason():
 
 
 def test_link_bridges_nodes_to_a_python_can_bus():
-    """The SocketCAN path's bridge, on python-can's virtual bus (runs without kernel CAN)."""
+    """The SocketCAN path's bridge, on python-can's virtual bus (runs without kernel
+    CAN)."""
     import struct
 
-    from firmware_sim.bus import SocketCanLink
     from firmware_sim.config import from_dict
+    from firmware_sim.kernel import SocketCanLink
     from firmware_sim.stage import SimulatedStage
 
     r = Reactor()
-    hub = Hub(r, port=None)
+    hub = Hub(r)
     chan = f"fwsim-test-{time.monotonic_ns()}"
     SocketCanLink(hub, chan, bus=can.Bus(interface="virtual", channel=chan))
     stage = SimulatedStage(from_dict({"clock": {"mode": "lockstep"}}), r, hub)
@@ -314,7 +333,8 @@ def test_link_bridges_nodes_to_a_python_can_bus():
         host.send(msg(0x000, [0x01, 0]))
         host.send(msg(0x080, [1]))
         r.run(until=time.perf_counter() + 0.01)
-        got = {m.arbitration_id: bytes(m.data) for m in iter(lambda: host.recv(0.01), None)}
+        got = {m.arbitration_id: bytes(m.data)
+               for m in iter(lambda: host.recv(0.01), None)}
         assert {0x181, 0x182} <= set(got)
         assert struct.unpack("<iHH", got[0x181])[1] == 0x0240
     finally:
@@ -326,8 +346,8 @@ def test_link_bridges_nodes_to_a_python_can_bus():
 
 @pytest.mark.timeout(30)
 def test_client_gone_while_frames_are_queued_for_it(sim):
-    """A reader that vanishes with a full socket: the write fails, it is dropped, the others
-    keep getting every frame."""
+    """A reader that vanishes with a full socket: the write fails, it is dropped, the
+    others keep getting every frame."""
     host = sim.host_helper()
     host.nmt(0x01)
     for _ in range(5):
@@ -335,7 +355,8 @@ def test_client_gone_while_frames_are_queued_for_it(sim):
         r.s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1024)
         for _ in range(200):
             host.cycle()
-        r.s.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, b"\x01\x00\x00\x00\x00\x00\x00\x00")
+        r.s.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER,
+                       b"\x01\x00\x00\x00\x00\x00\x00\x00")
         r.s.close()                          # RST: the next write to it fails
         for _ in range(20):
             assert set(host.cycle()) == {1, 2}
@@ -346,17 +367,17 @@ def test_client_gone_while_frames_are_queued_for_it(sim):
 @pytest.mark.timeout(30)
 def test_listener_gets_batches_a_sender_gets_each_frame_at_once():
     """A client that never sent a frame gets its frames in batches (one write per
-    LISTENER_BATCH_S), complete and in order; one that sends gets each pass's frames in that
-    pass's flush."""
-    from firmware_sim.bus import LISTENER_BATCH_S
+    LISTENER_BATCH_S), complete and in order; one that sends gets each pass's frames in
+    that pass's flush."""
+    from firmware_sim.socketcand import LISTENER_BATCH_S
 
     reactor = Reactor()
-    hub = Hub(reactor, port=0, rawmode_grace_s=0.0)
+    hub, server = _served_hub(reactor)
     member = hub.attach("node", lambda f: None)
     listener = Raw.__new__(Raw)
     sender = Raw.__new__(Raw)
     for r in (listener, sender):
-        r.s = socket.create_connection(("127.0.0.1", hub.port), timeout=2)
+        r.s = socket.create_connection(("127.0.0.1", server.port), timeout=2)
         r.buf = b""
         for cmd in (None, b"< open vcan0 >", b"< rawmode >"):
             if cmd:
@@ -380,7 +401,8 @@ def test_listener_gets_batches_a_sender_gets_each_frame_at_once():
 
     n = 40
     t_end = time.perf_counter() + 0.2
-    for i in range(n):                       # a frame per 1 ms pass, as a 1 kHz node sends
+    # a frame per 1 ms pass, as a 1 kHz node sends
+    for i in range(n):
         member.send(0x181, bytes([i]))
         reactor.run(until=time.perf_counter() + 0.001)
         read("sender", sender)
@@ -405,7 +427,8 @@ def test_listener_gets_batches_a_sender_gets_each_frame_at_once():
     hub.flush_all()
     time.sleep(0.05)
     read("listener", listener)
-    tail = [bytes.fromhex(m.group(4).decode()) for m in FRAME_RE.finditer(got["listener"])]
+    tail = [bytes.fromhex(m.group(4).decode())
+            for m in FRAME_RE.finditer(got["listener"])]
     assert tail[-2:] == [b"\xff", b"\xfe"]
     for r in (listener, sender):
         r.s.close()
@@ -448,16 +471,18 @@ def _read_until_echo(r: Raw, reactor: Reactor) -> bytes:
 
 @pytest.mark.timeout(60)
 def test_a_listener_that_reads_late_is_kept_and_gets_every_frame():
-    """A listener reading nothing while 16 MB of frames pass (4 MiB was the old limit) stays
-    connected; the bus never waits for it, and the echo comes after its last frame."""
+    """A listener reading nothing while 16 MB of frames pass (4 MiB was the old limit)
+    stays connected; the bus never waits for it, and the echo comes after its last
+    frame."""
     reactor = Reactor()
-    hub = Hub(reactor, port=0, rawmode_grace_s=0.0)
+    hub, server = _served_hub(reactor)
     node = hub.attach("node", lambda f: None)
-    lazy = _in_process_client(reactor, hub.port, rcvbuf=4096)
+    lazy = _in_process_client(reactor, server.port, rcvbuf=4096)
     n = 300_000
     t0 = time.perf_counter()
     slowest = 0.0
-    for i in range(0, n, 1000):             # a pass per 1000 frames, the reactor in between
+    # a pass per 1000 frames, the reactor in between
+    for i in range(0, n, 1000):
         for k in range(i, i + 1000):
             node.send(0x181, k.to_bytes(4, "little"))
         t = time.perf_counter()
@@ -477,14 +502,14 @@ def test_a_listener_that_reads_late_is_kept_and_gets_every_frame():
 
 @pytest.mark.timeout(30)
 def test_a_listener_over_its_limit_is_dropped_with_a_log_line(monkeypatch, caplog):
-    from firmware_sim import bus
+    from firmware_sim import socketcand
 
-    monkeypatch.setattr(bus, "MAX_LISTENER_BACKLOG_BYTES", 1 << 20)
+    monkeypatch.setattr(socketcand, "MAX_LISTENER_BACKLOG_BYTES", 1 << 20)
     reactor = Reactor()
-    hub = Hub(reactor, port=0, rawmode_grace_s=0.0)
+    hub, server = _served_hub(reactor)
     node = hub.attach("node", lambda f: None)
-    lazy = _in_process_client(reactor, hub.port, rcvbuf=4096)
-    other = _in_process_client(reactor, hub.port)
+    lazy = _in_process_client(reactor, server.port, rcvbuf=4096)
+    other = _in_process_client(reactor, server.port)
     got = b""
     other.s.setblocking(False)
     for _ in range(120):                    # 5 MB
@@ -492,7 +517,8 @@ def test_a_listener_over_its_limit_is_dropped_with_a_log_line(monkeypatch, caplo
             node.send(0x181, bytes(8))
         reactor.run(until=time.perf_counter() + 0.006)
         try:
-            got += other.s.recv(1 << 20)    # a listener that reads keeps getting them all
+            # a listener that reads keeps getting them all
+            got += other.s.recv(1 << 20)
         except BlockingIOError:
             pass
     assert "too slow" in caplog.text and "a listener" in caplog.text
@@ -509,7 +535,8 @@ def test_a_listener_over_its_limit_is_dropped_with_a_log_line(monkeypatch, caplo
 
 @pytest.mark.timeout(30)
 def test_clients_on_descriptors_beyond_1024_are_served():
-    """select() cannot watch a descriptor >= 1024 (it crashed the hub at ~1015 clients)."""
+    """select() cannot watch a descriptor >= 1024 (it crashed the hub at ~1015
+    clients)."""
     import resource
 
     soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
@@ -517,14 +544,14 @@ def test_clients_on_descriptors_beyond_1024_are_served():
         pytest.skip(f"RLIMIT_NOFILE hard limit {hard}")
     resource.setrlimit(resource.RLIMIT_NOFILE, (max(soft, 1100), hard))
     reactor = Reactor()
-    hub = Hub(reactor, port=0, rawmode_grace_s=0.0)
+    hub, server = _served_hub(reactor)
     node = hub.attach("node", lambda f: None)
     filler = []
     try:
         while not filler or filler[-1] < 1030:
             filler.append(os.open("/dev/null", os.O_RDONLY))
-        r = _in_process_client(reactor, hub.port)
-        assert max(hub._clients) > 1024
+        r = _in_process_client(reactor, server.port)
+        assert max(server._clients) > 1024
         node.send(0x181, b"\x01")
         reactor.run(until=time.perf_counter() + 0.02)
         assert r.frames(0.2) == [(0x181, b"\x01")]
@@ -551,7 +578,8 @@ def test_reactor_timers_are_sub_millisecond_on_epoll():
 
 
 @pytest.mark.timeout(30)
-def test_clients_beyond_the_cap_are_refused_and_the_hub_serves_on(sim_factory, sim_yaml):
+def test_clients_beyond_the_cap_are_refused_and_the_hub_serves_on(sim_factory,
+                                                                   sim_yaml):
     sim = sim_factory("--config", sim_yaml({"bus": {"max_clients": 4}}))
     host = sim.host_helper()                     # client 1
     raws = [Raw(sim.port) for _ in range(3)]     # clients 2..4

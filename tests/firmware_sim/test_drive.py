@@ -1,8 +1,9 @@
-"""The simulated C-185 drive: DriveNode in-process (fast), the stage on an in-process bus, and
-the whole simulator as a process reached through python-can's socketcand client.
+"""The simulated C-185 drive: DriveNode in-process (fast), the stage on an in-process
+bus, and the whole simulator as a process reached through python-can's socketcand
+client.
 
-Expected values come from docs/protocol-decisions.md (CiA 301/402 frames, statusword masks,
-EMCY codes) and from the choices documented in firmware_sim/drive.py.
+Expected values come from docs/protocol-decisions.md (CiA 301/402 frames, statusword
+masks, EMCY codes) and from the choices documented in firmware_sim/drive.py.
 """
 
 from __future__ import annotations
@@ -12,7 +13,6 @@ import time
 
 import pytest
 
-from firmware_sim.bus import Frame, Hub, Reactor
 from firmware_sim.bustime import BusTiming, sample_to_actuation_latency_s
 from firmware_sim.config import from_dict
 from firmware_sim.drive import (
@@ -30,6 +30,8 @@ from firmware_sim.drive import (
     decode_tpdo,
     encode_rpdo,
 )
+from firmware_sim.hub import Frame, Hub
+from firmware_sim.reactor import Reactor
 
 # 402 masks from the decisions doc
 SOD = (0x4F, 0x40)
@@ -43,7 +45,7 @@ def is_state(sw: int, mask_value: tuple[int, int]) -> bool:
     return sw & mask_value[0] == mask_value[1]
 
 
-# ============================================================================ DriveNode alone
+# ====================================================================== DriveNode alone
 
 class FakeIO:
     """The DriveIO of a unit test: records frames and outputs, a manual wall clock."""
@@ -79,7 +81,8 @@ class FakeIO:
     def advance_wall(self, dt: float) -> None:
         end = self.t_wall + dt
         while True:
-            due = sorted((e for e in self.timers if not e[2] and e[0] <= end), key=lambda e: e[0])
+            due = sorted((e for e in self.timers if not e[2] and e[0] <= end),
+                         key=lambda e: e[0])
             if not due:
                 break
             e = due[0]
@@ -112,7 +115,8 @@ def make_node(node_id: int = 1, **kw) -> tuple[DriveNode, FakeIO]:
     return node, io
 
 
-def frame(cid: int, data: bytes | list[int], t: float = 100.0, ext: bool = False) -> Frame:
+def frame(cid: int, data: bytes | list[int], t: float = 100.0,
+          ext: bool = False) -> Frame:
     return Frame(cid, bytes(data), ext, t)
 
 
@@ -372,12 +376,14 @@ def test_injected_fault_persistent_until_cleared():
     node.inject_fault(EMCY_HARDWARE, 42, persistent=True)
     assert decode_emcy(io.frames(0x081)[-1]) == (EMCY_HARDWARE, 0x01, 1, 42)
     rpdo(node, 0x0000)
-    rpdo(node, 0x0080)                       # resets, and the cause faults it again at once
+    # resets, and the cause faults it again at once
+    rpdo(node, 0x0080)
     assert node.state is State.FAULT
     assert [decode_emcy(d)[0] for d in io.frames(0x081)[-2:]] == [EMCY_ERROR_RESET,
                                                                   EMCY_HARDWARE]
     nmt(node, 0x81)                          # reset node: re-evaluated, still there
-    assert node.state is State.FAULT and decode_emcy(io.frames(0x081)[-1])[0] == EMCY_HARDWARE
+    assert node.state is State.FAULT
+    assert decode_emcy(io.frames(0x081)[-1])[0] == EMCY_HARDWARE
     node.clear_injected()
     rpdo(node, 0x0000)
     nmt(node, 0x01)
@@ -414,7 +420,8 @@ def test_malformed_and_unknown_counted_and_ignored():
     node.on_frame(frame(0x207, [0x0F, 0, 0]))        # RPDO DLC 3
     node.on_frame(frame(0x000, [0x01]))              # NMT DLC 1
     assert node.counters["malformed"] == 5
-    node.on_frame(frame(0x607, [0x40, 0, 0x10, 0, 0, 0, 0, 0]))   # SDO request: not here
+    # SDO request: not here
+    node.on_frame(frame(0x607, [0x40, 0, 0x10, 0, 0, 0, 0, 0]))
     node.on_frame(frame(0x307, [0, 0]))              # RPDO2
     node.on_frame(frame(0x123, [1]))                 # no such function
     node.on_frame(frame(0x207, [0x0F, 0, 0, 0], ext=True))
@@ -435,9 +442,10 @@ def test_sync_counter_gaps_counted():
     assert node.counters["sync_gaps"] == 2           # 3 -> 5 and 6 -> 240
 
 
-# ============================================================================ stage, in-process
+# ==================================================================== stage, in-process
 
-def make_stage(lockstep: bool = True, host_time_s: float = 0.0002, plant=None, **drives):
+def make_stage(lockstep: bool = True, host_time_s: float = 0.0002, plant=None,
+               **drives):
     from firmware_sim.stage import SimulatedStage
     data = {"clock": {"mode": "lockstep" if lockstep else "realtime",
                       "host_time_s": host_time_s}, "bus": {"interface": "hub"}}
@@ -445,7 +453,7 @@ def make_stage(lockstep: bool = True, host_time_s: float = 0.0002, plant=None, *
         data["drives"] = drives
     cfg = from_dict(data, "test")
     r = Reactor()
-    hub = Hub(r, port=None)
+    hub = Hub(r)
     st = SimulatedStage(cfg, r, hub, plant=plant)
     got: list[Frame] = []
     tester = hub.attach("tester", got.append)
@@ -456,7 +464,8 @@ def make_stage(lockstep: bool = True, host_time_s: float = 0.0002, plant=None, *
 def cycle(tester, got, mv=(0, 0), counter=1, cw=0x0F):
     n0 = len(got)
     tester.send(0x080, bytes([counter]))
-    tps = {f.can_id: decode_tpdo(f.data) for f in got[n0:] if f.can_id in (0x181, 0x182)}
+    tps = {f.can_id: decode_tpdo(f.data) for f in got[n0:]
+           if f.can_id in (0x181, 0x182)}
     if mv is not None:
         tester.send(0x201, encode_rpdo(cw, mv[0]))
         tester.send(0x202, encode_rpdo(cw, mv[1]))
@@ -529,7 +538,8 @@ def test_stage_lockstep_deterministic_in_process():
         return out
     a, b = run(), run()
     assert a == b
-    assert [x[0][2] for x in a[1:4]] == [(a[0][0][2] + 1000 * k) & 0xFFFF for k in (1, 2, 3)]
+    assert [x[0][2] for x in a[1:4]] == [(a[0][0][2] + 1000 * k) & 0xFFFF
+                                         for k in (1, 2, 3)]
 
 
 def test_stage_limit_switch_stops_at_the_stop():
@@ -572,7 +582,7 @@ def test_stage_nmt_stop_cancels_pending_command():
     assert st.plant.command_v[0] == 0.0
 
 
-# ============================================================================ the process
+# ========================================================================== the process
 
 pytestmark_process = pytest.mark.timeout(60)
 
@@ -585,12 +595,14 @@ def _hb(m, node):
 def test_process_boot_up_and_heartbeat_period(sim):
     host = sim.host_helper()
     host.nmt(0x81)                                       # reset node: boot-up again
-    boot = host.wait_for(lambda m: _hb(m, 1) and m.data == b"\x00", 2, "boot-up of node 1")
+    boot = host.wait_for(lambda m: _hb(m, 1) and m.data == b"\x00", 2,
+                         "boot-up of node 1")
     beats = [boot]
     while len(beats) < 6:
         beats.append(host.wait_for(lambda m: _hb(m, 1), 1, "heartbeat of node 1"))
     assert all(m.data == b"\x7f" for m in beats[1:])    # pre-operational
-    periods = [b.timestamp - a.timestamp for a, b in zip(beats, beats[1:])]
+    periods = [b.timestamp - a.timestamp
+               for a, b in zip(beats, beats[1:], strict=False)]
     assert all(0.08 <= p <= 0.12 for p in periods), periods
     assert any(_hb(m, 2) and m.data == b"\x00" for m in host.log)
 
@@ -624,7 +636,8 @@ def test_process_nmt_transitions_and_tpdo_only_when_operational(sim_factory, sim
     host.drain(0.05)
     assert state(2) == 0x7F
     host.nmt(0x82, 2)                                    # reset communication: boot-up
-    host.wait_for(lambda m: _hb(m, 2) and m.data == b"\x00", 1, "boot-up after reset comm")
+    host.wait_for(lambda m: _hb(m, 2) and m.data == b"\x00", 1,
+                  "boot-up after reset comm")
 
 
 @pytest.mark.timeout(30)
@@ -638,9 +651,10 @@ def test_process_402_statuswords(sim_factory):
             host.rpdos(cw)
         seen.append(host.cycle()[1][1])
     assert seen[0] == 0x0240 and is_state(seen[0], SOD)
-    assert [is_state(sw, m) for sw, m in zip(seen[1:], (READY, SWITCHED_ON, OP_ENABLED,
-                                                         SWITCHED_ON, SOD, READY, OP_ENABLED,
-                                                         SOD))] == [True] * 8
+    expected = (READY, SWITCHED_ON, OP_ENABLED, SWITCHED_ON, SOD, READY, OP_ENABLED,
+                SOD)
+    assert [is_state(sw, m) for sw, m in zip(seen[1:], expected, strict=False)] \
+        == [True] * 8
     assert seen[3] == 0x0237
 
 
@@ -679,9 +693,9 @@ def test_process_command_moves_the_stage_real_time(sim_factory, sim_yaml):
     assert sim.stats["stage"]["latency_us"]["x"]["n"] > 50
 
 
-# The process watchdog tests use 50 periods: the test process itself must not trip it (or the
-# SYNC-lost rule) on a loaded machine before the part under test; the exact 5-period logic is
-# tested on DriveNode above.
+# The process watchdog tests use 50 periods: the test process itself must not trip it
+# (or the SYNC-lost rule) on a loaded machine before the part under test; the exact
+# 5-period logic is tested on DriveNode above.
 WD = {"drives": {"watchdog_periods": 50}}
 
 
@@ -694,10 +708,12 @@ def test_process_watchdog_trips_when_commands_stop(sim_factory, sim_yaml):
         host.cycle((500, 500))
     assert host.emcys() == []
     faulted = {}
-    for k in range(80):                                # SYNCs continue at ~1 kHz, RPDOs stop
+    # SYNCs continue at ~1 kHz, RPDOs stop
+    for k in range(80):
         time.sleep(0.001)
         tp = host.cycle(None)
-        if k < 10:   # (the 50 ms wall-time arm may trip before the 50th SYNC: a slow loop)
+        # (the 50 ms wall-time arm may trip before the 50th SYNC: a slow loop)
+        if k < 10:
             assert not is_state(tp[1][1], FAULT), f"faulted after {k + 1} SYNCs"
         for n in (1, 2):
             if is_state(tp[n][1], FAULT):
@@ -734,7 +750,7 @@ def test_process_limit_switch(sim_factory):
     host = sim.host_helper()
     host.enable()
     xs = []
-    for k in range(1500):
+    for _ in range(1500):
         tp = host.cycle((10000, 0))
         xs.append(tp[1][0])
         if host.emcys(1):
@@ -773,7 +789,8 @@ def test_process_fault_latched_until_reset(sim_factory):
     host.enable()
     host.cycle((0, 0))
     for _ in range(6):
-        tp = host.cycle(None)                          # no RPDOs: watchdog by SYNC count
+        # no RPDOs: watchdog by SYNC count
+        tp = host.cycle(None)
     assert is_state(tp[1][1], FAULT)
     for cw in (0x0006, 0x0007, 0x000F, 0x000F):
         tp = host.cycle((3000, 3000), cw=cw)
@@ -796,7 +813,8 @@ def _lockstep_run(sim_factory) -> list[tuple[int, int, int, int]]:
     host.enable()
     out = []
     for k in range(200):
-        mv = (int(3000 * (1 if (k // 50) % 2 == 0 else -1)), int(1500 * ((k % 40) - 20) / 20))
+        mv = (int(3000 * (1 if (k // 50) % 2 == 0 else -1)),
+              int(1500 * ((k % 40) - 20) / 20))
         tp = host.cycle(mv)
         out.append((tp[1][0], tp[2][0], tp[1][2], tp[2][2]))
     sim.stop()
@@ -809,7 +827,7 @@ def test_process_lockstep_is_deterministic(sim_factory):
     b = _lockstep_run(sim_factory)
     assert a == b
     assert len({x[0] for x in a}) > 50                 # it did move
-    dt = [(b2[2] - b1[2]) & 0xFFFF for b1, b2 in zip(a, a[1:])]
+    dt = [(b2[2] - b1[2]) & 0xFFFF for b1, b2 in zip(a, a[1:], strict=False)]
     assert set(dt) == {1000}                            # one period per SYNC, exactly
 
 
@@ -834,14 +852,15 @@ def test_process_malformed_and_unknown_frames_ignored(sim_factory):
     y = sim.stats["stage"]["nodes"]["y"]
     # SYNC and NMT reach both nodes; the RPDOs are node 1's
     assert x["malformed"] == 7 and y["malformed"] == 5
-    # unknown: 0x601, 0x301 and the NMT command 0x55 are addressed to node 1; 0x123 and the
-    # extended frame are nobody's
+    # unknown: 0x601, 0x301 and the NMT command 0x55 are addressed to node 1; 0x123 and
+    # the extended frame are nobody's
     assert x["unknown"] == 5 and y["unknown"] == 2
     assert sim.stats["bus"]["errors"] == 0
 
 
 def test_stage_real_time_measures_host_time_and_late_rpdo_acts_late():
-    """Real-time clock: the command acts at sample + TPDOs + measured host time + RPDOs."""
+    """Real-time clock: the command acts at sample + TPDOs + measured host time +
+    RPDOs."""
     st, tester, got, r = make_stage(lockstep=False)
     enable_stage(tester)
     tester.send(0x080, b"\x01")
@@ -863,8 +882,8 @@ def test_stage_real_time_measures_host_time_and_late_rpdo_acts_late():
 
 def test_stage_real_time_watchdog_acts_on_time_through_a_stalled_simulator():
     """A real drive's watchdog is a hardware timer. When this process stalls (the VM, a
-    debugger) and the plant catches up over the gap, the held command acts only until the
-    watchdog's deadline, not for the whole gap."""
+    debugger) and the plant catches up over the gap, the held command acts only until
+    the watchdog's deadline, not for the whole gap."""
     st, tester, got, r = make_stage(lockstep=False)
     enable_stage(tester)
     tester.send(0x080, b"\x01")
@@ -872,7 +891,8 @@ def test_stage_real_time_watchdog_acts_on_time_through_a_stalled_simulator():
     tester.send(0x202, encode_rpdo(0x0F, 0))
     st.advance_to(st.now_us() + 1000)                   # the command acts
     x0 = st.plant.true_state()[0][0]
-    time.sleep(0.1)                                     # the simulator stalls for 100 ms
+    # the simulator stalls for 100 ms
+    time.sleep(0.1)
     st.advance_to(st.now_us())                          # and catches up
     x1 = st.plant.true_state()[0][0]
     node_x = st.nodes[0]
@@ -885,11 +905,11 @@ def test_stage_real_time_watchdog_acts_on_time_through_a_stalled_simulator():
     st.stop()
 
 
-# ============================================================================ lockstep heartbeats
+# ================================================================== lockstep heartbeats
 
 def _lockstep_heartbeats(st, tester, got, r, n_syncs: int, at_sync=None):
-    """Run ``n_syncs`` lockstep cycles; returns the frames after each SYNC (a list per SYNC,
-    the SYNC first) and calls ``at_sync(k)`` after SYNC k's cycle."""
+    """Run ``n_syncs`` lockstep cycles; returns the frames after each SYNC (a list per
+    SYNC, the SYNC first) and calls ``at_sync(k)`` after SYNC k's cycle."""
     cycles = []
     for k in range(1, n_syncs + 1):
         n0 = len(got)
@@ -908,12 +928,14 @@ def _beats(cycles, node_id: int) -> list[int]:
 
 def test_stage_lockstep_heartbeats_count_syncs_not_wall_time():
     st, tester, got, r = make_stage()
-    r.run(until=time.perf_counter() + 0.25)            # before the first SYNC: wall clock
+    # before the first SYNC: wall clock
+    r.run(until=time.perf_counter() + 0.25)
     assert [f.data for f in got if f.can_id == 0x701] == [b"\x00", b"\x7f", b"\x7f"]
     enable_stage(tester)
 
     def stall(k):
-        if k == 150:                                   # wall time passes, plant time does not
+        # wall time passes, plant time does not
+        if k == 150:
             r.run(until=time.perf_counter() + 0.3)
 
     n_before = len(got)
@@ -937,7 +959,8 @@ def test_stage_lockstep_heartbeat_restarts_with_a_node_reset():
 
     cycles = _lockstep_heartbeats(st, tester, got, r, 400, reset_y)
     assert _beats(cycles, 1) == [101, 201, 301]
-    assert _beats(cycles, 2) == [101, 250, 350]        # a period of SYNCs after the reset
+    # a period of SYNCs after the reset
+    assert _beats(cycles, 2) == [101, 250, 350]
     hb_y = [f.data for f in got if f.can_id == 0x702]
     assert hb_y[-3:] == [b"\x00", b"\x7f", b"\x7f"]    # boot-up, then pre-operational
     st.stop()
@@ -947,8 +970,8 @@ def test_stage_lockstep_heartbeat_stop_on_the_fault_clock():
     from firmware_sim.faults import FaultInjector, parse_cli
 
     st, tester, got, r = make_stage()
-    inj = FaultInjector([parse_cli("heartbeat_stop:axis=x,at=0.25,for=0.3")], hub=st.hub,
-                        stage=st, log=io.StringIO()).install()
+    inj = FaultInjector([parse_cli("heartbeat_stop:axis=x,at=0.25,for=0.3")],
+                        hub=st.hub, stage=st, log=io.StringIO()).install()
     enable_stage(tester)
     cycles = _lockstep_heartbeats(st, tester, got, r, 700)
     # SYNC n is at (n - 1) ms on the fault clock: the window holds SYNCs 251..550

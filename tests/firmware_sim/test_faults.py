@@ -1,8 +1,9 @@
-"""Fault injection (firmware_sim/faults.py): parsing, and each kind on an in-process stage.
+"""Fault injection (firmware_sim/faults.py): parsing, and each kind on an in-process
+stage.
 
-The stage runs on the lockstep clock with an in-process "host" attached to the hub, so every
-fault lands on an exact SYNC; the process-level behaviour (pumhil's reaction) is tested in
-tests/pumhil/test_reliability.py.
+The stage runs on the lockstep clock with an in-process "host" attached to the hub, so
+every fault lands on an exact SYNC; the process-level behaviour (pumhil's reaction) is
+tested in tests/pumhil/test_reliability.py.
 """
 
 from __future__ import annotations
@@ -12,7 +13,6 @@ import time
 
 import pytest
 
-from firmware_sim.bus import Hub, Reactor
 from firmware_sim.config import SimConfigError, from_dict
 from firmware_sim.faults import (
     FaultInjector,
@@ -21,6 +21,8 @@ from firmware_sim.faults import (
     parse_cli,
     parse_specs,
 )
+from firmware_sim.hub import Hub
+from firmware_sim.reactor import Reactor
 from firmware_sim.stage import SimulatedStage
 
 PERIOD = 0.001
@@ -31,7 +33,8 @@ PERIOD = 0.001
 def test_cli_spec_parses_and_round_trips():
     s = parse_cli("drop:frame=tpdo,axis=x,at=1.0,count=3")
     assert (s.kind, s.frame, s.axis, s.at, s.count) == ("drop", "tpdo", "x", 1.0, 3)
-    assert s.as_dict() == {"kind": "drop", "at": 1.0, "count": 3, "frame": "tpdo", "axis": "x"}
+    assert s.as_dict() == {"kind": "drop", "at": 1.0, "count": 3, "frame": "tpdo",
+                           "axis": "x"}
     s = parse_cli("drive_fault:axis=y,at=0.5,code=0x5000,persistent=true")
     assert s.code == 0x5000 and s.persistent is True
     assert parse_cli("delay:frame=rpdo,ms=2,p=0.01").p == 0.01
@@ -74,20 +77,22 @@ def test_yaml_specs_in_sim_config_and_file(tmp_path):
     assert parse_specs(None, "x") == ()
 
 
-# ---------------------------------------------------------------------------- in-process
+# --------------------------------------------------------------------------- in-process
 
 class Rig:
-    """A lockstep stage, its hub and an in-process host that records what it receives."""
+    """A lockstep stage, its hub and an in-process host that records what it
+    receives."""
 
     def __init__(self, faults: list, mode: str = "lockstep"):
         cfg = from_dict({"clock": {"mode": mode}, "faults": faults})
         self.reactor = Reactor()
-        self.hub = Hub(self.reactor, port=None)
+        self.hub = Hub(self.reactor)
         self.stage = SimulatedStage(cfg, self.reactor, self.hub)
         self.inj = FaultInjector(cfg.faults, hub=self.hub, stage=self.stage,
                                  log=open("/dev/null", "w")).install()
         self.rx: list[tuple[int, bytes]] = []
-        self.host = self.hub.attach("host", lambda f: self.rx.append((f.can_id, bytes(f.data))))
+        self.host = self.hub.attach(
+            "host", lambda f: self.rx.append((f.can_id, bytes(f.data))))
         self.stage.start()
         self.counter = 1
 
@@ -162,7 +167,7 @@ def test_stuck_encoder_and_encoder_jump():
         assert xs[1] == xs[2] == xs[3] == xs[4] == xs[5]
         assert xs[6] != xs[5] and xs[0] != xs[1]
         # the jump: +5000 counts from t = 6 ms (cycle index 3) on
-        d = [b - a for a, b in zip(ys, ys[1:])]
+        d = [b - a for a, b in zip(ys, ys[1:], strict=False)]
         assert d[2] > 4900 and all(abs(v) < 500 for i, v in enumerate(d) if i != 2)
     finally:
         rig.close()
@@ -181,7 +186,8 @@ def test_drive_fault_and_node_reset():
         sw_y = [sw for _, sw, _ in rig.tpdos(frames, 2)]
         assert sw_y[0] == 0x0237 and sw_y[-1] & 0x4F == 0x08         # fault
         assert (0x701, b"\x00") in frames                            # boot-up of X
-        assert len(rig.tpdos(frames, 1)) < 10                         # pre-operational: no TPDO
+        # pre-operational: no TPDO
+        assert len(rig.tpdos(frames, 1)) < 10
         assert rig.stage.nodes[0].nmt.name == "PRE_OPERATIONAL"
     finally:
         rig.close()
@@ -192,7 +198,8 @@ def test_bus_off_refuses_every_frame_in_its_window():
     try:
         rig.start_and_enable()
         counts = [len(rig.cycle()) for _ in range(8)]
-        assert counts[:2] == [2, 2] and counts[2:5] == [0, 0, 0] and counts[5:] == [2, 2, 2]
+        assert counts[:2] == [2, 2] and counts[2:5] == [0, 0, 0]
+        assert counts[5:] == [2, 2, 2]
         assert rig.inj.counts["refused"] > 0
     finally:
         rig.close()
@@ -200,7 +207,8 @@ def test_bus_off_refuses_every_frame_in_its_window():
 
 def test_heartbeat_stop_and_delay_on_the_wall_clock():
     rig = Rig([{"kind": "heartbeat_stop", "axis": "x", "at": 0.0},
-               {"kind": "delay", "frame": "tpdo", "axis": "y", "at": 0.0, "for": 10.0, "ms": 20}],
+               {"kind": "delay", "frame": "tpdo", "axis": "y", "at": 0.0, "for": 10.0,
+                "ms": 20}],
               mode="realtime")
     try:
         rig.start_and_enable()
@@ -211,7 +219,8 @@ def test_heartbeat_stop_and_delay_on_the_wall_clock():
         hb = [cid for cid, _ in rig.rx if cid in (0x701, 0x702)]
         late = [i for i, (cid, _) in enumerate(rig.rx) if cid == 0x182]
         assert late, "the delayed TPDO arrives"
-        assert hb.count(0x702) >= 3 and hb.count(0x701) <= 1  # only X's boot-up before the stop
+        # only X's boot-up before the stop
+        assert hb.count(0x702) >= 3 and hb.count(0x701) <= 1
         assert time.perf_counter() - t0 >= 0.35
         assert rig.inj.counts["heartbeats_suppressed"] >= 2
     finally:

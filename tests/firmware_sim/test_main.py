@@ -1,5 +1,5 @@
-"""``python -m firmware_sim``: the ready line, clean exits, exit code 2 with a clear message for
-bad settings; and the sim.yaml loader it uses."""
+"""``python -m firmware_sim``: the ready line, clean exits, exit code 2 with a clear
+message for bad settings; and the sim.yaml loader it uses."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import signal
 import socket
 
 import pytest
+from fwsim_support import port_listening
 
-from firmware_sim.bus import socketcan_available
 from firmware_sim.config import (
     SimConfig,
     SimConfigError,
@@ -17,8 +17,7 @@ from firmware_sim.config import (
     load_sim_config,
     with_overrides,
 )
-
-from fwsim_support import port_listening
+from firmware_sim.kernel import socketcan_available
 
 
 def failed_start(sim_factory, *args: str, hub: bool = True) -> tuple[int, str]:
@@ -28,14 +27,14 @@ def failed_start(sim_factory, *args: str, hub: bool = True) -> tuple[int, str]:
     return rc, p.stderr_text()
 
 
-# ============================================================================ the command
+# ========================================================================== the command
 
 @pytest.mark.timeout(30)
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_ready_line_and_clean_exit(sim_factory, sig):
     p = sim_factory("--node-x", "5", "--node-y", "9")
-    assert p.ready_line == (f"python-can: interface=socketcand host=127.0.0.1 port={p.port} "
-                            f"channel=vcan0")
+    assert p.ready_line == ("python-can: interface=socketcand host=127.0.0.1 "
+                            f"port={p.port} channel=vcan0")
     host = p.host_helper(5, 9)
     host.nmt(0x01)
     assert set(host.cycle()) == {5, 9}
@@ -53,7 +52,8 @@ def test_channel_and_port_flags(sim_factory):
     p = sim_factory("--port", str(port), "--channel", "can3")
     assert p.ready_line.endswith(f"port={port} channel=can3")
     host = p.host_helper()                       # opens channel can3 on that port
-    assert host.wait_for(lambda m: m.arbitration_id == 0x701, 1, "heartbeat").channel == "can3"
+    beat = host.wait_for(lambda m: m.arbitration_id == 0x701, 1, "heartbeat")
+    assert beat.channel == "can3"
 
 
 @pytest.mark.timeout(30)
@@ -65,8 +65,8 @@ def test_defaults_without_flags(sim_factory):
     if ok:
         assert p.ready_line == "python-can: interface=socketcan channel=vcan0"
     else:
-        assert p.ready_line == ("python-can: interface=socketcand host=127.0.0.1 port=29536 "
-                                "channel=vcan0")
+        assert p.ready_line == ("python-can: interface=socketcand host=127.0.0.1 "
+                                "port=29536 channel=vcan0")
 
 
 @pytest.mark.timeout(30)
@@ -110,7 +110,8 @@ def test_socketcan_without_kernel_can_exits_2(sim_factory):
 
 @pytest.mark.timeout(30)
 def test_bad_config_file_and_truth_exit_2(sim_factory, sim_yaml, tmp_path):
-    rc, err = failed_start(sim_factory, "--config", sim_yaml({"drives": {"hartbeat_ms": 50}}))
+    rc, err = failed_start(sim_factory, "--config",
+                           sim_yaml({"drives": {"hartbeat_ms": 50}}))
     assert rc == 2 and "hartbeat_ms" in err and "did you mean" in err
     rc, err = failed_start(sim_factory, "--truth", str(tmp_path / "nope.yaml"))
     assert rc == 2 and "nope.yaml" in err
@@ -151,7 +152,8 @@ def test_bad_values_name_file_key_and_value(data, key):
 
 
 def test_did_you_mean_for_unknown_keys():
-    with pytest.raises(SimConfigError, match=r"did you mean 'drives\.watchdog_periods'\?"):
+    with pytest.raises(SimConfigError,
+                       match=r"did you mean 'drives\.watchdog_periods'\?"):
         from_dict({"drives": {"watchdog_period": 5}}, "x.yaml")
 
 
@@ -195,7 +197,9 @@ def test_spin_auto_is_on_with_more_than_one_cpu_only(monkeypatch):
 
     assert spin_enabled("on") and not spin_enabled("off")
     monkeypatch.setattr(os, "cpu_count", lambda: 1)
-    assert not spin_enabled("auto")           # one CPU: the poll would take the host's time
+    # one CPU: the poll would take the host's time
+    assert not spin_enabled("auto")
     assert spin_enabled("on")
     monkeypatch.setattr(os, "cpu_count", lambda: 2)
-    assert spin_enabled("auto")               # even when this process is pinned to one CPU
+    # even when this process is pinned to one CPU
+    assert spin_enabled("auto")

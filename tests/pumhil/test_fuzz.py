@@ -1,6 +1,6 @@
-"""Fuzz: random frames, ids and lengths thrown at the host's frame dispatch (pumhil/rt/drives.py)
-and at the simulated drives, in-process and over the userspace bus. Nothing crashes; bad
-frames are counted; the safety-relevant state stays sane."""
+"""Fuzz: random frames, ids and lengths thrown at the host's frame dispatch
+(pumhil/rt/drives.py) and at the simulated drives, in-process and over the userspace
+bus. Nothing crashes; bad frames are counted; the safety-relevant state stays sane."""
 
 from __future__ import annotations
 
@@ -12,12 +12,11 @@ import can
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-
 from procs import SimServer, no_leftover_processes  # noqa: F401
 
 from pumhil.config import load_stage
-from pumhil.rt.drives import EMCY, HEARTBEAT, TPDO, Drives
 from pumhil.protocol.codec import FrameError, decode_emcy, decode_heartbeat, decode_tpdo
+from pumhil.rt.drives import EMCY, HEARTBEAT, TPDO, Drives
 from pumhil.rt.safety import Supervisor
 
 STAGE = load_stage()
@@ -26,8 +25,8 @@ NODES = (1, 2)
 DLC = {0x181: 8, 0x182: 8, 0x081: 8, 0x082: 8, 0x701: 1, 0x702: 1}
 
 # ids near ours are the interesting ones: every function code of both nodes, plus any id
-_near = st.sampled_from([f + n for f in (0x000, 0x080, 0x180, 0x200, 0x280, 0x580, 0x600, 0x700)
-                         for n in (0, 1, 2, 3, 127)])
+_FUNCTIONS = (0x000, 0x080, 0x180, 0x200, 0x280, 0x580, 0x600, 0x700)
+_near = st.sampled_from([f + n for f in _FUNCTIONS for n in (0, 1, 2, 3, 127)])
 std_id = st.one_of(_near, st.integers(0, 0x7FF))
 # (id, data, extended, error frame, remote frame); mostly plain standard frames
 _rare = st.sampled_from([False] * 7 + [True])
@@ -83,10 +82,12 @@ def test_host_dispatch_counts_bad_frames_and_never_crashes(batch):
     for cid, data, ext, err, rtr in batch:
         m = _msg(cid, data, ext, err, rtr)
         kind = d._kind.get(m.arbitration_id)
-        ours = kind is not None and not (m.is_extended_id or m.is_error_frame or m.is_remote_frame)
+        ours = kind is not None and not (m.is_extended_id or m.is_error_frame
+                                         or m.is_remote_frame)
         if ours:
             ok_len = len(data) == DLC[m.arbitration_id]
-            if kind[0] == HEARTBEAT and ok_len and data[0] not in (0x00, 0x04, 0x05, 0x7F):
+            if kind[0] == HEARTBEAT and ok_len \
+                    and data[0] not in (0x00, 0x04, 0x05, 0x7F):
                 ok_len = False  # an unknown NMT state is malformed too
             if not ok_len:
                 expect_bad += 1
@@ -116,27 +117,30 @@ def test_host_sample_window_ends_on_time_whatever_arrives(batch):
 
 def test_dispatch_kinds_are_ours():
     d = Drives(_StubBus([]), NODES)
-    assert {k: v[0] for k, v in d._kind.items()} == {0x181: TPDO, 0x182: TPDO, 0x081: EMCY,
-                                                     0x082: EMCY, 0x701: HEARTBEAT,
-                                                     0x702: HEARTBEAT}
+    assert {k: v[0] for k, v in d._kind.items()} == {
+        0x181: TPDO, 0x182: TPDO, 0x081: EMCY, 0x082: EMCY, 0x701: HEARTBEAT,
+        0x702: HEARTBEAT}
 
 
-# ---------------------------------------------------------------------------- the simulated drives
+# ----------------------------------------------------------------- the simulated drives
 
 class _Rig:
-    """A lockstep simulated stage on an in-process hub, and a member that injects frames."""
+    """A lockstep simulated stage on an in-process hub, and a member that injects
+    frames."""
 
     def __init__(self):
-        from firmware_sim.bus import Hub, Reactor
         from firmware_sim.config import from_dict
+        from firmware_sim.hub import Hub
+        from firmware_sim.reactor import Reactor
         from firmware_sim.stage import SimulatedStage
 
         self.reactor = Reactor()
-        self.hub = Hub(self.reactor, port=None)
-        self.stage = SimulatedStage(from_dict({"clock": {"mode": "lockstep"}}), self.reactor,
-                                    self.hub)
+        self.hub = Hub(self.reactor)
+        self.stage = SimulatedStage(from_dict({"clock": {"mode": "lockstep"}}),
+                                    self.reactor, self.hub)
         self.rx = []
-        self.me = self.hub.attach("fuzzer", lambda f: self.rx.append((f.can_id, bytes(f.data))))
+        self.me = self.hub.attach(
+            "fuzzer", lambda f: self.rx.append((f.can_id, bytes(f.data))))
         self.stage.start()
 
     def close(self):
@@ -145,8 +149,9 @@ class _Rig:
         self.reactor.close()
 
 
-_drive_frames = st.lists(st.tuples(std_id, st.binary(min_size=0, max_size=8), st.booleans()),
-                         min_size=1, max_size=80)
+_drive_frames = st.lists(
+    st.tuples(std_id, st.binary(min_size=0, max_size=8), st.booleans()),
+    min_size=1, max_size=80)
 
 
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -154,7 +159,8 @@ _drive_frames = st.lists(st.tuples(std_id, st.binary(min_size=0, max_size=8), st
 def test_simulated_drives_survive_any_frames_in_process(enabled_first, batch):
     rig = _Rig()
     try:
-        if enabled_first:  # the drives enabled and driven at 2 V, then the random frames
+        # the drives enabled and driven at 2 V, then the random frames
+        if enabled_first:
             rig.me.send(0x000, bytes((0x01, 0)))
             for i, cw in enumerate((0x06, 0x07, 0x0F, 0x0F)):
                 rig.me.send(0x080, bytes((i + 1,)))
@@ -171,8 +177,8 @@ def test_simulated_drives_survive_any_frames_in_process(enabled_first, batch):
                         bad[n] += 1
         assert rig.hub.n_delivery_errors == 0 and rig.reactor.loop_errors == 0
         for node in rig.stage.nodes:
-            # at least the wrong-length frames of its own ids were counted as malformed (a
-            # SYNC with a counter outside 1..240 counts too)
+            # at least the wrong-length frames of its own ids were counted as malformed
+            # (a SYNC with a counter outside 1..240 counts too)
             assert node.counters["malformed"] >= bad[node.node_id]
             assert -10.0 <= node.output_v <= 10.0
             if node.state.name != "OPERATION_ENABLED":
@@ -187,20 +193,21 @@ def test_simulated_drives_survive_any_frames_in_process(enabled_first, batch):
 @pytest.mark.usefixtures("no_leftover_processes")
 def test_simulator_over_the_bus_survives_random_frames_and_garbage():
     sim = SimServer("--lockstep")
-    bus = can.Bus(interface="socketcand", host="127.0.0.1", port=sim.port, channel="vcan0",
-                  tcp_tune=True)
+    bus = can.Bus(interface="socketcand", host="127.0.0.1", port=sim.port,
+                  channel="vcan0", tcp_tune=True)
     raw = socket.create_connection(("127.0.0.1", sim.port))
     try:
         time.sleep(0.05)
         sent = {"n": 0}
 
         @settings(max_examples=40, deadline=None, database=None)
-        @given(st.lists(st.tuples(std_id, st.binary(min_size=0, max_size=8), st.booleans()),
-                        min_size=1, max_size=40))
+        @given(st.lists(
+            st.tuples(std_id, st.binary(min_size=0, max_size=8), st.booleans()),
+            min_size=1, max_size=40))
         def throw(batch):
             for cid, data, ext in batch:
-                bus.send(can.Message(arbitration_id=cid | (0x10000 if ext else 0), data=data,
-                                     is_extended_id=ext))
+                bus.send(can.Message(arbitration_id=cid | (0x10000 if ext else 0),
+                                     data=data, is_extended_id=ext))
                 sent["n"] += 1
 
         throw()
