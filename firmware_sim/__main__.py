@@ -2,7 +2,9 @@
 
 Starts the bus (the userspace socketcand hub, or a kernel SocketCAN interface) and the
 two drive nodes, prints one line with the python-can settings that reach them, and runs
-until SIGINT/SIGTERM. On exit it prints one ``firmware_sim stats: {json}`` line.
+until SIGINT/SIGTERM. On exit it prints one ``firmware_sim stats: {json}`` line. With
+``--unixcan PATH`` the hub is also served on a Unix socket in binary records (pumhil's
+python-can interface ``unixcan``), and the ready line ends in ``unixcan=PATH``.
 
 Exit codes: 0 clean stop, 2 bad configuration / port in use / interface unavailable.
 """
@@ -51,6 +53,10 @@ def _parser() -> argparse.ArgumentParser:
                    help="hub listen address (loopback only; default 127.0.0.1)")
     p.add_argument("--port", type=int,
                    help="hub TCP port (default 29536; 0 = any free port)")
+    p.add_argument("--unixcan", metavar="PATH",
+                   help="also serve the bus on this Unix socket in binary records (@NAME: "
+                        "an abstract socket, no file), next to socketcand: python-can's "
+                        "interface unixcan (pumhil/ops/unixcan.py) reaches it; hub only")
     p.add_argument("--channel", help="channel name (default vcan0)")
     p.add_argument("--bitrate", type=int, help="nominal bit rate of the timing model")
     p.add_argument("--lockstep", action="store_true",
@@ -104,15 +110,16 @@ def _interface(cfg: SimConfig, args: argparse.Namespace) -> str:
     if cfg.bus.interface != "auto":
         return cfg.bus.interface
     # An explicit hub address means the hub; otherwise the kernel bus if there is one.
-    if args.port is not None or args.host is not None:
+    if args.port is not None or args.host is not None or args.unixcan is not None:
         return "hub"
     return "socketcan" if socketcan_available(cfg.bus.channel)[0] else "hub"
 
 
-def _open_bus(cfg: SimConfig, interface: str,
-              reactor: Reactor) -> tuple[Hub, SocketcandServer | None, str]:
-    """The hub with its way out (socketcand server or kernel link), and the ready line.
-    Raises BusError (nothing left open)."""
+def _open_bus(cfg: SimConfig, interface: str, reactor: Reactor,
+              unixcan: str | None = None) -> tuple[Hub, list[Any], str]:
+    """The hub with its ways out (socketcand server and, with ``unixcan``, the unixcan
+    server next to it; or the kernel link), the servers whose clients fault injection
+    may disconnect, and the ready line. Raises BusError (nothing left open)."""
     b = cfg.bus
     hub = Hub(reactor, channel=b.channel, timing=BusTiming(b.bitrate, b.fd,
                                                            b.data_bitrate))
@@ -120,10 +127,19 @@ def _open_bus(cfg: SimConfig, interface: str,
         if interface == "hub":
             server = SocketcandServer(hub, host=b.host, port=b.port,
                                       max_clients=b.max_clients)
-            return hub, server, (f"python-can: interface=socketcand host={b.host} "
-                                 f"port={server.port} channel={b.channel}")
+            servers: list[Any] = [server]
+            ready = (f"python-can: interface=socketcand host={b.host} "
+                     f"port={server.port} channel={b.channel}")
+            if unixcan is not None:
+                from .unixcan import UnixCanServer
+
+                servers.append(UnixCanServer(hub, unixcan, max_clients=b.max_clients))
+                ready += f" unixcan={unixcan}"
+            return hub, servers, ready
+        if unixcan is not None:
+            raise BusError("--unixcan serves the userspace hub: it needs --interface hub")
         SocketCanLink(hub, b.channel)
-        return hub, None, f"python-can: interface=socketcan channel={b.channel}"
+        return hub, [], f"python-can: interface=socketcan channel={b.channel}"
     except BusError:
         hub.close()
         raise
@@ -159,7 +175,8 @@ def main(argv: list[str] | None = None) -> int:
 
     reactor = Reactor()
     try:
-        hub, server, ready = _open_bus(cfg, _interface(cfg, args), reactor)
+        hub, servers, ready = _open_bus(cfg, _interface(cfg, args), reactor,
+                                        args.unixcan)
     except BusError as exc:
         reactor.close()
         return _fail(str(exc))
@@ -168,7 +185,7 @@ def main(argv: list[str] | None = None) -> int:
     if faults:
         from .faults import FaultInjector
 
-        injector = FaultInjector(faults, hub=hub, stage=stage, server=server,
+        injector = FaultInjector(faults, hub=hub, stage=stage, server=servers,
                                  seed=cfg.seed).install()
     install_signal_handlers(reactor)
     stage.start()

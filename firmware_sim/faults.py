@@ -30,11 +30,11 @@ others (seeded by the simulator's seed).
 ``drive_fault``       the axis' drive faults with EMCY ``code=`` (default 0x5000
                       hardware fault), ``detail=``, ``persistent=true``: re-faults after
                       every fault reset
-``disconnect``        the userspace bus closes the TCP connection of the client that
-                      sent the SYNC (``who=host``, the default: the host's bus is gone,
+``disconnect``        the userspace bus closes the connection (socketcand or unixcan)
+                      of the client that sent the SYNC (``who=host``, the default: the host's bus is gone,
                       other clients such as a trace logger stay) or of every client
                       (``who=all``)
-``bus_off``           the bus refuses frames: from the TCP clients (``who=host``, the
+``bus_off``           the bus refuses frames: from the clients (``who=host``, the
                       default: the host's frames are lost, the drives still talk) or
                       from everyone (``who=all``), for ``for=S`` (default: to the end)
 ====================  ==================================================================
@@ -69,6 +69,7 @@ from typing import Any
 
 from .hub import Frame
 from .socketcand import Client
+from .unixcan import UnixClient
 
 __all__ = ["FaultSpec", "FaultSpecError", "FaultInjector", "KINDS", "parse_cli",
            "parse_spec", "parse_specs", "load_faults_file"]
@@ -335,15 +336,19 @@ class _State:
 class FaultInjector:
     """Applies the specs to one simulated stage on one hub. :meth:`install` hooks it in.
 
-    ``server``: the hub's socketcand server, whose TCP clients ``disconnect`` closes
-    (None: there are no TCP clients, e.g. on a kernel CAN channel)."""
+    ``server``: the hub's socketcand server, whose TCP clients ``disconnect`` closes, or a
+    list of servers (the socketcand and the unixcan server: a host on either is a client;
+    None or empty: there are no clients, e.g. on a kernel CAN channel)."""
 
     def __init__(self, specs: tuple[FaultSpec, ...] | list[FaultSpec], *, hub: Any,
                  stage: Any, server: Any = None, seed: int = 0, log: Any = sys.stderr):
         self.specs = tuple(specs)
         self.hub = hub
         self.stage = stage
-        self.server = server
+        self.servers: tuple[Any, ...] = (
+            () if server is None else tuple(server) if isinstance(server, (list, tuple))
+            else (server,))
+        self.server = self.servers[0] if self.servers else None
         self.lockstep = bool(stage.lockstep)
         self.period_s = stage.period_us * 1e-6
         self.rng = random.Random(seed ^ 0x5EED)
@@ -584,8 +589,8 @@ class FaultInjector:
                 self._event(st, "injected", counts=st.value, mm=s.mm)
             elif s.kind == "disconnect":
                 only = src if s.who == "host" and _is_client(src) else None
-                n = 0 if self.server is None else self.server.disconnect_clients(
-                    "fault injection: disconnect", only)
+                n = sum(srv.disconnect_clients("fault injection: disconnect", only)
+                        for srv in self.servers)
                 self._event(st, "injected", clients=n, who=s.who)
                 consumed = True
         # a window that began at this SYNC may refuse the SYNC itself
@@ -620,5 +625,6 @@ class FaultInjector:
 
 
 def _is_client(src: Any) -> bool:
-    """Whether ``src`` is a TCP client (the host), not a drive or the kernel link."""
-    return isinstance(src, Client)
+    """Whether ``src`` is a client of the bus's servers (the host: socketcand over TCP or
+    unixcan), not a drive or the kernel link."""
+    return isinstance(src, (Client, UnixClient))

@@ -1,0 +1,352 @@
+"""A python-can interface to the simulator's bus over a Unix stream socket, in binary records.
+
+python-can's socketcand client formats every frame it sends as text, logs it and sets a socket
+option, and parses text on the way back: some 17 µs a frame, more than a control cycle's
+arithmetic. This interface speaks the simulator's second server (firmware_sim/unixcan.py, served
+on the same bus as its socketcand server: frames cross between both kinds of client), and costs
+what a kernel CAN socket costs: ``send`` is one ``struct.pack`` and one ``send``; the receive
+path parses fixed-size records out of a buffer, with no text::
+
+    can.Bus(interface="unixcan", channel="vcan0", path="/tmp/sim/bus.sock")  # or path="@name"
+
+``path``: the socket's file, or ``@name`` for Linux's abstract namespace (no file at all; what
+``pumhil run --sim`` uses). The interface is registered as a ``can.interface`` entry point in
+pyproject.toml (``pumhil run`` opens it by name, as any python-can interface).
+
+The wire format, both ways: 16-byte records laid out as SocketCAN's ``struct can_frame``,
+little-endian: ``u32 can_id`` (with the ``CAN_EFF_FLAG``/``CAN_RTR_FLAG``/``CAN_ERR_FLAG`` bits),
+``u8 dlc``, three pad bytes, eight data bytes. The stream carries records back to back; a read
+may end inside one (the rest comes with the next read). No time stamps on the wire: the
+receiver stamps a frame when it reads it (``time.time()``, as python-can's SocketCAN backend).
+Records with ``CAN_ERR_FLAG`` are the server's control records, never frames: the first one on
+a connection is the server's hello (data ``b"unixcan\\x01"``: protocol version 1), which tells
+the client it is a member of the bus - every frame put on it from then on reaches it; a server
+already serving its maximum of clients sends a refusal (``b"toomany\\x00"``) and closes.
+
+Semantics as on SocketCAN: every frame the others put on the bus, never one's own; a send into
+a full socket buffer (the simulator stalled and has stopped reading) fails at once with
+``CanOperationError`` ``ENOBUFS``, as a full transmit queue does on SocketCAN (with a
+``timeout`` it waits that long for room, then ``CanTimeoutError``); the simulator gone (EOF, a
+reset) is a ``CanOperationError`` from ``recv`` and ``send``.
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+import select
+import socket
+import struct
+import time
+from typing import Any
+
+import can
+
+__all__ = ["INTERFACE", "RECORD_SIZE", "HELLO", "REFUSED", "UnixCanBus", "encode", "decode",
+           "socket_address", "register"]
+
+INTERFACE = "unixcan"
+
+#: One frame on the wire: SocketCAN's struct can_frame (can_id, dlc, 3 pad, data[8]).
+RECORD = struct.Struct("<IB3x8s")
+RECORD_SIZE = RECORD.size  # 16
+CAN_EFF_FLAG = 0x80000000
+CAN_RTR_FLAG = 0x40000000
+CAN_ERR_FLAG = 0x20000000
+CAN_EFF_MASK = 0x1FFFFFFF
+CAN_SFF_MASK = 0x000007FF
+#: The server's control records (CAN_ERR_FLAG set): its hello, and a refusal before it closes.
+HELLO = b"unixcan\x01"
+REFUSED = b"toomany\x00"
+
+#: How long the constructor waits for the server's hello.
+CONNECT_TIMEOUT_S = 5.0
+#: The receive buffer: this many bytes per read at most (4096 records).
+_READ_BYTES = 1 << 16
+
+_pack = RECORD.pack
+_unpack_from = RECORD.unpack_from
+_time = time.time
+_select = select.select
+
+
+def encode(can_id: int, data: bytes | bytearray, extended: bool = False) -> bytes:
+    """One frame as a record."""
+    return _pack(can_id | CAN_EFF_FLAG if extended else can_id, len(data), bytes(data))
+
+
+def decode(record: bytes | bytearray | memoryview) -> tuple[int, bytes, bool, int]:
+    """``(can_id, data, extended, flags)`` of one record (``flags``: the RTR/ERR bits)."""
+    raw, dlc, data = _unpack_from(record, 0)
+    ext = bool(raw & CAN_EFF_FLAG)
+    return (raw & (CAN_EFF_MASK if ext else CAN_SFF_MASK), data[:min(dlc, 8)], ext,
+            raw & (CAN_RTR_FLAG | CAN_ERR_FLAG))
+
+
+def socket_address(path: str) -> str | bytes:
+    """The ``AF_UNIX`` address of ``path``: ``@name`` is Linux's abstract namespace."""
+    if path.startswith("@"):
+        return b"\0" + path[1:].encode()
+    return path
+
+
+class UnixCanBus(can.BusABC):
+    """``interface="unixcan"``: a member of the simulator's bus over its Unix socket.
+
+    ``path``: the server's socket (``@name``: abstract). ``channel``: shown in
+    :attr:`channel_info` and on received messages (the server has one bus: any name reaches
+    it)."""
+
+    def __init__(self, channel: Any = None, path: str | None = None, *,
+                 connect_timeout_s: float = CONNECT_TIMEOUT_S, can_filters: Any = None,
+                 **kwargs: Any):
+        if not path:
+            raise can.CanInitializationError("unixcan needs path= (the simulator's socket, "
+                                             "printed in its ready line as unixcan=...)")
+        self.path = str(path)
+        self.channel = channel
+        self.channel_info = f"unixcan {self.path}" + (f" ({channel})" if channel else "")
+        self._buf = bytearray(_READ_BYTES + RECORD_SIZE)
+        self._view = memoryview(self._buf)
+        self._pos = 0          # the next record's first byte in _buf
+        self._end = 0          # one past the last byte read
+        self._t_read = 0.0     # when the bytes in _buf were read
+        self._eof = False
+        self._closed = False
+        #: control records after the hello (none expected; counted)
+        self.control_records = 0
+        self._sock = self._connect(connect_timeout_s)
+        self._fd = self._sock.fileno()
+        self._recv_into = self._sock.recv_into
+        self._send = self._sock.send
+        super().__init__(channel=channel, can_filters=can_filters, **kwargs)
+
+    # ------------------------------------------------------------------ connection
+    def _connect(self, timeout_s: float) -> socket.socket:
+        s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        try:
+            s.settimeout(timeout_s)
+            try:
+                s.connect(socket_address(self.path))
+            except OSError as exc:
+                raise can.CanInitializationError(
+                    f"unixcan: cannot connect to {self.path}: {exc.strerror or exc} (is the "
+                    f"simulator running with --unixcan {self.path}?)", exc.errno) from None
+            hello = b""
+            end = time.monotonic() + timeout_s
+            while len(hello) < RECORD_SIZE:
+                left = end - time.monotonic()
+                if left <= 0:
+                    raise can.CanInitializationError(f"unixcan: no hello from {self.path} "
+                                                     f"within {timeout_s:g} s")
+                s.settimeout(left)
+                try:
+                    chunk = s.recv(RECORD_SIZE - len(hello))
+                except TimeoutError:
+                    continue
+                except OSError as exc:
+                    raise can.CanInitializationError(f"unixcan: {self.path}: "
+                                                     f"{exc.strerror or exc}") from None
+                if not chunk:
+                    raise can.CanInitializationError(f"unixcan: {self.path} closed the "
+                                                     f"connection before its hello")
+                hello += chunk
+            raw, _, data = _unpack_from(hello, 0)
+            if raw & CAN_ERR_FLAG and data == REFUSED:
+                raise can.CanInitializationError(f"unixcan: {self.path} refused the client: "
+                                                 f"it serves its maximum of clients "
+                                                 f"(bus.max_clients)")
+            if not raw & CAN_ERR_FLAG or data[:7] != HELLO[:7]:
+                raise can.CanInitializationError(f"unixcan: {self.path} is not a unixcan "
+                                                 f"server (no hello)")
+            if data != HELLO:
+                raise can.CanInitializationError(f"unixcan: {self.path} speaks protocol "
+                                                 f"version {data[7]}, this client {HELLO[7]}")
+            s.setblocking(False)
+        except BaseException:
+            s.close()
+            raise
+        return s
+
+    def fileno(self) -> int:
+        """The socket: readable when a frame has arrived. A frame read ahead by a blocking
+        ``recv`` sits in this object's buffer, not the socket's; ``recv(0)`` on an empty
+        buffer reads one record at a time, so an event loop that waits on this descriptor
+        and then calls ``recv(0)`` once per wake-up (can.Notifier with asyncio) misses
+        nothing."""
+        return self._fd
+
+    # ------------------------------------------------------------------ send
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if msg.is_fd:
+            raise can.CanOperationError("unixcan carries classic CAN frames only (no CAN FD)")
+        cid = msg.arbitration_id
+        if msg.is_extended_id:
+            cid |= CAN_EFF_FLAG
+        if msg.is_remote_frame:
+            cid |= CAN_RTR_FLAG
+        if msg.is_error_frame:
+            cid |= CAN_ERR_FLAG
+        data = msg.data
+        try:
+            rec = _pack(cid, msg.dlc, data)
+        except struct.error as exc:
+            raise can.CanOperationError(f"unixcan: cannot send {msg}: {exc}") from None
+        try:
+            n = self._send(rec)
+        except BlockingIOError:
+            n = self._send_blocked(rec, timeout)
+        except OSError as exc:
+            raise self._lost("transmit", exc) from None
+        if n != RECORD_SIZE:
+            self._send_rest(rec, n)
+
+    def _send_blocked(self, rec: bytes, timeout: float | None) -> int:
+        """The socket buffer is full (the simulator stalled): ENOBUFS at once, as SocketCAN's
+        full transmit queue; with a timeout, wait that long for room first."""
+        if timeout is not None and timeout > 0:
+            deadline = time.monotonic() + timeout
+            while (left := deadline - time.monotonic()) > 0:
+                _select((), (self._fd,), (), left)
+                try:
+                    return self._send(rec)
+                except BlockingIOError:
+                    continue
+                except OSError as exc:
+                    raise self._lost("transmit", exc) from None
+            raise can.CanTimeoutError("unixcan: the simulator's socket buffer stayed full "
+                                      f"for {timeout:g} s")
+        raise can.CanOperationError(f"Failed to transmit: {os.strerror(errno.ENOBUFS)} "
+                                    f"(the simulator is not reading)", errno.ENOBUFS)
+
+    def _send_rest(self, rec: bytes, n: int) -> None:
+        """A record the socket took in part: the stream must stay aligned, so the rest goes
+        out whatever it takes (up to a second)."""
+        view = memoryview(rec)[n:]
+        deadline = time.monotonic() + 1.0
+        while view:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise can.CanOperationError("unixcan: a record half sent and the simulator "
+                                            "not reading: the connection is unusable")
+            _select((), (self._fd,), (), left)
+            try:
+                view = view[self._send(view):]
+            except BlockingIOError:
+                continue
+            except OSError as exc:
+                raise self._lost("transmit", exc) from None
+
+    def _lost(self, what: str, exc: OSError) -> can.CanOperationError:
+        return can.CanOperationError(f"Failed to {what}: unixcan {self.path}: "
+                                     f"{exc.strerror or exc}", exc.errno)
+
+    # ------------------------------------------------------------------ receive
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        """A buffered frame without python-can's generic receive loop when no filters are
+        set (the 1 kHz loop's case); anything else through it."""
+        if self._filters is None and self._end - self._pos >= RECORD_SIZE:
+            msg = self._parse()
+            if msg is not None:
+                return msg
+        return super().recv(timeout)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        while True:
+            if self._end - self._pos >= RECORD_SIZE:
+                msg = self._parse()
+                if msg is not None:
+                    return msg, False
+                continue
+            if not self._fill(timeout):
+                return None, False
+
+    def _parse(self) -> can.Message | None:
+        """The record at the buffer's head as a message (None: a control record)."""
+        pos = self._pos
+        raw, dlc, data = _unpack_from(self._buf, pos)
+        self._pos = pos + RECORD_SIZE
+        if raw & CAN_ERR_FLAG:
+            self.control_records += 1
+            return None
+        if raw & CAN_EFF_FLAG:
+            ext = True
+            cid = raw & CAN_EFF_MASK
+        else:
+            ext = False
+            cid = raw & CAN_SFF_MASK
+        if dlc > 8:
+            dlc = 8
+        return can.Message(timestamp=self._t_read, arbitration_id=cid, is_extended_id=ext,
+                           is_remote_frame=bool(raw & CAN_RTR_FLAG), dlc=dlc,
+                           data=data[:dlc], channel=self.channel, is_rx=True, check=False)
+
+    def _fill(self, timeout: float | None) -> bool:
+        """Read what has arrived into the buffer, waiting up to ``timeout`` (None: for
+        ever); False if nothing came. Raises at the end of the stream."""
+        if self._eof or self._closed:
+            raise can.CanOperationError("Failed to receive: unixcan "
+                                        f"{self.path}: the simulator closed the connection",
+                                        errno.ECONNRESET)
+        # what is left of a record read in part goes to the front
+        pos, end = self._pos, self._end
+        buf = self._buf
+        if pos:
+            rest = end - pos
+            if rest:
+                buf[:rest] = buf[pos:end]
+            self._pos, self._end = 0, rest
+            end = rest
+        if timeout is None or timeout > 0:
+            if not _select((self._fd,), (), (), timeout)[0]:
+                return False
+            want = _READ_BYTES
+        else:
+            # recv(0) with nothing buffered: one record per call, so the descriptor stays
+            # readable while frames are waiting (see fileno)
+            want = RECORD_SIZE - end
+        try:
+            n = self._recv_into(self._view[end:end + want])
+        except (BlockingIOError, InterruptedError):
+            return False
+        except OSError as exc:
+            self._eof = True
+            raise self._lost("receive", exc) from None
+        if not n:  # the end of the stream (a record cut short with it is lost with it)
+            self._eof = True
+            raise can.CanOperationError("Failed to receive: unixcan "
+                                        f"{self.path}: the simulator closed the connection",
+                                        errno.ECONNRESET)
+        self._end = end + n
+        self._t_read = _time()
+        return True
+
+    # ------------------------------------------------------------------ teardown
+    def shutdown(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            super().shutdown()
+        finally:
+            try:
+                self._sock.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
+            self._sock.close()
+
+
+def register() -> None:
+    """Make ``interface="unixcan"`` known to python-can even without the entry point (an
+    editable install made before it was added). Idempotent."""
+    import can.interfaces as ifaces
+
+    if INTERFACE in ifaces.BACKENDS:
+        return
+    ifaces.BACKENDS[INTERFACE] = ("pumhil.ops.unixcan", "UnixCanBus")
+    ifaces.VALID_INTERFACES = frozenset(sorted(ifaces.BACKENDS))
+    can.VALID_INTERFACES = ifaces.VALID_INTERFACES
+    import can.util as util
+
+    if hasattr(util, "VALID_INTERFACES"):
+        util.VALID_INTERFACES = ifaces.VALID_INTERFACES
