@@ -152,14 +152,25 @@ def all_tables(doc: dict) -> list[Table]:
     return [t for t in out if t is not None]
 
 
+#: The experiments the paper's tables show (Tables 1 to 4, section 5.1), by name.
+PAPER_EXPERIMENTS = frozenset(
+    [f"circle-{f}hz" for f in ("1", "5", "10")] + [f"triangle-{f}hz" for f in ("1", "2")]
+    + [f"robustness-{f}hz" for f in ("1", "5", "10")] + ["specified-motion", "coupling"])
+
+
 def others_table(doc: dict) -> Table | None:
-    """Every controller the paper's tables do not show (a plugin, ``pumhil compare
-    --controller NAME``), per experiment: ours only, the paper has no number for them."""
+    """What the paper's tables do not show: every controller of an experiment outside them
+    (``pumhil compare -e configs/examples/csv-path.yaml``), and in the paper's experiments the
+    controllers it did not run (a plugin, ``pumhil compare --controller NAME``). Ours only: the
+    paper has no number for them."""
     paper = set(CTRLS) | {COUPLING_VARIANT}
-    rows = [(name, c, m) for name, per in doc.items() for c, m in per.items() if c not in paper]
+    rows = [(name, c, m) for name, per in doc.items() for c, m in per.items()
+            if name not in PAPER_EXPERIMENTS or c not in paper]
     if not rows:
         return None
-    t = Table(title="Other controllers: ours, µm (eq (33))", show_lines=True)
+    title = ("Other experiments and controllers" if any(n not in PAPER_EXPERIMENTS for n, _, _ in rows)
+             else "Other controllers")
+    t = Table(title=f"{title}: ours, µm (eq (33); the paper has no numbers for these)", show_lines=True)
     for h in ("experiment", "controller", "X μe", "X Me", "Y μe", "Y Me", "Ae"):
         t.add_column(h, justify="left" if h in ("experiment", "controller") else "right")
     for name, c, m in rows:
@@ -168,35 +179,86 @@ def others_table(doc: dict) -> Table | None:
     return t
 
 
-def ranking_findings(doc: dict) -> list[str]:
-    """Where our ranking ASMC < SMC-ESO < PID (RMS, per reported axis) differs from the paper's."""
-    notes = []
+#: The ranking the paper reports, best first (lower error is better).
+RANKING = ("asmc", "smc_eso", "pid")
+_METRIC_LABEL = {"rms_um": "μe", "max_um": "Me"}
+
+
+def _ranked_axes(d: dict) -> tuple[str, ...]:
+    """The axes the tables show for one experiment: those the paper gives numbers for (Tables
+    2 and 3: X alone), both for an experiment without the paper's numbers."""
+    papers = [d[c].get("paper") for c in RANKING]
+    if all(p is None for p in papers):
+        return ("x", "y")
+    return tuple(ax for ax in ("x", "y")
+                 if all(_get(p, ax, "rms_um") is not None for p in papers))
+
+
+def _order(cells: dict[str, float | None]) -> str:
+    """``SMC-ESO 1.05 < ASMC 1.71 < PID 14.08`` (ascending; ``—`` for a missing number)."""
+    known = sorted((v, c) for c, v in cells.items() if v is not None)
+    text = " < ".join(f"{label(c)} {v:.2f}" for v, c in known)
+    return text + "".join(f", {label(c)} —" for c, v in cells.items() if v is None)
+
+
+def _holds(cells: dict[str, float | None]) -> bool:
+    vals = [cells[c] for c in RANKING]
+    known = [v for v in vals if v is not None]
+    return len(known) == len(vals) and all(a < b for a, b in zip(known, known[1:]))
+
+
+def ranking(doc: dict) -> tuple[int, list[str]]:
+    """Our ranking ASMC < SMC-ESO < PID, computed from our numbers per experiment, axis and
+    metric (μe and Me, on the axes the tables show): ``(cases checked, the cases where it does
+    not hold)``, each of those with our order and, where the paper has the numbers, its."""
+    n, notes = 0, []
     for name, d in doc.items():
-        if not all(c in d for c in CTRLS):
+        if not all(c in d for c in RANKING):
             continue
-        for ax in ("x", "y"):
-            # Only the axes the paper reports: Tables 2 and 3 give X alone.
-            if any(_get(d[c].get("paper"), ax, "rms_um") is None for c in CTRLS):
-                continue
-            vals = [_get(d[c], ax, "rms_um") for c in CTRLS]
-            pid, smc, asmc = vals
-            if not (asmc < smc < pid):
-                notes.append(f"{name} {ax.upper()}: RMS PID {pid:.2f}, SMC-ESO {smc:.2f}, ASMC {asmc:.2f} µm "
-                             f"— not ASMC < SMC-ESO < PID")
-    return notes
+        for ax in _ranked_axes(d):
+            for key in ("rms_um", "max_um"):
+                ours = {c: _get(d[c], ax, key) for c in RANKING}
+                if all(v is None for v in ours.values()):
+                    continue
+                n += 1
+                if _holds(ours):
+                    continue
+                line = f"{name} {ax.upper()} {_METRIC_LABEL[key]}: {_order(ours)} µm"
+                theirs = {c: _get(d[c].get("paper"), ax, key) for c in RANKING}
+                if all(v is not None for v in theirs.values()):
+                    line += f" (paper: {_order(theirs)})"
+                notes.append(line)
+    return n, notes
+
+
+def ranking_findings(doc: dict) -> list[str]:
+    """Where our numbers break the ranking ASMC < SMC-ESO < PID (see :func:`ranking`)."""
+    return ranking(doc)[1]
+
+
+def ranking_text(doc: dict) -> list[str]:
+    """The ranking's verdict as printed under the tables (plain text; empty when no experiment
+    ran all three of the paper's controllers)."""
+    n, notes = ranking(doc)
+    if not n:
+        return []
+    if not notes:
+        return [f"Ranking ASMC < SMC-ESO < PID holds in every experiment, axis and metric above "
+                f"(μe and Me, {n} cases)."]
+    return ([f"Ranking ASMC < SMC-ESO < PID holds in {n - len(notes)} of {n} cases (experiment, "
+             f"axis, μe/Me); not in:"] + [f"  {line}" for line in notes])
 
 
 def print_tables(doc: dict, console: Console | None = None) -> None:
     console = console or Console()
     for t in all_tables(doc):
         console.print(t)
-    notes = ranking_findings(doc)
-    if notes:
-        console.print("[yellow]Ranking differs from the paper's:[/]")
-        for n in notes:
-            console.print(f"  {n}")
-    elif any(all(c in d for c in CTRLS) for d in doc.values()):
-        console.print("Ranking ASMC < SMC-ESO < PID in RMS error holds in every experiment.")
+    lines = ranking_text(doc)
+    if lines:
+        colour = "yellow" if len(lines) > 1 else "green"
+        console.print(f"[{colour}]{lines[0]}[/]", highlight=False)
+        for line in lines[1:]:
+            console.print(line, highlight=False, markup=False)
 
 
 def _ratio_cell(ours, paper) -> str:
