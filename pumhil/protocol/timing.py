@@ -33,7 +33,7 @@ import cmath
 import math
 import sys
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from . import definitions as d
 from .cobid import cob_id
@@ -46,7 +46,7 @@ if TYPE_CHECKING:  # numpy is imported where it is used: the codecs do not need 
 
 __all__ = [
     "INTERMISSION_BITS", "FD_LENGTHS", "FrameBits", "frame_bits", "frame_time_s",
-    "FrameTiming", "Budget", "cycle_budget", "render_markdown", "loop_phase_margin_deg",
+    "FrameTiming", "Budget", "cycle_budget", "lockstep_latency_s", "render_markdown", "loop_phase_margin_deg",
     "loop_delay_margin_s", "loop_spectral_radius", "main",
 ]
 
@@ -232,6 +232,18 @@ def cycle_budget(bitrate: float = d.BITRATE_BPS, n_axes: int = 2,
         blocking_s=blocking, latency_worst_s=tuple(lat + blocking for lat in latency),
         schedule_s=cycle_time + host_time_s + blocking,
     )
+
+
+def lockstep_latency_s(stage: Any) -> tuple[float, float]:
+    """Sample-to-actuation latency per axis (x, y) of a lockstep run over the bus: the bus
+    time of the cycle's frames (both TPDOs, then the RPDOs up to the axis') plus the configured
+    host time. ``stage`` is a ``pumhil.config.StageConfig`` (its ``bus.bitrate``, default
+    1 Mbit/s, ``loop.host_time_s`` and ``loop.period_s``; not imported: the protocol imports no
+    other layer). The one model of ``pumhil run --sim --lockstep`` (re-exported by
+    ``pumhil.ops.run``) and of ``pumhil compare --bus-model`` (``offline.compare.BusLockstep``)."""
+    bitrate = float(stage.bus.bitrate or d.BITRATE_BPS)
+    b = cycle_budget(bitrate, 2, float(stage.loop.host_time_s), period_s=float(stage.loop.period_s))
+    return b.latency_s[0], b.latency_s[1]
 
 
 # ------------------------------------------------------------------------------------------

@@ -14,6 +14,7 @@ from typing import Any
 from pumhil.config import Experiment, StageConfig, load_experiment, load_stage
 from pumhil.config.schema import ConfigError
 from pumhil.ops.run.signals import os_error_text
+from pumhil.protocol.timing import lockstep_latency_s  # re-exported: offline uses it too
 
 __all__ = ["RunPlan", "prepare", "resolve_bus_kwargs", "lockstep_latency_s", "claim_run_folder",
            "bus_source", "sim_fault_args", "probe_bus"]
@@ -40,16 +41,6 @@ class RunPlan:
     #: --sim --sim-bus socketcan: the kernel CAN channel of the simulated drives (None: the
     #: userspace hub)
     sim_channel: str | None = None
-
-
-def lockstep_latency_s(stage: StageConfig) -> tuple[float, float]:
-    """Sample-to-actuation latency per axis of a lockstep run: the bus time of the cycle's
-    frames (both TPDOs, then the RPDOs up to the axis') plus the configured host time."""
-    from pumhil.protocol.timing import cycle_budget
-
-    bitrate = stage.bus.bitrate or 1_000_000
-    b = cycle_budget(bitrate, 2, stage.loop.host_time_s, period_s=stage.loop.period_s)
-    return b.latency_s[0], b.latency_s[1]
 
 
 # ---------------------------------------------------------------------------- validation
