@@ -12,13 +12,15 @@ One control period of length T, sample at t_k:
    t_k + T (zero-order hold).
 
 With ``L`` = 50 µs this models the paper's dSPACE rig; with the CAN protocol's latency it
-models a run over the bus.
+models a run over the bus: ``pumhil compare --latency-us X,Y`` (one latency per axis), or
+``--bus-model`` (:class:`BusLockstep`: a ``pumhil run --sim --lockstep`` cycle for cycle).
 """
 
 from __future__ import annotations
 
 import json
-from concurrent.futures import ProcessPoolExecutor
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -33,6 +35,7 @@ from pumhil.motion.metrics import windowed_metrics
 from pumhil.offline.paper import CONTROLLER_NAMES, paper_cell
 from pumhil.protocol.cia402 import STATUSWORD_BASE, State, apply_controlword
 from pumhil.protocol.codec import command_mv
+from pumhil.protocol.timing import lockstep_latency_s
 from pumhil.rt.phases import Phase
 from pumhil.rt.safety import Supervisor
 from pumhil.rt.step import ControlStep
@@ -66,7 +69,7 @@ class BusLockstep:
     * steps the plant from event to event on its own sub-step grid in integer microseconds
       (partial steps only to reach an event or a grid point), as the simulated drives do;
     * lets each axis' command act at its own latency (``latency_us``: bus time of both TPDOs
-      + host time + the RPDOs up to the axis', see ``pumhil.ops.run.lockstep_latency_s``);
+      + host time + the RPDOs up to the axis', see ``pumhil.protocol.timing.lockstep_latency_s``);
     * starts the stage where the simulator's does (the truth's initial position).
 
     With stick-slip friction the loop is chaotic: a 1e-16 difference in one sub-step flips an
@@ -75,6 +78,13 @@ class BusLockstep:
     """
 
     latency_us: tuple[int, int]
+
+    @classmethod
+    def for_stage(cls, stage: StageConfig) -> BusLockstep:
+        """The bus of ``pumhil run --sim --lockstep`` with this stage config: its bit rate and
+        host time give each axis' latency (``pumhil compare --bus-model``)."""
+        lat = lockstep_latency_s(stage)
+        return cls((round(lat[0] * 1e6), round(lat[1] * 1e6)))
 
 
 class _GridStepper:
@@ -135,7 +145,7 @@ def simulate(exp: Experiment, controller: str, stage: StageConfig, *,
     """Run one experiment with one controller on the simulated stage.
 
     ``latency_s`` is one latency for both axes, or ``(L_x, L_y)`` per axis (a run over the
-    bus: each axis' RPDO arrives at its own time, see pumhil.ops.run.lockstep_latency_s).
+    bus: each axis' RPDO arrives at its own time, see pumhil.protocol.timing.lockstep_latency_s).
     ``bus``: model a lockstep bus run exactly (:class:`BusLockstep`; overrides latency_s)."""
     if bus is not None:
         return _simulate_bus(exp, controller, stage, bus, truth=truth, seed=seed,
@@ -304,23 +314,71 @@ def _simulate_bus(exp: Experiment, controller: str, stage: StageConfig, bus: Bus
 # --------------------------------------------------------------------------- the comparison
 
 
+#: ``progress(done, total, item)``: called with 0 done before the first simulation, then once
+#: per finished one (``item``: "experiment controller"), in the order they finish.
+Progress = Callable[[int, int, str], None]
+
+
 def _job(args):
-    exp_path, controller, stage_path, overrides, latency_s = args
+    exp_path, controller, stage_path, overrides, latency_s, bus_model = args
     stage = load_stage(stage_path, overrides)
     exp = load_experiment(exp_path, stage.limits)
-    run = simulate(exp, controller, stage, latency_s=latency_s)
+    bus = BusLockstep.for_stage(stage) if bus_model else None
+    run = simulate(exp, controller, stage, latency_s=latency_s, bus=bus)
     return exp.name, controller, run.metrics, run.diverged
 
 
+def run_jobs(fn, work: list, jobs: int, progress: Progress | None, label) -> list:
+    """``[fn(w) for w in work]``, ``jobs`` processes at a time, in ``work``'s order; each
+    finished one reported to ``progress`` as ``label(w)``."""
+    n = len(work)
+    if progress is not None:
+        progress(0, n, "")
+    if jobs > 1 and n > 1:
+        with ProcessPoolExecutor(max_workers=jobs) as pool:
+            futures = {pool.submit(fn, w): w for w in work}
+            for i, fut in enumerate(as_completed(futures), 1):
+                fut.result()  # a failed job fails here, as pool.map would
+                if progress is not None:
+                    progress(i, n, label(futures[fut]))
+            return [f.result() for f in futures]
+    out = []
+    for i, w in enumerate(work, 1):
+        out.append(fn(w))
+        if progress is not None:
+            progress(i, n, label(w))
+    return out
+
+
+def check_latency(latency_s: float | tuple[float, float] | None, flag: str = "--latency-us") -> None:
+    """A latency (one, or per axis) the simulation can model: within one period, else a
+    :class:`ConfigError` (exit 2) before any simulation starts."""
+    if latency_s is None:
+        return
+    for lat in latency_s if isinstance(latency_s, tuple) else (latency_s,):
+        if not 0.0 <= lat <= PERIOD_S:
+            raise ConfigError(flag, f"{lat * 1e6:g}", f"a latency must be within one control period, "
+                              f"0 to {PERIOD_S * 1e6:g} µs")
+
+
 def compare(experiments: list[str] | None = None, stage_path: str | None = None,
-            overrides: list[str] | None = None, latency_s: float | None = None, jobs: int = 2,
-            controllers: list[str] | None = None) -> dict:
+            overrides: list[str] | None = None, latency_s: float | tuple[float, float] | None = None,
+            jobs: int = 2, controllers: list[str] | None = None, *, bus_model: bool = False,
+            progress: Progress | None = None) -> dict:
     """Every experiment with every controller (the paper's, or ``controllers``: any registered
     name, plug-ins too). Returns ``{experiment: {controller: metrics}}``.
 
-    Controllers, the truth and the experiments (limits included) are validated before any
-    simulation starts.
+    ``latency_s``: one sample-to-actuation latency, or ``(L_x, L_y)`` (default: the stage
+    config's ``simulation.latency_s``). ``bus_model``: model a lockstep run over the bus
+    exactly instead (:class:`BusLockstep` with the stage's bit rate and host time).
+
+    Controllers, the latency, the truth and the experiments (limits included) are validated
+    before any simulation starts.
     """
+    if bus_model and latency_s is not None:
+        raise ConfigError("--bus-model", "", "the bus model has its own latencies (the stage's bit "
+                          "rate and loop.host_time_s): give --bus-model or --latency-us, not both")
+    check_latency(latency_s)
     stage = load_stage(stage_path, overrides)
     names = list(dict.fromkeys(controllers or ()))
     for name in names:
@@ -334,13 +392,9 @@ def compare(experiments: list[str] | None = None, stage_path: str | None = None,
     else:
         # By default the paper's experiments: those that name a table to compare with.
         exps = [e for e in (load_experiment(n, stage.limits) for n in list_experiments()) if e.paper]
-    work = [(e.source, c, stage_path, overrides, latency_s) for e in exps
+    work = [(e.source, c, stage_path, overrides, latency_s, bus_model) for e in exps
             for c in (names or controllers_for(e))]
-    if jobs > 1 and len(work) > 1:
-        with ProcessPoolExecutor(max_workers=jobs) as pool:
-            results = list(pool.map(_job, work))
-    else:
-        results = [_job(w) for w in work]
+    results = run_jobs(_job, work, jobs, progress, lambda w: f"{Path(w[0]).stem} {w[1]}")
     out: dict[str, dict] = {e.name: {} for e in exps}
     for name, controller, metrics, diverged in results:
         m = dict(metrics)
@@ -381,4 +435,5 @@ def write_json(doc: dict, path: str | Path) -> None:
     Path(path).write_text(json.dumps(doc, indent=2, sort_keys=False) + "\n")
 
 
-__all__ = ["simulate", "BusLockstep", "compare", "with_paper", "SimRun", "controllers_for", "ratio", "write_json"]
+__all__ = ["simulate", "BusLockstep", "compare", "with_paper", "SimRun", "controllers_for", "ratio", "write_json",
+           "Progress", "run_jobs", "check_latency"]

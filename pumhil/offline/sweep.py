@@ -9,7 +9,6 @@ stable latency per controller — the number the CAN protocol's timing budget is
 
 from __future__ import annotations
 
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -30,22 +29,27 @@ def _one(args):
     return controller, comp, latency_s, run.metrics["x"]["rms_um"], run.metrics["y"]["rms_um"], run.diverged
 
 
+def _label(w) -> str:
+    _, controller, _, _, latency_s, comp, _ = w
+    return f"{controller}{' + comp.' if comp else ''} {latency_s * 1e6:.0f} µs"
+
+
 def sweep(exp_name: str, latencies_s: list[float], stage_path=None, overrides=None, compensation=(False,),
-          jobs: int = 2, truth_overrides: dict | None = None) -> list[tuple]:
+          jobs: int = 2, truth_overrides: dict | None = None, progress=None) -> list[tuple]:
     """Rows ``(controller, compensated, latency_s, x_rms_um, y_rms_um, unstable)``.
 
     ``truth_overrides`` changes the simulated stage (dotted keys of firmware_sim's truth), e.g.
     ``{"plant.x.b0_factor": 1.0}`` to sweep on a stage that is exactly the nominal model.
+    ``progress``: called per finished run (``pumhil.offline.compare.Progress``).
     """
-    from pumhil.offline.compare import stage_truth
+    from pumhil.offline.compare import run_jobs, stage_truth
 
-    stage_truth(load_stage(stage_path, overrides), truth_overrides)  # bad inputs: exit 2 first
+    stage = load_stage(stage_path, overrides)
+    stage_truth(stage, truth_overrides)  # bad inputs: exit 2 first
+    load_experiment(exp_name, stage.limits)
     work = [(exp_name, c, stage_path, overrides, L, comp, truth_overrides)
             for comp in compensation for c in CONTROLLER_NAMES for L in latencies_s]
-    if jobs > 1:
-        with ProcessPoolExecutor(max_workers=jobs) as pool:
-            return list(pool.map(_one, work))
-    return [_one(w) for w in work]
+    return run_jobs(_one, work, jobs, progress, _label)
 
 
 def max_stable_latency(rows, controller: str, compensated: bool = False) -> float | None:
@@ -111,11 +115,19 @@ def plot(rows, exp_name: str, path: str | Path) -> None:
 
 
 def main(args) -> int:
-    lat = list(np.arange(args.from_us, args.to_us + 1e-9, args.step_us) * 1e-6)
-    lat = [round(L, 9) for L in lat]
-    comp = (False, True) if args.delay_compensation else (False,)
     from pumhil.config.inputs import InputError, load_yaml
     from pumhil.config.schema import ConfigError
+    from pumhil.offline.compare import check_latency
+
+    if not args.step_us > 0:
+        raise ConfigError("--step-us", f"{args.step_us:g}", "must be > 0 µs")
+    lat = list(np.arange(args.from_us, args.to_us + 1e-9, args.step_us) * 1e-6)
+    lat = [round(L, 9) for L in lat]
+    if not lat:
+        raise ConfigError("--from-us", f"{args.from_us:g}", f"must not be above --to-us ({args.to_us:g})")
+    check_latency(lat[0], "--from-us")
+    check_latency(lat[-1], "--to-us")
+    comp = (False, True) if args.delay_compensation else (False,)
 
     truth_ov = {}
     for item in args.truth_set:
@@ -124,7 +136,11 @@ def main(args) -> int:
             truth_ov[key.strip()] = load_yaml(raw)  # as --set: YAML 1.2 numbers, bounded
         except InputError as exc:
             raise ConfigError(f"--truth-set {item}", "", exc.message) from None
-    rows = sweep(args.experiment, lat, args.stage, args.overrides, comp, args.jobs, truth_ov)
+    from pumhil.offline.progress import Reporter
+
+    with Reporter("sweep-latency") as progress:
+        rows = sweep(args.experiment, lat, args.stage, args.overrides, comp, args.jobs, truth_ov,
+                     progress=progress)
     text = markdown(rows, args.experiment)
     if truth_ov:
         text = "Simulated stage changed: " + ", ".join(f"`{k} = {v}`" for k, v in truth_ov.items()) + ".\n\n" + text
