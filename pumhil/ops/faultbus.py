@@ -226,7 +226,7 @@ class FaultBus(can.BusABC):
         # from a quiet bus; the wrapper presents the same socket.
         sock = getattr(self.inner, "_SocketCanDaemonBus__socket", None)
         if sock is not None:
-            setattr(self, "_SocketCanDaemonBus__socket", sock)
+            self._SocketCanDaemonBus__socket = sock  # one leading underscore: not mangled here
         super().__init__(channel=channel, can_filters=can_filters)
 
     @property
