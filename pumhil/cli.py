@@ -287,7 +287,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_report_check_parsers(sub)
     from pumhil.ops.accept import add_parser as add_accept_parser
 
-    add_accept_parser(sub)
+    p = add_accept_parser(sub)  # the bus flags are the CLI's: accept never imports the CLI
+    add_sim_bus_flag(p)
+    add_bus_flags(p)
 
     p = sub.add_parser("sim", help="the simulated drives on a userspace CAN bus (python -m firmware_sim)",
                        add_help=False, prefix_chars="\0")

@@ -180,9 +180,9 @@ def test_a_clash_with_an_overridden_value_names_the_file_and_the_set():
 
 def test_the_acceptance_loader_is_strict_and_keeps_lines():
     from pumhil.config.inputs import InputError, load_yaml
-    from pumhil.ops.accept import _Loader
+    from pumhil.ops.accept.lines import ScriptLoader
 
-    d = load_yaml("a: &a {x: 1, y: 2e-3}\nb:\n  <<: *a\n  x: 3\n", _Loader)
+    d = load_yaml("a: &a {x: 1, y: 2e-3}\nb:\n  <<: *a\n  x: 3\n", ScriptLoader)
     assert d["b"] == {"x": 3, "y": 0.002} and d["b"].line_of("x") == 4 and d.line_of("b") == 2
     with pytest.raises(InputError, match=r"duplicate key 'a' \(first at line 1\)"):
-        load_yaml("a: 1\na: 2\n", _Loader)
+        load_yaml("a: 1\na: 2\n", ScriptLoader)
