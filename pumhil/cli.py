@@ -7,6 +7,7 @@ stop, 4 bus or node failure, 5 host failure (a full disk, a closed stdout), 130 
 from __future__ import annotations
 
 import argparse
+import logging
 import signal
 import sys
 
@@ -18,6 +19,18 @@ from pumhil.exitcodes import (  # noqa: F401
     EXIT_OPERATOR_STOP,
     EXIT_SAFETY_STOP,
 )
+
+DESCRIPTION = (
+    "Hardware-in-the-loop motion control of a 2-axis piezo stage over CAN: the adaptive "
+    "sliding-mode controller (ASMC) of Ming et al., Mechatronics 2021, and the paper's PID and "
+    "SMC-ESO baselines at 1 kHz. Run an experiment on the stage or the simulated drives (run), "
+    "check a machine and a bus before (check, latency, budget), look at a run folder (report), "
+    "accept a stage (accept), and reproduce the paper's experiments offline (compare, "
+    "sweep-latency).")
+EPILOG = ("exit codes (every command): 0 ok, 2 bad input (nothing was sent), 3 safety stop, "
+          "4 bus or node failure, 5 host failure, 130 stopped by the operator. "
+          "`pumhil COMMAND --help` for a command's flags.")
+LOG_LEVELS = ("debug", "info", "warning", "error")
 
 
 def add_bus_flags(p: argparse.ArgumentParser) -> None:
@@ -43,6 +56,55 @@ def add_sim_bus_flag(p: argparse.ArgumentParser) -> None:
                         "socketcan interface")
 
 
+def add_log_flags(p: argparse.ArgumentParser, top: bool = False) -> None:
+    """``-v``/``--log-level``: python logging of pumhil and python-can (default warning). On
+    the top-level parser with defaults, on each command without (either place works)."""
+    g = p.add_argument_group("logging")
+    default = {} if top else {"default": argparse.SUPPRESS}
+    if "-v" not in p._option_string_actions:  # noqa: SLF001 - a command's own -v wins
+        g.add_argument("-v", "--verbose", action="count", help="log more of pumhil and python-can: "
+                       "-v info, -vv debug (on stderr)", **({"default": 0} if top else default))
+    if "--log-level" not in p._option_string_actions:  # noqa: SLF001
+        g.add_argument("--log-level", type=str.lower, choices=LOG_LEVELS, metavar="LEVEL",
+                       help=f"log level of pumhil and python-can: {', '.join(LOG_LEVELS)} "
+                            f"(default warning)", **({"default": "warning"} if top else default))
+
+
+def configure_logging(args: argparse.Namespace) -> int:
+    """Set pumhil's and python-can's loggers from ``-v``/``--log-level`` (the more verbose
+    of the two); returns the level."""
+    named = getattr(logging, str(getattr(args, "log_level", "warning")).upper())
+    verbose = int(getattr(args, "verbose", 0) or 0)
+    level = min(named, logging.DEBUG if verbose >= 2 else logging.INFO if verbose else logging.WARNING)
+    logging.basicConfig(format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    for name in ("pumhil", "can"):
+        logging.getLogger(name).setLevel(level)
+    return level
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("pumhil")
+    except PackageNotFoundError:  # a checkout that was never installed
+        return "unknown (not installed)"
+
+
+def parse_latency_us(text: str) -> float | tuple[float, float]:
+    """``--latency-us``: ``L`` for both axes or ``LX,LY`` per axis, µs."""
+    parts = [x.strip() for x in text.split(",")]
+    try:
+        vals = [float(x) for x in parts]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected US or X_US,Y_US (µs), got {text!r}") from None
+    if len(vals) == 1:
+        return vals[0]
+    if len(vals) == 2:
+        return vals[0], vals[1]
+    raise argparse.ArgumentTypeError(f"expected one latency or two (X,Y), got {text!r}")
+
+
 def _add_stage_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--stage", metavar="FILE", help="stage config (default: configs/stage.yaml)")
     p.add_argument("--set", dest="overrides", metavar="KEY=VALUE", action="append", default=[],
@@ -52,12 +114,28 @@ def _add_stage_args(p: argparse.ArgumentParser) -> None:
 def cmd_compare(args) -> int:
     from rich.console import Console
 
+    from pumhil.config.schema import ConfigError
     from pumhil.offline import compare as cmp
+    from pumhil.offline.progress import Reporter
     from pumhil.offline.tables import print_tables
 
-    latency = None if args.latency_us is None else args.latency_us * 1e-6
-    results = cmp.compare(args.experiment or None, args.stage, args.overrides, latency,
-                          jobs=args.jobs, controllers=args.controller or None)
+    lat_us = args.latency_us
+    latency: float | tuple[float, float] | None
+    if lat_us is None:
+        latency = None
+    elif isinstance(lat_us, tuple):
+        latency = (lat_us[0] * 1e-6, lat_us[1] * 1e-6)
+    else:
+        latency = lat_us * 1e-6
+    if isinstance(latency, tuple) and latency[0] == latency[1]:
+        latency = latency[0]
+    if args.figures and (args.bus_model or isinstance(latency, tuple)):
+        raise ConfigError("--figures", args.figures, "the figures are simulated at one latency for "
+                          "both axes: not with --bus-model or two --latency-us values")
+    with Reporter("compare") as progress:
+        results = cmp.compare(args.experiment or None, args.stage, args.overrides, latency,
+                              jobs=args.jobs, controllers=args.controller or None,
+                              bus_model=args.bus_model, progress=progress)
     doc = cmp.with_paper(results, args.stage, args.experiment)
     print_tables(doc, Console(width=max(160, Console().width)))
     if args.json:
@@ -71,9 +149,19 @@ def cmd_compare(args) -> int:
         Path(args.markdown).write_text(markdown_tables(doc))
         print(f"wrote {args.markdown}")
     if args.figures:
+        import inspect
+
+        from pumhil.offline.progress import status
         from pumhil.ops.report import compare_figures
 
-        made = compare_figures(doc, args.figures, args.stage, args.overrides, latency, jobs=args.jobs)
+        fig_args = (doc, args.figures, args.stage, args.overrides, latency)
+        if "progress" in inspect.signature(compare_figures).parameters:
+            with Reporter("figures") as progress:
+                made = compare_figures(*fig_args, jobs=args.jobs, progress=progress)
+        else:  # the figures re-simulate every run: say so, they take as long as the tables
+            n_runs = sum(len(per) for per in doc.values())
+            with status(f"figures: re-simulating {n_runs} runs and drawing them into {args.figures}"):
+                made = compare_figures(*fig_args, jobs=args.jobs)
         n = sum(len(f) for f in made.values())
         print(f"wrote {n} figures and {args.figures}/summary.md")
     return EXIT_OK
@@ -97,6 +185,9 @@ def cmd_run(args) -> int:
         except run.Interrupted as exc:
             print(f"pumhil: stopped ({exc}) before anything was started", file=sys.stderr)
             return EXIT_OPERATOR_STOP
+        warning = duration_warning(plan.experiment, plan.duration_s)
+        if warning:
+            print(f"pumhil: warning: {warning}", file=sys.stderr, flush=True)
         code = run.execute(plan, signals)
     finally:
         signals.restore()
@@ -111,6 +202,18 @@ def cmd_run(args) -> int:
             print(f"pumhil: warning: no report ({type(exc).__name__}: {exc}); "
                   f"retry with `pumhil report {plan.out_dir}`", file=sys.stderr)
     return code
+
+
+def duration_warning(exp, duration_s: float | None) -> str | None:
+    """``--duration S`` that ends the experiment before its evaluation window starts: the
+    metrics of eq (33) would be empty. One line with the window's start and the fix."""
+    start = exp.evaluation.start_s
+    if duration_s is None or duration_s > start:
+        return None
+    return (f"--duration {duration_s:g} s ends {exp.name} before its evaluation window starts "
+            f"(evaluation.start_s = {start:g} s): metrics.json will have no tracking errors; "
+            f"give --duration more than {start:g} s (the whole experiment is "
+            f"{exp.duration_s:g} s) to have them")
 
 
 def cmd_report(args) -> int:
@@ -235,16 +338,32 @@ def build_parser() -> argparse.ArgumentParser:
     from pumhil.controllers import registry
     from pumhil.offline.paper import CONTROLLER_NAMES
 
-    parser = argparse.ArgumentParser(prog="pumhil", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="command", required=True)
+    parser = argparse.ArgumentParser(prog="pumhil", description=DESCRIPTION, epilog=EPILOG)
+    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
+    add_log_flags(parser, top=True)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    p = sub.add_parser("compare", help="the paper's experiments, every controller, simulated in-process; Tables 1-4")
+    p = sub.add_parser(
+        "compare", help="the paper's experiments, every controller, simulated in-process; Tables 1-4",
+        description="Simulate the paper's experiments (section 5) with every controller on the "
+                    "simulated stage, in-process (no bus), and print tables shaped like the "
+                    "paper's Tables 1 to 4, each cell ours (paper) in µm; experiments outside "
+                    "them (e.g. -e configs/examples/csv-path.yaml) in a table of ours. The ranking "
+                    "ASMC < SMC-ESO < PID is checked on the numbers shown. The latency is the "
+                    "stage config's simulation.latency_s (50 µs: the paper's dSPACE rig), or "
+                    "--latency-us, or --bus-model for a run over our CAN bus.")
     p.add_argument("--experiment", "-e", action="append", metavar="NAME",
                    help="only this experiment (repeatable; default: all in configs/experiments)")
     p.add_argument("--json", metavar="FILE", help="also write the results as JSON")
     p.add_argument("--markdown", metavar="FILE", help="also write every cell as ours / paper (ratio) in markdown")
-    p.add_argument("--latency-us", type=float, metavar="US",
-                   help="sample-to-actuation latency (default: simulation.latency_s of the stage config)")
+    p.add_argument("--latency-us", type=parse_latency_us, metavar="US[,US]",
+                   help="sample-to-actuation latency in µs, one for both axes or X,Y per axis, "
+                        "e.g. 565,660 (default: simulation.latency_s of the stage config)")
+    p.add_argument("--bus-model", action="store_true",
+                   help="model a `pumhil run --sim --lockstep` over the CAN bus exactly: the loop's "
+                        "control step (enable sequence, lead-in, supervisor, 1 mV commands), each "
+                        "axis' command at its own latency from the stage's bit rate and "
+                        "loop.host_time_s (compare.BusLockstep)")
     p.add_argument("--jobs", "-j", type=int, default=2, help="parallel simulations (default 2)")
     p.add_argument("--figures", metavar="DIR",
                    help="also write figures per experiment (every controller overlaid) and DIR/summary.md")
@@ -257,7 +376,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_compare)
 
     modelled = tuple(n for n in registry.names() if registry.info(n).family)
-    p = sub.add_parser("budget", help="bus load and latency of one cycle, and whether the gains survive it")
+    p = sub.add_parser(
+        "budget", help="bus load and latency of one cycle, and whether the gains survive it",
+        description="The worst-case bus time and load of one 1 kHz cycle (SYNC, both TPDOs, both "
+                    "RPDOs, heartbeats) on classic CAN or CAN FD, each axis' sample-to-actuation "
+                    "latency, and per controller whether the configured gains stay stable with it "
+                    "(an exact check of the sampled loop on the host's nominal model).")
     p.add_argument("--controller", choices=modelled, metavar="NAME",
                    help=f"only this controller: {', '.join(modelled)} (default: the paper's three)")
     p.add_argument("--bitrate", type=float, default=1_000_000, help="(arbitration) bit rate, bit/s")
@@ -268,18 +392,27 @@ def build_parser() -> argparse.ArgumentParser:
     _add_stage_args(p)
     p.set_defaults(func=cmd_budget)
 
-    p = sub.add_parser("sweep-latency", help="stability and error against sample-to-actuation latency")
-    p.add_argument("--experiment", "-e", default="circle-10hz", metavar="NAME")
-    p.add_argument("--from-us", type=float, default=50.0)
-    p.add_argument("--to-us", type=float, default=1000.0)
-    p.add_argument("--step-us", type=float, default=50.0)
+    p = sub.add_parser(
+        "sweep-latency", help="stability and error against sample-to-actuation latency",
+        description="Simulate one experiment with each of the paper's controllers at every "
+                    "latency from --from-us to --to-us and print a markdown table of the X / Y "
+                    "RMS errors, unstable where the loop diverged, and the largest stable latency "
+                    "per controller (docs/latency-sweep.md: the 10 Hz circle).")
+    p.add_argument("--experiment", "-e", default="circle-10hz", metavar="NAME",
+                   help="experiment name or file (default circle-10hz, the fastest reference)")
+    p.add_argument("--from-us", type=float, default=50.0, metavar="US",
+                   help="first latency, µs (default 50)")
+    p.add_argument("--to-us", type=float, default=1000.0, metavar="US",
+                   help="last latency, µs, at most one period (default 1000)")
+    p.add_argument("--step-us", type=float, default=50.0, metavar="US",
+                   help="latency step, µs (default 50)")
     p.add_argument("--delay-compensation", action="store_true",
                    help="also sweep with delay compensation set to the latency")
     p.add_argument("--markdown", metavar="FILE", help="write the table as markdown")
     p.add_argument("--plot", metavar="PNG", help="write the curve as a PNG")
     p.add_argument("--truth-set", metavar="KEY=VALUE", action="append", default=[],
                    help="change the simulated stage, e.g. plant.x.b0_factor=1.0 (the nominal gain)")
-    p.add_argument("--jobs", "-j", type=int, default=2)
+    p.add_argument("--jobs", "-j", type=int, default=2, help="parallel simulations (default 2)")
     _add_stage_args(p)
     p.set_defaults(func=cmd_sweep)
 
@@ -295,6 +428,9 @@ def build_parser() -> argparse.ArgumentParser:
                        add_help=False, prefix_chars="\0")
     p.add_argument("sim_args", nargs=argparse.REMAINDER, help="flags of python -m firmware_sim")
     p.set_defaults(func=cmd_sim)
+    for name, command in sub.choices.items():
+        if name != "sim":  # sim passes every flag on to firmware_sim
+            add_log_flags(command)
     return parser
 
 
@@ -312,11 +448,13 @@ def main(argv: list[str] | None = None) -> int:
         from pumhil.config.schema import ConfigError
 
         args = build_parser().parse_args(argv)
+        configure_logging(args)
         try:
             return int(args.func(args))
         except ConfigError as exc:
+            # a bad input (exit 2), or a bus this machine cannot have (kernelcan.BusUnavailable: 4)
             print(f"pumhil: error: {exc}", file=sys.stderr)
-            return EXIT_BAD_INPUT
+            return int(getattr(exc, "exit_code", EXIT_BAD_INPUT))
     except KeyboardInterrupt:
         return EXIT_OPERATOR_STOP
 

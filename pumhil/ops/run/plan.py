@@ -204,7 +204,9 @@ def sim_fault_args(args: Any, truth: str | None = None) -> tuple[str, ...]:
 def probe_bus(bus_kwargs: dict[str, Any], source: str) -> None:
     """Open the configured bus once and close it: a bus that cannot be opened (no such
     interface or channel, nothing listening at a socketcand address) is a bad input, reported
-    before anything starts. Opening sends no frame."""
+    before anything starts; a SocketCAN bus on a kernel without CAN is a bus failure
+    (:class:`pumhil.ops.kernelcan.BusUnavailable`, exit 4, the fix of ``pumhil check``).
+    Opening sends no frame."""
     import socket
 
     from pumhil.rt.drives import open_bus
@@ -222,6 +224,12 @@ def probe_bus(bus_kwargs: dict[str, Any], source: str) -> None:
     try:
         bus = open_bus(bus_kwargs)
     except Exception as exc:  # noqa: BLE001 - any backend's error: the bus is not there
+        from pumhil.ops.kernelcan import KERNEL_CAN_FIX, BusUnavailable, kernel_can_problem
+
+        problem = kernel_can_problem() if inner == "socketcan" else None
+        if problem:  # not this run's inputs but this machine: a bus failure, as pumhil check says
+            raise BusUnavailable(source, "bus", f"cannot open the CAN bus ({shown}): {problem}",
+                                 KERNEL_CAN_FIX) from None
         raise ConfigError(source, "bus", f"cannot open the CAN bus ({shown}): "
                           f"{type(exc).__name__}: {exc}") from None
     try:
