@@ -37,6 +37,7 @@ import can
 
 from pumhil.exitcodes import EXIT_BAD_INPUT, EXIT_BUS_FAILURE, EXIT_OK
 from pumhil.ops import probe
+from pumhil.ops.kernelcan import KERNEL_CAN_FIX, kernel_can_problem
 from pumhil.protocol.cia402 import decode_statusword
 from pumhil.protocol.definitions import NmtCommand, NmtState, State
 
@@ -195,17 +196,11 @@ class Checker:
         need = self.interface == "socketcan"
         lvl = ERROR if need else WARNING
         why = "" if need else " (only needed for SocketCAN hardware; the simulator's userspace bus works without)"
-        if not hasattr(socket, "AF_CAN"):
-            self.add("kernel CAN", lvl, "this Python has no socket.AF_CAN (not Linux?)" + why,
-                     "run on Linux with SocketCAN", kind="host")
+        problem = kernel_can_problem()  # the text and fix of pumhil run's, too
+        if problem:
+            self.add("kernel CAN", lvl, problem + why, KERNEL_CAN_FIX, kind="host")
         else:
-            try:
-                s = socket.socket(socket.PF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
-                s.close()
-                self.add("kernel CAN", OK, "PF_CAN raw socket opens (SocketCAN available)", kind="host")
-            except OSError as exc:
-                self.add("kernel CAN", lvl, f"no PF_CAN socket: {exc}{why}",
-                         "sudo modprobe can && sudo modprobe can_raw", kind="host")
+            self.add("kernel CAN", OK, "PF_CAN raw socket opens (SocketCAN available)", kind="host")
         vcan = Path("/sys/class/net/vcan0").exists()
         if vcan:
             self.add("vcan", OK, "vcan0 exists (kernel virtual CAN for tests)", kind="host")
@@ -449,6 +444,11 @@ class Checker:
         try:
             bus = can.Bus(ignore_config=True, **kw)
         except Exception as exc:  # noqa: BLE001 - every backend fails its own way
+            problem = kernel_can_problem() if self.interface == "socketcan" else None
+            if problem:  # as pumhil run says it (pumhil.ops.kernelcan)
+                self.add("bus", ERROR, f"the bus is unreachable: cannot open {where}: {problem}",
+                         KERNEL_CAN_FIX)
+                return
             fix = (bringup_fix(self.channel, self.bitrate) if self.interface == "socketcan" and self.channel
                    else "check the adapter, its driver and the bus flags (-i, -c, -b, --bus-kwargs)")
             self.add("bus", ERROR, f"the bus is unreachable: cannot open {where}: "

@@ -16,9 +16,10 @@ from pumhil.exitcodes import EXIT_BUS_FAILURE
 __all__ = ["KERNEL_CAN_FIX", "kernel_can_problem", "BusUnavailable"]
 
 #: What to do on a kernel without CAN (a container, a cloud VM, WSL without the modules).
-KERNEL_CAN_FIX = ("load the kernel's CAN modules (sudo modprobe can && sudo modprobe can_raw); "
-                  "a kernel that has none: run the command inside tools/vcan-uml (a user-mode "
-                  "Linux guest with vcan0), or use the simulator's userspace bus (--sim)")
+KERNEL_CAN_FIX = ("sudo modprobe can && sudo modprobe can_raw; a kernel without CAN (a container, "
+                  "a cloud VM) reaches no adapter: for vcan0, run the command in a user-mode Linux "
+                  "guest that has kernel CAN (tools/vcan-uml pumhil ...), or use the simulated "
+                  "drives on their userspace bus (--sim)")
 
 
 def kernel_can_problem() -> str | None:
