@@ -441,10 +441,33 @@ def experiment_path(name_or_path: str | Path) -> Path:
     return EXPERIMENTS_DIR / f"{name_or_path}.yaml"
 
 
+def _missing_experiment(given: str | Path, p: Path) -> ConfigError:
+    """An experiment that is not there, with a did-you-mean: among the names in
+    ``configs/experiments`` for a bare name, among the files next to it for a path."""
+    import difflib
+
+    g = Path(given)
+    if g.suffix not in (".yaml", ".yml") and g.parent == Path("."):
+        names = list_experiments()
+        close = (difflib.get_close_matches(str(given), names, n=1, cutoff=0.6)
+                 or difflib.get_close_matches(str(given).lower(), names, n=1, cutoff=0.6))
+        hint = f" (did you mean '{close[0]}'?)" if close else ""
+        return ConfigError(str(p), "", f"file not found: no experiment {str(given)!r} in "
+                           f"configs/experiments{hint}; there: {', '.join(names)} (or give a file)")
+    folder = p.parent
+    files = sorted(q.name for q in folder.glob("*.y*ml")) if folder.is_dir() else []
+    close = difflib.get_close_matches(p.name, files, n=1, cutoff=0.6)
+    return ConfigError(str(p), "", "file not found" + (f" (did you mean '{folder / close[0]}'?)"
+                                                       if close else ""))
+
+
 def load_experiment(path: str | Path, limits: Limits | None = None, overrides: list[str] | None = None) -> Experiment:
-    """Load an experiment and, given ``limits``, refuse a trajectory that leaves them."""
+    """Load an experiment and, given ``limits``, refuse a trajectory that leaves them; an
+    experiment that is not there gets a did-you-mean."""
     p = experiment_path(path)
     source = str(p)
+    if not p.exists():
+        raise _missing_experiment(path, p)
     f = build_with_overrides(_ExperimentFile, read_yaml(p), overrides, source)
     kind = f.trajectory.get("kind")
     if kind not in TRAJECTORY_KINDS:
