@@ -25,7 +25,6 @@ from pathlib import Path
 
 import numpy as np
 
-from pumhil.config.inputs import InputError, decode, open_regular
 from pumhil.controllers.base import Reference
 
 TWO_PI = 2.0 * math.pi
@@ -280,6 +279,10 @@ class CsvTrajectoryError(ValueError):
 
 def _read_csv(path: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """The columns of a CSV path, bounded in size, rows and time span while reading."""
+    # here, not at the top: pumhil.config (its package imports the stage config, which imports
+    # this module for MAX_DURATION_S) would otherwise import a half-initialised trajectories
+    from pumhil.config.inputs import InputError, open_regular
+
     try:
         fh = open_regular(path)
     except InputError as exc:
@@ -302,6 +305,8 @@ def _read_csv(path: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
 
 def _data_lines(path: Path, fh: typing.BinaryIO, where: list[int]) -> typing.Iterator[str]:
     """Non-blank, non-comment lines as text; ``where[0]`` is the file line of the last one."""
+    from pumhil.config.inputs import InputError, decode  # see _read_csv
+
     for lineno, raw in enumerate(fh, start=1):
         where[0] = lineno
         try:
