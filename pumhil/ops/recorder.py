@@ -41,6 +41,7 @@ from typing import Any
 import numpy as np
 
 from pumhil.motion.metrics import windowed_metrics
+from pumhil.protocol.cobid import from_master
 from pumhil.rt.records import INT_COLUMNS
 from pumhil.rt.ring import ShmRing
 
@@ -381,11 +382,29 @@ class TraceIncomplete(RuntimeError):
     """TraceLogger.stop gave up before it had every frame the bus carried before the stop."""
 
 
+def _direction(can_id: bytes, cache: dict[bytes, bytes]) -> bytes:
+    """`` T`` for a frame the host sent (SYNC, RPDO, NMT: ``pumhil.protocol.cobid.from_master``),
+    `` R`` for the others; ``can_id`` as socketcand writes it (3 hex digits, 8 for a 29-bit id)."""
+    d = cache.get(can_id)
+    if d is None:
+        try:
+            d = b" T\n" if from_master(int(can_id, 16), extended=len(can_id) > 3) else b" R\n"
+        except ValueError:
+            d = b" R\n"
+        cache[can_id] = d
+    return d
+
+
 class TraceLogger:
     """The raw CAN trace, off the hot path: a second bus connection in this (the parent)
     process, read by a thread of its own, written in candump's log format as python-can's
-    ``can.Logger`` writes a ``.log`` (``(time) channel ID#DATA R``). On socketcand every
+    ``can.Logger`` writes a ``.log`` (``(time) channel ID#DATA T|R``). On socketcand every
     client sees every frame the others send; on SocketCAN a second socket sees all too.
+
+    The direction is the host's view (python-can's ``is_rx``; candump -L, SavvyCAN, cantools
+    read it): the frames the master sends - SYNC, the RPDOs, NMT (``protocol.cobid.
+    from_master``) - are ``T`` (transmitted, ``is_rx`` False), the drives' ``R``. Decided by
+    the id, because the trace's own connection received them all.
 
     :meth:`stop` drains: everything the bus carried before the call is in the file when it
     returns (or it raises :class:`TraceIncomplete`, the file complete up to where it got)."""
@@ -420,6 +439,7 @@ class _SocketcandTrace:
         self.channel = str(kwargs["channel"]).encode("ascii")
         self.sock = socket.create_connection((kwargs["host"], int(kwargs["port"])), timeout=10)
         self._rest = b""
+        self._direction: dict[bytes, bytes] = {}  # id as written -> b" T\n" | b" R\n"
         try:
             self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             self._expect(b"< hi >")
@@ -478,12 +498,14 @@ class _SocketcandTrace:
         rest = msgs.pop()
         ch = self.channel
         lines = []
+        direction = self._direction
         for m in msgs:
             f = m.split()  # [b"<", b"frame", id, time, data]
             kind = f[1] if len(f) > 1 else b""
             if kind == b"frame" and len(f) >= 4:
                 data = f[4].upper() if len(f) > 4 else b""
-                lines.append(b"(%s) %s %s#%s R\n" % (f[3], ch, f[2].upper(), data))
+                cid = f[2].upper()
+                lines.append(b"(%s) %s %s#%s%s" % (f[3], ch, cid, data, _direction(cid, direction)))
             elif kind == b"error" and len(f) >= 4:  # as python-can writes an error frame
                 lines.append(b"(%s) %s 20000080#\n" % (f[3], ch))
             elif kind == b"echo":
@@ -527,9 +549,12 @@ class _NotifierTrace:
         self.done = threading.Event()
         self.bus = open_bus(kwargs)
         self.logger = can.Logger(str(path))
-        self.notifier = can.Notifier(self.bus, [self.logger, self._seen], timeout=0.05)
+        self.notifier = can.Notifier(self.bus, [self._seen, self.logger], timeout=0.05)
 
     def _seen(self, msg) -> None:
+        # the host's direction, as the socketcand trace writes it (python-can's own is_rx
+        # says whether this socket sent the frame: it never does)
+        msg.is_rx = not from_master(msg.arbitration_id, msg.is_extended_id)
         self.frames += 1
         self.t_last_rx = time.monotonic()
         if (msg.timestamp or 0.0) >= self._stop_stamp:

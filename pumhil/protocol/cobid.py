@@ -4,7 +4,11 @@ from __future__ import annotations
 
 from .definitions import NODE_ID_MAX, NODE_ID_MIN, Function
 
-__all__ = ["Function", "cob_id", "parse_cob_id", "validate_node_id"]
+__all__ = ["Function", "cob_id", "parse_cob_id", "validate_node_id", "MASTER_FUNCTIONS", "from_master"]
+
+#: What the master (pumhil's loop, ``pumhil check``) sends: NMT, SYNC and each drive's RPDO1.
+#: The drives send the rest of the protocol: TPDO1, EMCY, heartbeats.
+MASTER_FUNCTIONS = frozenset({Function.NMT, Function.SYNC, Function.RPDO1})
 
 
 def validate_node_id(node: object) -> int:
@@ -64,3 +68,17 @@ def parse_cob_id(can_id: int) -> tuple[Function, int | None] | None:
         if f.code == base:
             return f, node
     return None
+
+
+def from_master(can_id: int, extended: bool = False) -> bool:
+    """Whether a frame with this id is one the master sends (:data:`MASTER_FUNCTIONS`): the
+    direction of a frame in a trace seen from the host (python-can's ``is_rx`` False). A
+    29-bit id is none of the protocol's.
+
+    >>> from_master(0x080), from_master(0x201), from_master(0x181), from_master(0x201, extended=True)
+    (True, True, False, False)
+    """
+    if extended:
+        return False
+    p = parse_cob_id(can_id)
+    return p is not None and p[0] in MASTER_FUNCTIONS
