@@ -1,15 +1,17 @@
 """Helpers for the tests that run real processes over the userspace bus.
 
-* :func:`no_leftover_processes` (a fixture; import it into a test module to use it): fails the
-  test if a ``python -m firmware_sim`` or a multiprocessing-spawned child that descends from
-  this test process and started during the test is still alive afterwards (and kills exactly
-  those, by pid; other people's processes on the machine are never looked at);
+* :func:`no_leftovers` (behind the ``no_leftover_processes`` fixture of tests/pumhil/conftest.py
+  and tests/socketcan/conftest.py): fails the test if a ``python -m firmware_sim`` or a
+  multiprocessing-spawned child that descends from this test process and started during the
+  test is still alive afterwards (and kills exactly those, by pid; other people's processes on
+  the machine are never looked at);
 * :class:`SimServer`: a simulator the test owns (``--interface hub --port 0``);
 * :class:`Listener`: a separate socketcand client that records every frame it sees.
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import os
 import signal
@@ -18,9 +20,8 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
-
-import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -75,8 +76,8 @@ def watched_pids() -> set[int]:
     return {pid for pid in found if ours(procs[pid][1])}
 
 
-@pytest.fixture
-def no_leftover_processes():
+@contextlib.contextmanager
+def no_leftovers() -> Iterator[None]:
     before = watched_pids()
     yield
     deadline = time.monotonic() + 5.0

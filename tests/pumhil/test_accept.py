@@ -8,8 +8,7 @@ import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import pytest
-
-from procs import ROOT, Listener, SimServer, no_leftover_processes, pumhil  # noqa: F401
+from procs import ROOT, Listener, SimServer, pumhil
 
 pytestmark = [pytest.mark.timeout(120), pytest.mark.usefixtures("no_leftover_processes")]
 

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import pytest
 import yaml
-from procs import ROOT, Listener, SimServer, env, no_leftover_processes, pumhil  # noqa: F401
+from procs import ROOT, Listener, SimServer, env, pumhil
 
 pytestmark = [pytest.mark.timeout(90), pytest.mark.usefixtures("no_leftover_processes")]
 

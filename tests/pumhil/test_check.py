@@ -9,8 +9,7 @@ import sys
 import time
 
 import pytest
-
-from procs import ROOT, Listener, SimServer, env, no_leftover_processes  # noqa: F401
+from procs import ROOT, Listener, SimServer, env
 
 pytestmark = [pytest.mark.timeout(60), pytest.mark.usefixtures("no_leftover_processes")]
 
@@ -130,8 +129,8 @@ def test_no_interface_is_a_configuration_error():
 
 
 def test_limits_inconsistent_with_the_velocity_are_errors():
-    from pumhil.ops.check import Checker
     from pumhil.config import load_stage
+    from pumhil.ops.check import Checker
 
     stage = load_stage(None, ["limits.encoder_jump_mm=0.05"])
     c = Checker(stage, {"interface": "socketcand"})

@@ -7,8 +7,8 @@ import sys
 import numpy as np
 import pytest
 
-from pumhil.offline.compare import simulate
 from pumhil.config import load_experiment, load_stage
+from pumhil.offline.compare import simulate
 from pumhil.offline.paper import paper_cell
 
 
@@ -62,7 +62,8 @@ def test_compare_cli_prints_tables_and_writes_json(tmp_path):
 
 def test_compare_cli_bad_experiment_exits_2(tmp_path):
     bad = tmp_path / "bad.yaml"
-    bad.write_text("duration_s: 1\ntrajectory: {kind: circle, amplitude_mm: 1, frequency_hz: 30}\nevaluation: {start_s: 0.5}\n")
+    bad.write_text("duration_s: 1\ntrajectory: {kind: circle, amplitude_mm: 1, frequency_hz: 30}\n"
+                   "evaluation: {start_s: 0.5}\n")
     proc = subprocess.run([sys.executable, "-m", "pumhil", "compare", "-e", str(bad)],
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2

@@ -3,19 +3,16 @@
 
 from __future__ import annotations
 
-import os
 import re
 import shutil
 import subprocess
 import sys
 import time
 import uuid
-from pathlib import Path
 
 import numpy as np
 import pytest
-
-from procs import ROOT, env, no_leftover_processes  # noqa: F401
+from procs import ROOT, env
 
 from pumhil.ops.dashboard import DashSpec, DashState, RecordsTail, final_line, render, sparkline
 
@@ -160,7 +157,8 @@ def test_controller_without_estimates():
 
 def test_records_tail_reads_complete_lines_only(tmp_path):
     p = tmp_path / "records.csv"
-    header = "cycle,phase,t_s,ref_x_mm,ref_y_mm,pos_x_mm,pos_y_mm,lateness_us,host_us,overrun,missing,tel_theta_x_a1_per_s\n"
+    header = ("cycle,phase,t_s,ref_x_mm,ref_y_mm,pos_x_mm,pos_y_mm,lateness_us,host_us,overrun,missing,"
+              "tel_theta_x_a1_per_s\n")
     p.write_text(header + "0,2,0.0,0,0,0.001,0,5,50,0,0,202.0\n1,2,0.001,0,0,0.0")
     tail = RecordsTail(p)
     r = tail.read()

@@ -7,8 +7,8 @@ import errno
 import can
 import pytest
 
-from pumhil.rt.drives import BusLost, Drives, open_bus, transient_send_error
 from pumhil.ops.faultbus import HostFaultError, parse_host_faults, wrap_bus_kwargs
+from pumhil.rt.drives import BusLost, Drives, open_bus, transient_send_error
 
 
 def fault_bus(faults: str, channel: str = "fb-test"):

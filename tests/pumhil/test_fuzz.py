@@ -12,7 +12,7 @@ import can
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from procs import SimServer, no_leftover_processes  # noqa: F401
+from procs import SimServer
 
 from pumhil.config import load_stage
 from pumhil.protocol.codec import FrameError, decode_emcy, decode_heartbeat, decode_tpdo

@@ -12,8 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from procs import ROOT, env, no_leftover_processes  # noqa: F401
+from procs import ROOT, env
 
 pytestmark = [pytest.mark.timeout(240), pytest.mark.process,
               pytest.mark.usefixtures("no_leftover_processes")]
@@ -25,7 +24,7 @@ WALL_COLUMNS = {"t_deadline_ns", "t_sync_ns", "t_tpdo_x_ns", "t_tpdo_y_ns", "t_c
 class Hogs:
     """Two busy processes, one per CPU of this machine's two."""
 
-    def __enter__(self) -> "Hogs":
+    def __enter__(self) -> Hogs:
         self.procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"])
                       for _ in range(2)]
         return self

@@ -8,13 +8,13 @@ import time
 
 import can
 import pytest
+from procs import pumhil
 
-from procs import no_leftover_processes, pumhil  # noqa: F401
-from pumhil.offline.compare import BusLockstep, simulate
 from pumhil.config import load_experiment, load_stage
+from pumhil.offline.compare import BusLockstep, simulate
+from pumhil.ops.run import lockstep_latency_s
 from pumhil.rt.drives import Drives
 from pumhil.rt.loop import min_jerk
-from pumhil.ops.run import lockstep_latency_s
 
 # ------------------------------------------------------------------------------------------
 # lockstep over the bus == compare.simulate with the bus's latency
@@ -150,20 +150,19 @@ def test_min_jerk_lead_in_starts_and_ends_at_rest():
 # the loop against two fake drives (tests/pumhil/fakedrives.py: the protocol only)
 # ------------------------------------------------------------------------------------------
 
+import fakedrives  # noqa: E402
+
 from pumhil.config import Experiment  # noqa: E402
+from pumhil.config.schema import apply_overrides, build, read_yaml  # noqa: E402
 from pumhil.rt.loop import LoopSpec, run_loop  # noqa: E402
 from pumhil.rt.records import record_columns  # noqa: E402
 from pumhil.rt.ring import ShmRing  # noqa: E402
-from pumhil.config.schema import apply_overrides, build, read_yaml  # noqa: E402
 from pumhil.rt.snapshot import FIELDS  # noqa: E402
-
-import fakedrives  # noqa: E402
 
 
 def _fake_run(tmp_path, sets=(), duration_s=0.4, **knobs):
     """run_loop in this process against fakedrives; returns (result, fakes, rows)."""
-    from pumhil.config import StageConfig, load_experiment
-    from pumhil.config import DEFAULT_STAGE
+    from pumhil.config import DEFAULT_STAGE, StageConfig, load_experiment
 
     stage = build(StageConfig, apply_overrides(StageConfig, read_yaml(DEFAULT_STAGE), [
         "loop.realtime=false", "loop.sample_timeout_s=0.0009", "loop.ramp_down_s=0.01",

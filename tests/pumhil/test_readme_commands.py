@@ -12,8 +12,7 @@ import sys
 from pathlib import Path
 
 import pytest
-
-from procs import ROOT, env, no_leftover_processes  # noqa: F401
+from procs import ROOT, env
 
 README = ROOT / "README.md"
 TESTS = ROOT / "tests"

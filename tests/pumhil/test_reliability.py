@@ -35,8 +35,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from procs import ROOT, Listener, no_leftover_processes, pumhil  # noqa: F401
+from procs import ROOT, Listener, pumhil
 
 pytestmark = [pytest.mark.timeout(90), pytest.mark.process, pytest.mark.usefixtures("no_leftover_processes")]
 

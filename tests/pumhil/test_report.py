@@ -10,8 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-
-from procs import ROOT, env, no_leftover_processes  # noqa: F401
+from procs import ROOT, env
 
 pytestmark = pytest.mark.timeout(90)
 
@@ -35,12 +34,12 @@ def mpl_closed():
 def _synthetic_run_folder(out: Path, controller: str = "asmc", duration_s: float = 2.5) -> dict:
     """A well-formed run folder written with the recorder's own writer (ring -> Recorder ->
     records.csv, compute_metrics -> metrics.json) from an offline simulation."""
-    from pumhil.offline import compare
     from pumhil.config import load_experiment, load_stage
+    from pumhil.config.schema import to_plain
+    from pumhil.offline import compare
     from pumhil.ops.recorder import Recorder, RunningMetrics, compute_metrics, write_json
     from pumhil.rt.records import BASE_COLUMNS, record_columns
     from pumhil.rt.ring import ShmRing
-    from pumhil.config.schema import to_plain
 
     stage = load_stage()
     exp = load_experiment("circle-10hz", stage.limits)

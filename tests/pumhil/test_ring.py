@@ -12,7 +12,7 @@ import sys
 import time
 
 import pytest
-from procs import ROOT, env, no_leftover_processes, pumhil, wait_for_line  # noqa: F401
+from procs import ROOT, env, pumhil, wait_for_line
 
 from pumhil.rt.ring import SHM_DIR, ShmRing
 

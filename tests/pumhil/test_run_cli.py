@@ -11,9 +11,7 @@ import sys
 import time
 
 import pytest
-
-from procs import (Listener, RunEndedEarly, SimServer, no_leftover_processes,  # noqa: F401
-                   pumhil, retry_if_the_machine_stalls, wait_for_line)
+from procs import Listener, RunEndedEarly, SimServer, pumhil, retry_if_the_machine_stalls, wait_for_line
 
 pytestmark = [pytest.mark.timeout(90), pytest.mark.process, pytest.mark.usefixtures("no_leftover_processes")]
 
@@ -338,8 +336,8 @@ def _args(**kw):
 
 def test_bus_from_python_can_env_then_config_then_command_line(monkeypatch):
     from pumhil.config import load_stage
-    from pumhil.ops.run import resolve_bus_kwargs
     from pumhil.config.schema import ConfigError
+    from pumhil.ops.run import resolve_bus_kwargs
 
     monkeypatch.setenv("CAN_INTERFACE", "virtual")
     monkeypatch.setenv("CAN_CHANNEL", "from-env")

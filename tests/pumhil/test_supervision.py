@@ -19,8 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from procs import ROOT, Listener, SimServer, env, no_leftover_processes  # noqa: F401
+from procs import ROOT, Listener, SimServer, env
 
 # as tests/pumhil/test_run_cli.py: real-time runs that are not about timing
 TOLERANT = ["--set", "loop.sample_timeout_s=0.0009", "--set", "safety.missing_samples_limit=4"]
@@ -324,7 +323,6 @@ def test_an_error_in_the_parent_stops_the_loop_first(tmp_path, monkeypatch):
     import argparse
 
     from pumhil.ops import recorder
-
     from pumhil.ops import run as run_mod
 
     real_poll = recorder.Recorder.poll
@@ -382,8 +380,8 @@ def test_default_folder_names_are_unique(tmp_path):
 
 
 def test_an_empty_folder_given_is_claimed_once(tmp_path):
-    from pumhil.ops.run import claim_run_folder
     from pumhil.config.schema import ConfigError
+    from pumhil.ops.run import claim_run_folder
 
     out = tmp_path / "mine"
     out.mkdir()

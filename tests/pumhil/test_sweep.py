@@ -2,7 +2,6 @@ import pytest
 
 from pumhil.offline import sweep
 
-
 ROWS = [
     # controller, compensated, latency, x_rms, y_rms, unstable
     ("pid", False, 1e-4, 40.0, 30.0, False),

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from procs import ROOT, env, no_leftover_processes  # noqa: F401
+from procs import ROOT, env
 
 pytestmark = pytest.mark.usefixtures("no_leftover_processes")
 

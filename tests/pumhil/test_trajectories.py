@@ -71,7 +71,8 @@ def test_csv_trajectory_with_and_without_derivatives(tmp_path):
     f.write_text("t_s,x_mm,y_mm\n" + "\n".join(f"{a},{b},{c}" for a, b, c in zip(t, x, y)))
     traj = tr.Tabulated(f)
     r = traj.at(0.4005)
-    assert r.pos_mm[0] == pytest.approx(0.5 * math.sin(2 * math.pi * 0.4005), abs=1e-5)  # linear interpolation: h^2/8 |x''|
+    # linear interpolation: h^2/8 |x''|
+    assert r.pos_mm[0] == pytest.approx(0.5 * math.sin(2 * math.pi * 0.4005), abs=1e-5)
     assert r.vel_mm_s[0] == pytest.approx(math.pi * math.cos(2 * math.pi * 0.4005), rel=1e-3)
     assert r.acc_mm_s2[1] == pytest.approx(0.5, rel=1e-3)
 

@@ -174,7 +174,8 @@ def test_projection_keeps_estimates_in_bounds(stage_sim, circle, run_loop) -> No
     c = AsmcController(p)
     plant = stage_sim(PAPER_MODELS, substeps=5, f1_mm_s2=(-300.0, -300.0), f2_mm_s2=(100.0, 100.0))
     seen: list[tuple] = []
-    run_loop(c, plant, lambda t: circle(t, 0.5, 2.0), 800, on_step=lambda k, ctl: seen.append(ctl.theta_x + ctl.theta_y))
+    run_loop(c, plant, lambda t: circle(t, 0.5, 2.0), 800,
+             on_step=lambda k, ctl: seen.append(ctl.theta_x + ctl.theta_y))
     assert all(-50.0 <= s[2] <= 0.0 and -5.0 <= s[4] <= 5.0 for s in seen)
     assert all(-50.0 <= s[7] <= 0.0 and -5.0 <= s[8] <= 5.0 for s in seen)
     assert any(s[2] == -50.0 for s in seen)  # the true friction lies outside: clipped

@@ -46,7 +46,8 @@ def test_unknown_name_suggests_the_closest(name: str, hint: str) -> None:
 
 
 def test_unknown_name_without_a_close_match() -> None:
-    with pytest.raises(ValueError, match=r"unknown controller 'lqr'.*known: pid, smc_eso, asmc, asmc_no_coupling") as err:
+    with pytest.raises(ValueError,
+                       match=r"unknown controller 'lqr'.*known: pid, smc_eso, asmc, asmc_no_coupling") as err:
         make_controller("lqr")
     assert "did you mean" not in str(err.value)
 
@@ -63,9 +64,9 @@ def test_the_paper_controllers_are_built_ins() -> None:
 
 def test_stage_factory_is_the_registry() -> None:
     """assembly.build_controller is a thin alias: the same parameters from the stage config."""
-    from pumhil.controllers.assembly import build_controller
     from pumhil.config import load_stage
     from pumhil.controllers import registry
+    from pumhil.controllers.assembly import build_controller
 
     stage = load_stage(None, ["controllers.asmc.projection=true", "controllers.delay_compensation_s=0.0002"])
     for name in registry.builtin_names():

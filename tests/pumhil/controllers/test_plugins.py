@@ -25,7 +25,6 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests/pumhil: procs
-from procs import no_leftover_processes  # noqa: F401
 
 from pumhil.controllers import Controller, registry
 

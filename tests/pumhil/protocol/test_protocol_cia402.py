@@ -8,8 +8,16 @@ from hypothesis import strategies as st
 
 from pumhil.protocol import cia402
 from pumhil.protocol.cia402 import (
-    STATUSWORD_BASE, SW, Controlword, State, apply_controlword, decode_statusword,
-    next_controlword, next_controlword_to_disable, next_controlword_to_enable, state_of,
+    STATUSWORD_BASE,
+    SW,
+    Controlword,
+    State,
+    apply_controlword,
+    decode_statusword,
+    next_controlword,
+    next_controlword_to_disable,
+    next_controlword_to_enable,
+    state_of,
 )
 
 # statusword patterns straight from CiA 402 (bits 6..0), independent of the tables under test
