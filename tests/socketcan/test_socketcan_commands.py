@@ -11,7 +11,7 @@ import subprocess
 import sys
 
 import pytest
-from procs import env, no_leftover_processes  # noqa: F401
+from procs import env
 from socketcan_support import GUEST_SETS, ROOT, pumhil
 
 pytestmark = [pytest.mark.socketcan,

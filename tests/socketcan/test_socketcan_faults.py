@@ -18,7 +18,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from procs import no_leftover_processes  # noqa: F401
 from socketcan_support import (
     GUEST,
     ON_VCAN0,

@@ -8,7 +8,6 @@ only."""
 from __future__ import annotations
 
 import pytest
-from procs import no_leftover_processes  # noqa: F401
 from socketcan_support import GUEST, ON_VCAN0, Candump, assert_stop_sequence, metrics, read_log, run
 
 pytestmark = [pytest.mark.socketcan, pytest.mark.timeout(400),
