@@ -14,7 +14,10 @@ close: a crash before that loses the whole file.
 
 Columns: :data:`pumhil.rt.records.BASE_COLUMNS` then the controller's telemetry (``tel_*``).
 Integer columns are written as integers, the rest with ``repr`` (shortest round-trip), NaN as
-``nan``.
+``nan``. ``records.json`` next to it (:func:`records_legend`, written with the CSV's header)
+names the codes of its integer columns: ``phase`` (:class:`pumhil.rt.phases.Phase`), ``safety``
+(:class:`pumhil.rt.safety.Reason`) and the bits of ``missing``; :func:`read_legend` finds it
+(or, for a folder without one, gives this version's).
 
 metrics.json::
 
@@ -46,7 +49,7 @@ from pumhil.rt.records import INT_COLUMNS
 from pumhil.rt.ring import ShmRing
 
 __all__ = ["Recorder", "compute_metrics", "write_json", "summary_text", "load_records",
-           "TraceLogger"]
+           "TraceLogger", "records_legend", "read_legend", "code_labels"]
 
 EXPERIMENT_PHASE = 2
 
@@ -130,8 +133,51 @@ class RunningMetrics:
         return out
 
 
+def records_legend(columns: tuple[str, ...], csv_name: str = "records.csv") -> dict[str, Any]:
+    """``records.json``: what the integer codes of records.csv mean, by column."""
+    from pumhil.rt.phases import Phase
+    from pumhil.rt.safety import Reason
+
+    return {
+        "about": "the codes of records.csv's integer columns (pumhil.rt.phases.Phase, "
+                 "pumhil.rt.safety.Reason; docs: README, 'The run folder')",
+        "csv": csv_name,
+        "columns": list(columns),
+        "codes": {
+            "phase": {str(int(ph)): ph.label for ph in Phase},
+            "safety": {str(int(r)): r.label for r in Reason},
+        },
+        "bits": {"missing": {"1": "no fresh X sample this cycle", "2": "no fresh Y sample this cycle"},
+                 "overrun": {"1": "a late cycle"}},
+    }
+
+
+def legend_path(csv_path: str | Path) -> Path:
+    """Where the legend of a records CSV is: ``records.csv`` -> ``records.json``."""
+    return Path(csv_path).with_suffix(".json")
+
+
+def read_legend(where: str | Path) -> dict[str, Any]:
+    """The legend of a run folder's records.csv (``where``: the folder or the CSV); for a
+    folder without one (an older pumhil's), this version's codes."""
+    p = Path(where)
+    csv = p / "records.csv" if p.is_dir() else p
+    try:
+        return json.loads(legend_path(csv).read_text())
+    except FileNotFoundError:
+        from pumhil.rt.records import BASE_COLUMNS
+
+        return records_legend(BASE_COLUMNS)
+
+
+def code_labels(legend: dict[str, Any], column: str) -> dict[int, str]:
+    """``{code: label}`` of one coded column (``phase``, ``safety``) of a legend."""
+    return {int(k): v for k, v in (legend.get("codes") or {}).get(column, {}).items()}
+
+
 class Recorder:
-    """Drains a record ring into ``path`` (CSV) and feeds a :class:`RunningMetrics`."""
+    """Drains a record ring into ``path`` (CSV) and feeds a :class:`RunningMetrics`; the
+    CSV's legend (:func:`records_legend`) goes next to it."""
 
     def __init__(self, path: Path, columns: tuple[str, ...], ring: ShmRing,
                  flush_interval_s: float = 0.1, running: RunningMetrics | None = None):
@@ -142,6 +188,7 @@ class Recorder:
         self._f = open(self.path, "w", encoding="ascii", newline="")
         self._f.write(",".join(columns) + "\n")
         self._f.flush()
+        write_json(legend_path(self.path), records_legend(columns, self.path.name))
         self._is_int = [c in INT_COLUMNS for c in columns]
         self.running = running
         self.written = 0
