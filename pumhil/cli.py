@@ -75,7 +75,7 @@ def configure_logging(args: argparse.Namespace) -> int:
     of the two); returns the level."""
     named = getattr(logging, str(getattr(args, "log_level", "warning")).upper())
     verbose = int(getattr(args, "verbose", 0) or 0)
-    level = min(named, logging.DEBUG if verbose >= 2 else logging.INFO if verbose else logging.WARNING)
+    level = min(named, logging.DEBUG if verbose >= 2 else logging.INFO) if verbose else named
     logging.basicConfig(format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
     for name in ("pumhil", "can"):
         logging.getLogger(name).setLevel(level)
