@@ -10,6 +10,7 @@ import argparse
 import logging
 import signal
 import sys
+from typing import Any
 
 from pumhil.exitcodes import (  # noqa: F401
     EXIT_BAD_INPUT,
@@ -60,14 +61,15 @@ def add_log_flags(p: argparse.ArgumentParser, top: bool = False) -> None:
     """``-v``/``--log-level``: python logging of pumhil and python-can (default warning). On
     the top-level parser with defaults, on each command without (either place works)."""
     g = p.add_argument_group("logging")
-    default = {} if top else {"default": argparse.SUPPRESS}
+    default: dict[str, Any] = {} if top else {"default": argparse.SUPPRESS}
+    level_default: dict[str, Any] = {"default": "warning"} if top else default
     if "-v" not in p._option_string_actions:  # noqa: SLF001 - a command's own -v wins
         g.add_argument("-v", "--verbose", action="count", help="log more of pumhil and python-can: "
                        "-v info, -vv debug (on stderr)", **({"default": 0} if top else default))
     if "--log-level" not in p._option_string_actions:  # noqa: SLF001
         g.add_argument("--log-level", type=str.lower, choices=LOG_LEVELS, metavar="LEVEL",
                        help=f"log level of pumhil and python-can: {', '.join(LOG_LEVELS)} "
-                            f"(default warning)", **({"default": "warning"} if top else default))
+                            f"(default warning)", **level_default)
 
 
 def configure_logging(args: argparse.Namespace) -> int:
@@ -154,10 +156,12 @@ def cmd_compare(args) -> int:
         from pumhil.offline.progress import status
         from pumhil.ops.report import compare_figures
 
+        assert not isinstance(latency, tuple)  # refused with --figures above
         fig_args = (doc, args.figures, args.stage, args.overrides, latency)
         if "progress" in inspect.signature(compare_figures).parameters:
             with Reporter("figures") as progress:
-                made = compare_figures(*fig_args, jobs=args.jobs, progress=progress)
+                # only where compare_figures takes progress= (asked just above)
+                made = compare_figures(*fig_args, jobs=args.jobs, progress=progress)  # type: ignore[call-arg]
         else:  # the figures re-simulate every run: say so, they take as long as the tables
             n_runs = sum(len(per) for per in doc.values())
             with status(f"figures: re-simulating {n_runs} runs and drawing them into {args.figures}"):
