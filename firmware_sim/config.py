@@ -217,7 +217,6 @@ def _build(cls: type, data: Any, prefix: str, source: str) -> Any:
             extra = f"; did you mean '{prefix}{hint[0]}'?" if hint else ""
             raise SimConfigError(f"{source}: unknown key {prefix}{key!s} (value {value!r}){extra}"
                                  f" (known: {', '.join(fields)})")
-        f = fields[key]
         if cls is SimConfig and key == "faults":
             from .faults import FaultSpecError, parse_specs
 

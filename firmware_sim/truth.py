@@ -62,9 +62,11 @@ class TruthConfigError(ValueError):
 # Field helpers: ranges live in the dataclass metadata so the schema is in one place.
 
 
-def _num(*, ge: float | None = None, gt: float | None = None, le: float | None = None,
-         lt: float | None = None) -> Any:
-    return field(metadata={"ge": ge, "gt": gt, "le": le, "lt": lt})
+def _bounds(*, ge: float | None = None, gt: float | None = None, le: float | None = None,
+            lt: float | None = None) -> dict[str, float | None]:
+    """A number field's range, as its metadata: ``x: float = field(metadata=_bounds(gt=0.0))``
+    (``field()`` itself, so that type checkers see a field without a default)."""
+    return {"ge": ge, "gt": gt, "le": le, "lt": lt}
 
 
 # --------------------------------------------------------------------------------------------
@@ -76,8 +78,8 @@ class SineDisturbance:
     """One sine of the input disturbance: ``amplitude_v * sin(2*pi*frequency_hz*t + phase_rad)``."""
 
     amplitude_v: float
-    frequency_hz: float = _num(ge=0.0)
-    phase_rad: float = _num()
+    frequency_hz: float = field(metadata=_bounds(ge=0.0))
+    phase_rad: float = field(metadata=_bounds())
 
 
 @dataclass(frozen=True, slots=True)
@@ -93,29 +95,29 @@ class AxisTruth:
     """One axis: qdd + a1*qd + a0*q = b0*(u_eff + d_in(t)) + f(qd) [+ coupling on X]."""
 
     # Identified nominal coefficients (paper eqs (28), (29)).
-    b0_mm_s2_per_v: float = _num(gt=0.0)
-    a1_per_s: float = _num(ge=0.0)
-    a0_per_s2: float = _num(ge=0.0)
+    b0_mm_s2_per_v: float = field(metadata=_bounds(gt=0.0))
+    a1_per_s: float = field(metadata=_bounds(ge=0.0))
+    a0_per_s2: float = field(metadata=_bounds(ge=0.0))
     # Model mismatch: truth = identified * factor.
-    b0_factor: float = _num(gt=0.0)
-    a1_factor: float = _num(gt=0.0)
-    a0_factor: float = _num(gt=0.0)
+    b0_factor: float = field(metadata=_bounds(gt=0.0))
+    a1_factor: float = field(metadata=_bounds(gt=0.0))
+    a0_factor: float = field(metadata=_bounds(gt=0.0))
 
-    initial_position_mm: float = _num()
+    initial_position_mm: float = field(metadata=_bounds())
 
     # Friction f(qd), in acceleration units (mm/s^2) as in eq (1).
     friction_enabled: bool
-    coulomb_pos_mm_s2: float = _num(ge=0.0)
-    coulomb_neg_mm_s2: float = _num(ge=0.0)
-    offset_mm_s2: float = _num()
-    viscous_mm_s2_per_mm_s: float = _num(ge=0.0)
+    coulomb_pos_mm_s2: float = field(metadata=_bounds(ge=0.0))
+    coulomb_neg_mm_s2: float = field(metadata=_bounds(ge=0.0))
+    offset_mm_s2: float = field(metadata=_bounds())
+    viscous_mm_s2_per_mm_s: float = field(metadata=_bounds(ge=0.0))
     stribeck_enabled: bool
-    static_mm_s2: float = _num(ge=0.0)
-    stribeck_velocity_mm_s: float = _num(gt=0.0)
+    static_mm_s2: float = field(metadata=_bounds(ge=0.0))
+    stribeck_velocity_mm_s: float = field(metadata=_bounds(gt=0.0))
 
     # Drive dead zone on the input voltage.
     dead_zone_enabled: bool
-    dead_zone_v: float = _num(ge=0.0)
+    dead_zone_v: float = field(metadata=_bounds(ge=0.0))
 
     disturbance: InputDisturbance
 
@@ -156,10 +158,10 @@ class CouplingTruth:
 
 @dataclass(frozen=True, slots=True)
 class PlantTruth:
-    substeps_per_ms: int = _num(ge=10)
-    u_max_v: float = _num(gt=0.0)
-    hard_stop_mm: float = _num(gt=0.0)
-    zero_velocity_band_mm_s: float = _num(gt=0.0)
+    substeps_per_ms: int = field(metadata=_bounds(ge=10))
+    u_max_v: float = field(metadata=_bounds(gt=0.0))
+    hard_stop_mm: float = field(metadata=_bounds(gt=0.0))
+    zero_velocity_band_mm_s: float = field(metadata=_bounds(gt=0.0))
     x: AxisTruth
     y: AxisTruth
     coupling_y_to_x: CouplingTruth
@@ -193,8 +195,8 @@ class PlantTruth:
 class EncoderTruth:
     """Integrated linear encoder, both axes: noise (std) is added before quantisation."""
 
-    resolution_um: float = _num(gt=0.0)
-    noise_um: float = _num(ge=0.0)
+    resolution_um: float = field(metadata=_bounds(gt=0.0))
+    noise_um: float = field(metadata=_bounds(ge=0.0))
 
 
 @dataclass(frozen=True, slots=True)
@@ -290,7 +292,7 @@ def _convert(tp: Any, value: Any, dotted: str, meta: Any, ctx: _Ctx) -> Any:
             ctx.error(dotted, "expected true or false", value)
             return _MISSING
         return value
-    elif dataclasses.is_dataclass(tp):
+    elif isinstance(tp, type) and dataclasses.is_dataclass(tp):
         return _build(tp, value, dotted, ctx)
     elif typing.get_origin(tp) is tuple:
         (item_tp, _ellipsis) = typing.get_args(tp)
