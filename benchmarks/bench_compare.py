@@ -9,10 +9,10 @@ comparison (every experiment, every controller) under 60 s.
 import statistics
 import time
 
-from pumhil.offline.compare import compare, simulate
-from pumhil.config import load_experiment, load_stage
-from pumhil.offline.paper import CONTROLLER_NAMES
 from firmware_sim.truth import load_truth
+from pumhil.config import load_experiment, load_stage
+from pumhil.offline.compare import compare, simulate
+from pumhil.offline.paper import CONTROLLER_NAMES
 
 
 def main():

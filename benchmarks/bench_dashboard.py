@@ -25,7 +25,6 @@ import sys
 import tempfile
 import termios
 import threading
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -101,7 +100,7 @@ def main() -> int:
         print(f"{'run':>4} {'dashboard':>9} {'status':>7} {'late p50':>9} {'late p99':>9} "
               f"{'host p99':>9} {'overruns':>8}")
         k = 0
-        for i in range(args.runs):
+        for _ in range(args.runs):
             for dash in (False, True):
                 k += 1
                 out = Path(tmp) / f"run{k}"

@@ -34,8 +34,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from pumhil.offline.compare import BusLockstep, simulate  # noqa: E402
 from pumhil.config import list_experiments, load_experiment, load_stage  # noqa: E402
+from pumhil.offline.compare import BusLockstep, simulate  # noqa: E402
 from pumhil.ops.run import lockstep_latency_s  # noqa: E402
 
 KEYS = (("x", "rms_um"), ("y", "rms_um"), ("x", "max_um"), ("y", "max_um"), (None, "ae_um"))

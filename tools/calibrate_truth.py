@@ -25,11 +25,10 @@ from concurrent.futures import ProcessPoolExecutor
 import numpy as np
 from scipy.optimize import minimize
 
-from pumhil.offline.compare import simulate
-from pumhil.config import load_experiment, load_stage
-from pumhil.offline.paper import paper_cell
-
 from firmware_sim.truth import load_truth
+from pumhil.config import load_experiment, load_stage
+from pumhil.offline.compare import simulate
+from pumhil.offline.paper import paper_cell
 
 FREQS = ("1", "5", "10")
 BASELINES = ("pid", "smc_eso")
@@ -43,10 +42,13 @@ PARAMS = [
     # Capped at about 0.5 V at the identified gain (0.84 V at the true X gain of 0.6 b0):
     # friction much beyond 10 % of full scale, and the paper's stage could not have tracked
     # the 10 Hz circle to 7 µm with ASMC.
-    ("coulomb_x_mm_s2", lambda v: {"plant.x.coulomb_pos_mm_s2": v, "plant.x.coulomb_neg_mm_s2": 1.1 * v}, 1500, 50, 2500),
-    ("coulomb_y_mm_s2", lambda v: {"plant.y.coulomb_pos_mm_s2": 1.1 * v, "plant.y.coulomb_neg_mm_s2": v}, 700, 50, 1200),
+    ("coulomb_x_mm_s2", lambda v: {"plant.x.coulomb_pos_mm_s2": v, "plant.x.coulomb_neg_mm_s2": 1.1 * v},
+     1500, 50, 2500),
+    ("coulomb_y_mm_s2", lambda v: {"plant.y.coulomb_pos_mm_s2": 1.1 * v, "plant.y.coulomb_neg_mm_s2": v},
+     700, 50, 1200),
     ("static_ratio", None, 1.5, 1.0, 3.0),
-    ("stribeck_velocity_mm_s", lambda v: {"plant.x.stribeck_velocity_mm_s": v, "plant.y.stribeck_velocity_mm_s": v}, 1.0, 0.05, 20.0),
+    ("stribeck_velocity_mm_s", lambda v: {"plant.x.stribeck_velocity_mm_s": v, "plant.y.stribeck_velocity_mm_s": v},
+     1.0, 0.05, 20.0),
     ("noise_um", lambda v: {"encoder.noise_um": v}, 0.1, 0.01, 2.0),
     ("dead_zone_v", lambda v: {"plant.x.dead_zone_v": v, "plant.y.dead_zone_v": v}, 0.03, 0.001, 0.1),
 ]

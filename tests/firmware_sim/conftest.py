@@ -7,7 +7,6 @@ exited cleanly (code 0), left no child process behind and no longer listens on i
 from __future__ import annotations
 
 import pytest
-
 from fwsim_support import SimProcess, _pid_alive, port_listening
 
 

@@ -159,7 +159,7 @@ class SimProcess:
         except subprocess.TimeoutExpired:
             self.proc.kill()
             self.proc.wait(5)
-            raise AssertionError(f"simulator did not exit within {timeout} s of signal {sig}")
+            raise AssertionError(f"simulator did not exit within {timeout} s of signal {sig}") from None
         for t in self._threads:
             t.join(5)
         self.returncode = self.proc.returncode
