@@ -117,7 +117,7 @@ class _AxisConsts:
 
 def _check_finite(name: str, v: object) -> float:
     try:
-        f = float(v)  # type: ignore[arg-type]
+        f = float(v)  # type: ignore[arg-type]  # float() decides; what it rejects is the ValueError below
     except (TypeError, ValueError):
         raise ValueError(f"{name}: expected a finite number, got {v!r}") from None
     if not math.isfinite(f):
