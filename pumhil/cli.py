@@ -164,7 +164,8 @@ def cmd_compare(args) -> int:
                 made = compare_figures(*fig_args, jobs=args.jobs, progress=progress)  # type: ignore[call-arg]
         else:  # the figures re-simulate every run: say so, they take as long as the tables
             n_runs = sum(len(per) for per in doc.values())
-            with status(f"figures: re-simulating {n_runs} runs and drawing them into {args.figures}"):
+            with status(f"figures: re-simulating {n_runs} run{'s' if n_runs != 1 else ''} and "
+                        f"drawing them into {args.figures}"):
                 made = compare_figures(*fig_args, jobs=args.jobs)
         n = sum(len(f) for f in made.values())
         print(f"wrote {n} figures and {args.figures}/summary.md")

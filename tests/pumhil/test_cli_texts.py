@@ -189,3 +189,16 @@ def test_no_readme_command_writes_into_a_tracked_file():
     written = [(" ".join(a), a[i + 1]) for a in COMMANDS for i, x in enumerate(a[:-1]) if x in OUTPUT_FLAGS]
     assert written
     assert [w for w in written if w[1] in tracked] == []
+
+
+@pytest.mark.timeout(240)
+def test_compare_figures_reports_progress_off_a_terminal(tmp_path):
+    r = pumhil("compare", "-e", "circle-1hz", "--controller", "asmc", "--figures", str(tmp_path / "f"),
+               "-j", "1", timeout=220)
+    assert r.returncode == 0, r.stderr
+    lines = r.stderr.splitlines()
+    assert "compare: 1/1 circle-1hz asmc" in r.stderr
+    # the figures' phase: a line per item, or (figures without a progress hook) a start and an end
+    figures = [x for x in lines if x.startswith("figures")]
+    assert len(figures) >= 2 and ("done" in figures[-1] or figures[-1].startswith("figures: 1/1")), lines
+    assert (tmp_path / "f" / "summary.md").exists()
