@@ -187,7 +187,7 @@ def test_soft_limit_mistakes(tmp_path):
     assert has(found, 3, "must be inside the stage's soft stroke ±9.5 mm and not 0")
     assert has(found, 4, "must be inside the stage's soft stroke")
     assert has(found, 5, "from_mm: the start must be inside the lowered soft limit 0.3 mm")
-    assert has(found, 5, "expect_reason: expected reason names")
+    assert has(found, 5, "expect_reason: 3 is no stop reason")
 
 
 # ---------------------------------------------------------------------------- drive_fault
@@ -276,3 +276,29 @@ def test_select_by_number_name_or_kind(tmp_path):
     assert status == ["not run", "not run", "deselected"]
     with pytest.raises(ScriptError, match="no step matches"):
         load_script(p, sim=False, select=["nothing"])
+
+
+# ---------------------------------------------------------------------------- fixed on the way
+
+
+def test_expect_reason_must_name_stop_reasons(tmp_path):
+    found = problems(tmp_path, """\
+        - drive_fault: {axis: x, expect_reason: 5}
+        - soft_limit: {axis: x, soft_limit_mm: 0.2, expect_reason: [soft_limt]}
+        """)
+    assert has(found, 2, "expect_reason: expected a reason name or a list")
+    assert has(found, 3, "'soft_limt' is no stop reason") and any("soft_limit" in m for _, m in found)
+
+
+def test_a_real_stage_time_must_be_seconds(tmp_path):
+    found = problems(tmp_path, """\
+        - drive_fault: {axis: x, real_stage: {operator_action: press the e-stop, within_s: soon}}
+        """)
+    assert any("real_stage.within_s: expected seconds" in m and "soon" in m for _, m in found)
+
+
+def test_than_as_one_name_is_named_whole(tmp_path):
+    s = one(tmp_path, """\
+        - compare: {experiment: circle-10hz, metric: x.rms_um, better: asmc, than: pid}
+        """)
+    assert s.name.endswith("asmc better than pid in x.rms_um")

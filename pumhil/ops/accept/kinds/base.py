@@ -147,7 +147,22 @@ def axis(ctx: Context, step: Step, where: str) -> str:
     return str(a)
 
 
-def reasons(step: Step, default: tuple[str, ...]) -> Any:
-    """``expect_reason:`` as a list (one name, or a list of them), else ``default``."""
+def reasons(step: Step, default: tuple[str, ...], ctx: Context | None = None,
+            where: str = "") -> list[str]:
+    """``expect_reason:`` as a list (one name, or a list of them), else ``default``; with
+    ``ctx``, anything else is a problem at its line (names are the stop reasons' labels)."""
     r = step.cfg.get("expect_reason", list(default))
-    return [r] if isinstance(r, str) else r
+    names = [r] if isinstance(r, str) else r
+    if ctx is not None:
+        from pumhil.rt.safety import Reason
+
+        known = [x.label for x in Reason]
+        if not isinstance(names, list) or not names:
+            ctx.v.err(step.cfg.line_of("expect_reason"),
+                      f"{where}.expect_reason: expected a reason name or a list of them, got {r!r}")
+            return list(default)
+        for n in names:
+            if not isinstance(n, str) or n not in known:
+                ctx.v.err(step.cfg.line_of("expect_reason"),
+                          f"{where}.expect_reason: {n!r} is no stop reason{hint(str(n), known)}")
+    return [str(n) for n in names] if isinstance(names, list) else list(default)

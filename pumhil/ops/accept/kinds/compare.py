@@ -60,7 +60,7 @@ class Compare(base.StepKind):
 
     def default_name(self, step: Step) -> str:
         return (f"{step.cfg.get('experiment')}: {self.better} better than "
-                f"{', '.join(map(str, step.cfg.get('than') or []))} in {self.metric}")
+                f"{', '.join(self.than)} in {self.metric}")
 
     def run(self, runner: Runner, step: Step) -> None:
         path, unit, _ = EXPERIMENT_METRICS[self.metric]

@@ -58,7 +58,7 @@ class DriveFault(base.StepKind):
         at = ctx.v.optional(step.cfg, "at_s", where, 0.5, lo=0.0, hi=60.0)
         code = _code(ctx, step, where)
         ctrl = base.controller(ctx, step, where)
-        reasons = base.reasons(step, FAULT_REASONS)
+        reasons = base.reasons(step, FAULT_REASONS, ctx, where)
         real = _real_stage(ctx, step, where)
         stage = base.step_stage(ctx, step)
         exp = None
@@ -132,6 +132,11 @@ def _real_stage(ctx: base.Context, step: Step, where: str) -> dict[str, Any] | N
         if k not in REAL_STAGE_KEYS:
             ctx.v.err(real.line_of(k) if isinstance(real, LDict) else step.line,
                       f"{where}.real_stage: unknown key {k!r}{hint(k, REAL_STAGE_KEYS)}")
+    w = real.get("within_s", 30.0)
+    if isinstance(w, bool) or not isinstance(w, (int, float)) or not 0 < w <= 3600:
+        ctx.v.err(real.line_of("within_s") if isinstance(real, LDict) else step.line,
+                  f"{where}.real_stage.within_s: expected seconds in (0, 3600], got {w!r}")
+        return None
     return real
 
 

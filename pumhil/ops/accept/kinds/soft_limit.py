@@ -58,7 +58,7 @@ class SoftLimit(base.StepKind):
         speed = v.optional(c, "speed_mm_s", where, 0.5, lo=0.0, lo_open=True, hi=10.0)
         frm = v.point(c, "from_mm", where) if "from_mm" in c else (0.0, 0.0)
         ctrl = base.controller(ctx, step, where)
-        reasons = base.reasons(step, SOFT_REASONS)
+        reasons = base.reasons(step, SOFT_REASONS, ctx, where)
         stage = base.step_stage(ctx, step)
         if soft is None or beyond is None or speed is None or frm is None or stage is None:
             return None
@@ -74,9 +74,6 @@ class SoftLimit(base.StepKind):
         exp = base.generated(ctx, step, where, "soft-limit", _approach(axis, soft, beyond, speed, frm),
                              stage)  # inside the stage's real limits
         lowered = base.step_stage(ctx, step, [f"limits.soft_stroke_mm={abs(soft)}"])
-        for r in reasons:
-            if not isinstance(r, str):
-                v.err(c.line_of("expect_reason"), f"{where}.expect_reason: expected reason names")
         if len(v.problems) > n0 or ctrl is None or exp is None or lowered is None:
             return None
         return cls(lowered, ctrl, exp, axis, abs(soft), stage.limits.hard_stroke_mm,
