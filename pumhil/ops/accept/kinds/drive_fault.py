@@ -162,11 +162,13 @@ def _check_fault(ctx: base.Context, step: Step, where: str, fault: str) -> None:
 
 
 def _detection(res: RunResult, stop: dict[str, Any]) -> dict[str, float | None]:
-    """From the injection (the simulator's log) to the host's stop: ms and cycles."""
-    det = cycles = None
+    """From the injection (the simulator's log) to the host's stop: ms and cycles. In
+    lockstep the host's stop is stamped on the simulated clock, so the time is the cycles
+    times the period there; in real time both are the machine's monotonic clock."""
+    det: float | None = None
+    cycles = None
     inj = sim_fault_events(res.out, "drive_fault")
     if inj and stop.get("t_ns"):
-        det = (stop["t_ns"] - inj[0]["mono_ns"]) / 1e6
         c, d = read_records(res.out)
         # the fault is injected while its cycle's SYNC is delivered: that cycle is the last
         # one whose SYNC went out before the injection
@@ -174,6 +176,11 @@ def _detection(res: RunResult, stop: dict[str, Any]) -> dict[str, float | None]:
         tr = np.nonzero(d[:, c["safety"]] != 0)[0]
         if len(at) and len(tr):
             cycles = int(d[tr[0], c["cycle"]] - d[at[-1], c["cycle"]])
+        if "lockstep" in str(res.metrics.get("mode", "")):
+            period_ms = float(np.median(d[:, c["dt_s"]])) * 1e3 if len(d) else 1.0
+            det = None if cycles is None else cycles * period_ms
+        else:
+            det = (stop["t_ns"] - inj[0]["mono_ns"]) / 1e6
     return {"detection_ms": det, "detection_cycles": cycles}
 
 
