@@ -31,9 +31,9 @@ others (seeded by the simulator's seed).
                       hardware fault), ``detail=``, ``persistent=true``: re-faults after
                       every fault reset
 ``disconnect``        the userspace bus closes the connection (socketcand or unixcan)
-                      of the client that sent the SYNC (``who=host``, the default: the host's bus is gone,
-                      other clients such as a trace logger stay) or of every client
-                      (``who=all``)
+                      of the client that sent the SYNC (``who=host``, the default: the
+                      host's bus is gone, other clients such as a trace logger stay) or
+                      of every client (``who=all``)
 ``bus_off``           the bus refuses frames: from the clients (``who=host``, the
                       default: the host's frames are lost, the drives still talk) or
                       from everyone (``who=all``), for ``for=S`` (default: to the end)
@@ -336,9 +336,9 @@ class _State:
 class FaultInjector:
     """Applies the specs to one simulated stage on one hub. :meth:`install` hooks it in.
 
-    ``server``: the hub's socketcand server, whose TCP clients ``disconnect`` closes, or a
-    list of servers (the socketcand and the unixcan server: a host on either is a client;
-    None or empty: there are no clients, e.g. on a kernel CAN channel)."""
+    ``server``: the hub's socketcand server, whose TCP clients ``disconnect`` closes,
+    or a list of servers (the socketcand and the unixcan server: a host on either is a
+    client; None or empty: there are no clients, e.g. on a kernel CAN channel)."""
 
     def __init__(self, specs: tuple[FaultSpec, ...] | list[FaultSpec], *, hub: Any,
                  stage: Any, server: Any = None, seed: int = 0, log: Any = sys.stderr):
@@ -435,15 +435,22 @@ class FaultInjector:
             self._skip = None
             return False
         cid = f.can_id
-        is_sync = cid == 0x080 and not f.extended and len(f.data) == 1
-        if is_sync:
+        if cid == 0x080 and not f.extended and len(f.data) == 1:
             self.n_sync += 1
             if self.t0 is None:
                 self.t0 = _perf()
             if self._on_sync(src):
                 return True
         t = self.now_s()
-        # windows that act on frames
+        if self._window_takes(f, src, t):
+            return True
+        if 0x701 <= cid <= 0x77F and not f.extended:
+            self.last_heartbeat_mono_ns[cid - 0x700] = time.monotonic_ns()
+        return self._frame_fault_takes(f, src, t)
+
+    def _window_takes(self, f: Any, src: Any, t: float) -> bool:
+        """Whether an active window takes ``f`` (bus off, a heartbeat stopped); the
+        windows that are over end here."""
         for st in self._other:
             s = st.spec
             if not st.active:
@@ -458,15 +465,17 @@ class FaultInjector:
                     return True
             elif s.kind == "heartbeat_stop":
                 node = self.node_ids["xy".index(s.axis or "x")]
-                if cid == 0x700 + node and not f.extended:
+                if f.can_id == 0x700 + node and not f.extended:
                     self.counts["heartbeats_suppressed"] += 1
                     return True
-        if 0x701 <= cid <= 0x77F and not f.extended:
-            self.last_heartbeat_mono_ns[cid - 0x700] = time.monotonic_ns()
-        # frame faults
+        return False
+
+    def _frame_fault_takes(self, f: Any, src: Any, t: float) -> bool:
+        """Whether a drop, delay or reorder takes ``f``. A frame that another reorder
+        held back for goes on now, before what was held."""
+        cid = f.can_id
         held_release: list[_State] = []
         for st in self._frame_states:
-            s = st.spec
             if st.held and not (st.ids is None or cid in st.ids):
                 held_release.append(st)
                 continue
@@ -474,31 +483,35 @@ class FaultInjector:
                 continue
             if f.extended:
                 continue
-            if not self._frame_selected(st, t):
-                continue
-            if s.kind == "drop":
-                self.counts["dropped"] += 1
-                self._event(st, "dropped", id=f"0x{cid:03X}")
-                return True
-            if s.kind == "delay":
-                self.counts["delayed"] += 1
-                self._event(st, "delayed", id=f"0x{cid:03X}", ms=s.ms)
-                self.hub.reactor.call_at(_perf() + s.ms * 1e-3,
-                                         lambda f=f, src=src: self._reinject(f, src))
-                return True
-            if s.kind == "reorder":
-                self.counts["reordered"] += 1
-                self._event(st, "held", id=f"0x{cid:03X}")
-                st.held.append((f, src))
-                if st.hold_timer is None:
-                    st.hold_timer = self.hub.reactor.call_at(
-                        _perf() + _REORDER_MAX_HOLD_S, lambda st=st: self._release(st))
+            if self._frame_selected(st, t) and self._take(st, f, src):
                 return True
         if held_release:
-            # this frame first, then what was held back
             self._reinject(f, src)
             for st in held_release:
                 self._release(st)
+            return True
+        return False
+
+    def _take(self, st: _State, f: Any, src: Any) -> bool:
+        s = st.spec
+        cid = f.can_id
+        if s.kind == "drop":
+            self.counts["dropped"] += 1
+            self._event(st, "dropped", id=f"0x{cid:03X}")
+            return True
+        if s.kind == "delay":
+            self.counts["delayed"] += 1
+            self._event(st, "delayed", id=f"0x{cid:03X}", ms=s.ms)
+            self.hub.reactor.call_at(_perf() + s.ms * 1e-3,
+                                     lambda f=f, src=src: self._reinject(f, src))
+            return True
+        if s.kind == "reorder":
+            self.counts["reordered"] += 1
+            self._event(st, "held", id=f"0x{cid:03X}")
+            st.held.append((f, src))
+            if st.hold_timer is None:
+                st.hold_timer = self.hub.reactor.call_at(
+                    _perf() + _REORDER_MAX_HOLD_S, lambda st=st: self._release(st))
             return True
         return False
 
@@ -625,6 +638,6 @@ class FaultInjector:
 
 
 def _is_client(src: Any) -> bool:
-    """Whether ``src`` is a client of the bus's servers (the host: socketcand over TCP or
-    unixcan), not a drive or the kernel link."""
+    """Whether ``src`` is a client of the bus's servers (the host: socketcand over TCP
+    or unixcan), not a drive or the kernel link."""
     return isinstance(src, (Client, UnixClient))

@@ -1,10 +1,10 @@
 """The bus itself, in memory: its members, the fan-out of every frame, its statistics.
 
 Semantics of a real bus: every member sees every frame the others put on the bus, never
-its own, in one bus-wide order. Members are in-process :class:`Attachment`\\ s (the
-simulated drives and the stage's clock, called by function) and :class:`Port`\\ s, the
-ways off this process: the socketcand server and its TCP clients (:mod:`.socketcand`)
-and a link to a kernel CAN channel (:mod:`.kernel`).
+its own, in one bus-wide order. Members are in-process nodes (:class:`Attachment`: the
+simulated drives and the stage's clock, called by function) and ports, the ways off this
+process (:class:`Port`: the socketcand server and its TCP clients, :mod:`.socketcand`;
+the unixcan server, :mod:`.unixcan`; a link to a kernel CAN channel, :mod:`.kernel`).
 
 A frame put on the bus from inside a delivery (a drive answering the SYNC) is queued and
 delivered after the current one, so every member sees the same order. Fault injection
