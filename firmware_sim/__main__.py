@@ -54,9 +54,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--port", type=int,
                    help="hub TCP port (default 29536; 0 = any free port)")
     p.add_argument("--unixcan", metavar="PATH",
-                   help="also serve the bus on this Unix socket in binary records (@NAME: "
-                        "an abstract socket, no file), next to socketcand: python-can's "
-                        "interface unixcan (pumhil/ops/unixcan.py) reaches it; hub only")
+                   help="also serve the bus on this Unix socket in binary records "
+                        "(@NAME: an abstract socket, no file), next to socketcand: "
+                        "python-can's interface unixcan (pumhil/ops/unixcan.py) "
+                        "reaches it; hub only")
     p.add_argument("--channel", help="channel name (default vcan0)")
     p.add_argument("--bitrate", type=int, help="nominal bit rate of the timing model")
     p.add_argument("--lockstep", action="store_true",
@@ -137,7 +138,8 @@ def _open_bus(cfg: SimConfig, interface: str, reactor: Reactor,
                 ready += f" unixcan={unixcan}"
             return hub, servers, ready
         if unixcan is not None:
-            raise BusError("--unixcan serves the userspace hub: it needs --interface hub")
+            raise BusError(
+                "--unixcan serves the userspace hub: it needs --interface hub")
         SocketCanLink(hub, b.channel)
         return hub, [], f"python-can: interface=socketcan channel={b.channel}"
     except BusError:
