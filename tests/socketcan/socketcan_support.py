@@ -23,8 +23,11 @@ from procs import ROOT, env
 ON_VCAN0 = ("--sim", "--sim-bus", "socketcan", "-c", "vcan0")
 #: The guest has one CPU: a SCHED_FIFO loop and simulator exchanging frames as fast as they
 #: can would starve pumhil run's heartbeat thread (SCHED_FIFO 1) behind them, and a cold
-#: start there takes seconds. Neither is what these tests are about.
-GUEST_SETS = ("--set", "loop.realtime=false", "--set", "safety.parent_timeout_s=10")
+#: start there takes seconds. The lockstep sample window stays a wall-clock bound (how long
+#: the loop waits for a simulator that does not answer at all): a guest on a loaded host can
+#: take longer than 0.5 s to answer. None of this is what these tests are about.
+GUEST_SETS = ("--set", "loop.realtime=false", "--set", "safety.parent_timeout_s=10",
+              "--set", "loop.lockstep_sample_timeout_s=5")
 GUEST = ("--lockstep", "--no-dashboard", "--no-report", *GUEST_SETS)
 
 

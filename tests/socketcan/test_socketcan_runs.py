@@ -19,14 +19,21 @@ WALL_COLUMNS = {"t_deadline_ns", "t_sync_ns", "t_tpdo_x_ns", "t_tpdo_y_ns", "t_c
                 "t_rpdo_ns", "lateness_us", "host_us", "overrun"}
 
 
-def _records(folder) -> list[tuple[str, ...]]:
-    """records.csv without the wall-clock columns, as written (text)."""
+def _records(folder) -> list[dict[str, str]]:
+    """records.csv's rows without the wall-clock columns, as written (text)."""
     import csv
 
     with open(folder / "records.csv", newline="") as f:
-        rows = list(csv.reader(f))
-    keep = [i for i, c in enumerate(rows[0]) if c not in WALL_COLUMNS]
-    return [tuple(r[i] for i in keep) for r in rows]
+        return [{k: v for k, v in row.items() if k not in WALL_COLUMNS}
+                for row in csv.DictReader(f)]
+
+
+def assert_same_records(a: list[dict[str, str]], b: list[dict[str, str]]) -> None:
+    """Row for row; the first row that differs is named with its differing columns."""
+    for ra, rb in zip(a, b):
+        diff = {k: (ra[k], rb[k]) for k in ra if ra[k] != rb.get(k)}
+        assert not diff, f"cycle {ra.get('cycle')}: {diff}"
+    assert len(a) == len(b)
 
 
 def _tracking(m: dict) -> dict:
@@ -58,7 +65,7 @@ def test_a_lockstep_run_on_vcan0_equals_the_userspace_bus(tmp_path, controller):
     assert on_vcan["timing"]["cycles"] == on_hub["timing"]["cycles"] > 4000
     assert on_vcan["records"]["dropped"] == 0 and on_vcan["bus"]["errors"] == 0
     assert all(v is not None for v in _tracking(on_vcan).values())
-    assert _records(tmp_path / "vcan0") == _records(tmp_path / "hub")
+    assert_same_records(_records(tmp_path / "vcan0"), _records(tmp_path / "hub"))
     assert _tracking(on_vcan) == pytest.approx(_tracking(on_hub), rel=1e-12, abs=0)
 
 
