@@ -82,6 +82,7 @@ loop:
   priority: 80
   cpu: null                # null: the last CPU
   sim_realtime: true       # --sim: the simulator at priority - 1 on another CPU
+  sim_transport: unixcan   # --sim: the loop's bus client (unixcan or socketcand)
   enable_timeout_s: 0.5
   lead_in_speed_mm_s: 2.0  # gentle: the move to the start runs at ~2 mm/s mean
   lead_in_min_s: 0.1

@@ -228,6 +228,10 @@ class LoopConfig:
                               doc="--sim: run the simulator SCHED_FIFO at priority-1 on another CPU, where permitted "
                                   "(also with scheduler other: the simulated drives stand for hardware, which answers "
                                   "on time whatever the host's scheduling)")
+    sim_transport: Literal["unixcan", "socketcand"] = spec(
+        "unixcan", doc="--sim: the loop's way onto the simulator's bus: unixcan (binary records over a Unix "
+                       "socket, as cheap as a kernel CAN socket) or socketcand (python-can's TCP text client); "
+                       "the trace and any other tool stay on socketcand, on the same bus")
     enable_timeout_s: float = spec(0.5, doc="CiA 402 enable sequence must finish within this, s", min=0.01, max=10.0)
     lead_in_speed_mm_s: float = spec(2.0, min=0, exclusive_min=True, max=50.0,
                                      doc="mean speed of the minimum-jerk move to the trajectory's start, mm/s")

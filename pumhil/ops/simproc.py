@@ -1,8 +1,9 @@
 """``--sim``: the simulated drives as a child process, ``python -m firmware_sim``.
 
 pumhil talks to the simulator only as a process and over the bus: it starts it, reads its
-ready line (``python-can: interface=socketcand host=... port=... channel=...``) and never
-imports it. It must never leave it running:
+ready line (``python-can: interface=socketcand host=... port=... channel=...``, with
+``unixcan=@name`` when asked for the binary transport too) and never imports it. It must never
+leave it running:
 
 * :meth:`Simulator.stop` (SIGTERM, then SIGKILL after a grace period) runs from ``finally``
   in pumhil/ops/run.py and from an ``atexit`` hook;
@@ -141,7 +142,8 @@ class Simulator:
     def __init__(self, *, lockstep: bool, node_ids: tuple[int, int], host_time_s: float,
                  log_path: Path, config_dir: Path, realtime_priority: int | None = None,
                  cpus: set[int] | None = None, seed: int | None = None,
-                 extra_args: list[str] | None = None, socketcan_channel: str | None = None):
+                 extra_args: list[str] | None = None, socketcan_channel: str | None = None,
+                 unixcan: bool = False):
         self.lockstep = lockstep
         self.node_ids = node_ids
         self.host_time_s = host_time_s
@@ -153,8 +155,12 @@ class Simulator:
         self.extra_args = extra_args or []
         #: None: the userspace hub on a free loopback port; else the kernel channel it joins
         self.socketcan_channel = socketcan_channel
+        #: also serve the hub on an abstract Unix socket (python-can interface unixcan,
+        #: pumhil/ops/unixcan.py): :attr:`unixcan_kwargs` once started
+        self.unixcan = unixcan and socketcan_channel is None
         self.proc: subprocess.Popen | None = None
         self.bus_kwargs: dict | None = None
+        self.unixcan_kwargs: dict | None = None
         self._log: TextIO | None = None
         self._reader: threading.Thread | None = None
         self.stats_line = ""
@@ -181,6 +187,9 @@ class Simulator:
         bus = (["--interface", "hub", "--host", "127.0.0.1", "--port", "0"]
                if self.socketcan_channel is None
                else ["--interface", "socketcan", "--channel", self.socketcan_channel])
+        if self.unixcan:
+            # abstract: no file to remove, whatever ends the simulator
+            bus += ["--unixcan", f"@pumhil-sim-{os.getpid()}-{os.urandom(4).hex()}"]
         cmd = [sys.executable, "-m", "firmware_sim", *bus, "--config", str(self._config_file()),
                "--node-x", str(self.node_ids[0]), "--node-y", str(self.node_ids[1])]
         if self.lockstep:
@@ -209,6 +218,7 @@ class Simulator:
                 log.write(line)
                 if line.startswith("python-can:"):
                     self.bus_kwargs = _parse_ready(line)
+                    self.unixcan_kwargs = _parse_unixcan(line)
                     break
         finally:
             sel.close()
@@ -275,6 +285,17 @@ def _parse_ready(line: str) -> dict:
         out["channel"] = kv["channel"]
     if out["interface"] == "socketcand":
         out["tcp_tune"] = True
+    return out
+
+
+def _parse_unixcan(line: str) -> dict | None:
+    """The python-can kwargs of the ready line's ``unixcan=PATH`` (None: not served)."""
+    kv = dict(part.split("=", 1) for part in line.split(":", 1)[1].split() if "=" in part)
+    if "unixcan" not in kv:
+        return None
+    out: dict = {"interface": "unixcan", "path": kv["unixcan"]}
+    if "channel" in kv:
+        out["channel"] = kv["channel"]
     return out
 
 

@@ -186,7 +186,8 @@ class _Run:
                                                 and lc.priority > 1 else None),
                              cpus=others if lc.realtime else None, seed=plan.stage.simulation.seed,
                              extra_args=(["--truth", truth] if truth else []) + list(plan.sim_args),
-                             socketcan_channel=plan.sim_channel)
+                             socketcan_channel=plan.sim_channel,
+                             unixcan=lc.sim_transport == "unixcan")
         try:
             bus_kwargs = self.sim.start()
         except SimulatorError as exc:
@@ -195,9 +196,12 @@ class _Run:
             self.result = {"exit_code": EXIT_BUS_FAILURE, "status": "fault",
                            "stop": {"reason": "bus_lost", "text": first_line(exc)}}
             raise _Abort from None
+        loop_bus = self.sim.unixcan_kwargs
         self.out.say(f"pumhil: simulator pid {self.sim.pid} "
                      f"({'lockstep' if plan.lockstep else 'real time'}), python-can: "
-                     + " ".join(f"{k}={v}" for k, v in bus_kwargs.items()))
+                     + " ".join(f"{k}={v}" for k, v in bus_kwargs.items())
+                     + ("" if loop_bus is None else
+                        "; the loop: " + " ".join(f"{k}={v}" for k, v in loop_bus.items())))
         return bus_kwargs
 
     def _start_recording(self, bus_kwargs: dict) -> None:
@@ -226,11 +230,14 @@ class _Run:
         from pumhil.rt import loop as loop_mod
 
         plan, lc = self.plan, self.plan.stage.loop
-        loop_bus = bus_kwargs
+        # --sim: the loop on the simulator's unixcan socket (loop.sim_transport), the trace and
+        # everything else on its socketcand server, one bus
+        unixcan = self.sim.unixcan_kwargs if self.sim is not None else None
+        loop_bus = bus_kwargs if unixcan is None else unixcan
         if plan.host_faults:
             from pumhil.ops.faultbus import wrap_bus_kwargs
 
-            loop_bus = wrap_bus_kwargs(bus_kwargs, plan.host_faults, plan.stage.simulation.seed)
+            loop_bus = wrap_bus_kwargs(loop_bus, plan.host_faults, plan.stage.simulation.seed)
         ctx = mp.get_context("spawn")
         self.link = ParentLink.create(ctx)
         spec = loop_mod.LoopSpec(stage=plan.stage, experiment=plan.experiment,
