@@ -127,6 +127,11 @@ _TPDO = struct.Struct("<iHH")
 _RPDO = struct.Struct("<Hh")
 _EMCY = struct.Struct("<HBBi")
 
+#: Lockstep: this many heartbeat periods of wall time without a SYNC (and no NMT stop), and the
+#: heartbeat goes back to the wall clock: a host gone. Far longer than any stall of a host's
+#: stepping, which must change nothing.
+SYNC_QUIET_PERIODS = 20
+
 
 class Nmt(enum.IntEnum):
     """NMT states as the heartbeat carries them."""
@@ -256,6 +261,7 @@ class DriveNode:
         #: outlasts a reset.
         self._hb_on_sync_clock = False
         self._hb_next_us = 0
+        self._last_sync_wall = 0.0
         # diagnostics (kept across resets: they belong to the simulator, not the drive's
         # RAM)
         self.counters = {"malformed": 0, "unknown": 0, "foreign": 0, "ignored_state": 0,
@@ -308,6 +314,7 @@ class DriveNode:
             return
         if self._hb_on_sync_clock:
             self._hb_next_us = self.io.now_us() + self._hb_period_us
+            self._hb_timer = self.io.call_at(self.io.wall() + self._hb_period_s, self._sync_watch)
         else:
             self._hb_next = self.io.wall() + self._hb_period_s
             self._hb_timer = self.io.call_at(self._hb_next, self._heartbeat)
@@ -329,13 +336,38 @@ class DriveNode:
         before it, the wall-clock heartbeat lets the host find the node."""
         if self._hb_period_us <= 0 or not self.powered:
             return
+        self._last_sync_wall = self.io.wall()
         if not self._hb_on_sync_clock:
             self._hb_on_sync_clock = True
             self._cancel_hb_timer()
             self._hb_next_us = t_us + self._hb_period_us
+            # SYNCs may stop (the host's run ended, a new one is starting): a watch on the
+            # wall clock hands the heartbeat back to it, so the next host finds the node
+            self._hb_timer = self.io.call_at(self._last_sync_wall + self._hb_period_s,
+                                             self._sync_watch)
         elif t_us >= self._hb_next_us:
             self._hb_next_us += self._hb_period_us
             self._send_heartbeat()
+
+    def _sync_watch(self) -> None:
+        """Lockstep: no SYNC for ``SYNC_QUIET_PERIODS`` heartbeat periods of wall time (a
+        host gone without its NMT stop) - back to the wall-clock heartbeat."""
+        now = self.io.wall()
+        if now - self._last_sync_wall < SYNC_QUIET_PERIODS * self._hb_period_s:
+            self._hb_timer = self.io.call_at(now + self._hb_period_s, self._sync_watch)
+            return
+        self._heartbeat_on_wall_clock()
+
+    def _heartbeat_on_wall_clock(self) -> None:
+        """Lockstep: the host's run is over (its NMT stop or pre-operational, or SYNCs gone):
+        the next host finds this node by its wall-clock heartbeat, at once and then each
+        period; the next SYNC puts it on that clock again."""
+        if not self._hb_on_sync_clock or self._hb_period_s <= 0:
+            return
+        self._hb_on_sync_clock = False
+        self._cancel_hb_timer()
+        self._hb_next = self.io.wall()
+        self._heartbeat()
 
     def _send_heartbeat(self) -> None:
         self.io.send(self.hb_id, bytes((int(self.nmt),)))
@@ -426,9 +458,11 @@ class DriveNode:
         elif cmd == NMT_STOP:
             self._leave_operational()
             self.nmt = Nmt.STOPPED
+            self._heartbeat_on_wall_clock()
         elif cmd == NMT_PREOP:
             self._leave_operational()
             self.nmt = Nmt.PRE_OPERATIONAL
+            self._heartbeat_on_wall_clock()
         elif cmd == NMT_RESET_NODE:
             # Latched faults are cleared and their conditions re-evaluated: a persisting
             # hardware fault faults again; a switch active at initialisation does not

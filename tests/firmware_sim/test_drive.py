@@ -979,3 +979,19 @@ def test_stage_lockstep_heartbeat_stop_on_the_fault_clock():
     assert _beats(cycles, 2) == [101, 201, 301, 401, 501, 601]
     assert inj.counts["heartbeats_suppressed"] == 3
     st.stop()
+
+
+def test_stage_lockstep_heartbeat_back_on_the_wall_clock_when_the_host_is_done():
+    """A host's run ends with NMT stop (or pre-operational): the next host, which waits for
+    heartbeats before its first SYNC, finds the nodes at once and then every period."""
+    st, tester, got, r = make_stage()
+    enable_stage(tester)
+    _lockstep_heartbeats(st, tester, got, r, 150)
+    n0 = len(got)
+    r.run(until=time.perf_counter() + 0.25)  # SYNCs stopped, nodes still operational
+    assert not [f for f in got[n0:] if f.can_id in (0x701, 0x702)]  # a stall changes nothing
+    tester.send(0x000, bytes([0x02, 0]))  # NMT stop, all nodes
+    r.run(until=time.perf_counter() + 0.25)
+    beats = [f.data for f in got[n0:] if f.can_id == 0x701]
+    assert beats[:3] == [b"\x04", b"\x04", b"\x04"]  # at once, then at 100 ms and 200 ms
+    st.stop()
