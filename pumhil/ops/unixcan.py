@@ -70,6 +70,60 @@ _time = time.time
 _select = select.select
 
 
+def _message_by_init(t: float, cid: int, ext: bool, rtr: bool, dlc: int, data: bytearray,
+                     channel: Any) -> can.Message:
+    return can.Message(timestamp=t, arbitration_id=cid, is_extended_id=ext,
+                       is_remote_frame=rtr, dlc=dlc, data=data, channel=channel, is_rx=True,
+                       check=False)
+
+
+_new = object.__new__
+_Message = can.Message
+
+
+def _message_by_slots(t: float, cid: int, ext: bool, rtr: bool, dlc: int, data: bytearray,
+                      channel: Any) -> can.Message:
+    """What ``_message_by_init`` makes, in half the time (Message.__init__ checks and
+    converts its arguments; these are already what it would store)."""
+    m = _new(_Message)
+    m.timestamp = t
+    m.arbitration_id = cid
+    m.is_extended_id = ext
+    m.is_remote_frame = rtr
+    m.is_error_frame = False
+    m.channel = channel
+    m.dlc = dlc
+    m.data = data
+    m.is_fd = False
+    m.is_rx = True
+    m.bitrate_switch = False
+    m.error_state_indicator = False
+    return m
+
+
+def _pick_message_factory() -> Any:
+    """The slot-filling factory where it makes exactly what Message() makes (this
+    python-can's Message has exactly those slots), else Message() itself."""
+    slots = set(getattr(_Message, "__slots__", ())) - {"__weakref__"}
+    if slots != {"timestamp", "arbitration_id", "is_extended_id", "is_remote_frame",
+                 "is_error_frame", "channel", "dlc", "data", "is_fd", "is_rx",
+                 "bitrate_switch", "error_state_indicator"}:
+        return _message_by_init
+    try:
+        for args in ((1.5, 0x181, False, False, 2, bytearray(b"\x01\x02"), "vcan0"),
+                     (2.5, 0x1ABCDEF, True, True, 0, bytearray(), None)):
+            a, b = _message_by_slots(*args), _message_by_init(*args)
+            if any(getattr(a, k) != getattr(b, k) or type(getattr(a, k)) is not type(getattr(b, k))
+                   for k in slots):
+                return _message_by_init
+    except Exception:  # noqa: BLE001 - any surprise: the documented constructor
+        return _message_by_init
+    return _message_by_slots
+
+
+_message = _pick_message_factory()
+
+
 def encode(can_id: int, data: bytes | bytearray, extended: bool = False) -> bytes:
     """One frame as a record."""
     return _pack(can_id | CAN_EFF_FLAG if extended else can_id, len(data), bytes(data))
@@ -243,13 +297,25 @@ class UnixCanBus(can.BusABC):
 
     # ------------------------------------------------------------------ receive
     def recv(self, timeout: float | None = None) -> can.Message | None:
-        """A buffered frame without python-can's generic receive loop when no filters are
-        set (the 1 kHz loop's case); anything else through it."""
-        if self._filters is None and self._end - self._pos >= RECORD_SIZE:
-            msg = self._parse()
-            if msg is not None:
-                return msg
-        return super().recv(timeout)
+        """Without filters (the 1 kHz loop's case) straight from the buffer and the socket,
+        without python-can's generic receive loop; with filters through it."""
+        if self._filters is not None:
+            return super().recv(timeout)
+        deadline = None
+        while True:
+            if self._end - self._pos >= RECORD_SIZE:
+                msg = self._parse()
+                if msg is not None:
+                    return msg
+                continue
+            if not self._fill(timeout):
+                return None
+            if timeout is not None and timeout > 0:
+                # a read of control records only (never after the hello): the rest of the
+                # wait, not all of it again
+                if deadline is None:
+                    deadline = time.monotonic() + timeout
+                timeout = max(0.0, deadline - time.monotonic())
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         while True:
@@ -277,9 +343,8 @@ class UnixCanBus(can.BusABC):
             cid = raw & CAN_SFF_MASK
         if dlc > 8:
             dlc = 8
-        return can.Message(timestamp=self._t_read, arbitration_id=cid, is_extended_id=ext,
-                           is_remote_frame=bool(raw & CAN_RTR_FLAG), dlc=dlc,
-                           data=data[:dlc], channel=self.channel, is_rx=True, check=False)
+        return _message(self._t_read, cid, ext, bool(raw & CAN_RTR_FLAG), dlc,
+                        bytearray(data[:dlc]), self.channel)
 
     def _fill(self, timeout: float | None) -> bool:
         """Read what has arrived into the buffer, waiting up to ``timeout`` (None: for

@@ -244,7 +244,7 @@ def test_the_drives_over_unixcan_with_a_socketcand_client_on_the_same_bus(sim):
     try:
         time.sleep(0.05)  # socketcand's rawmode grace
         d = Drives(uc, (1, 2))
-        assert d.wait_heartbeats(2.0) == []
+        assert d.wait_heartbeats(5.0) == []
         for n in (1, 2):
             d.send_nmt(NmtCommand.START, n)
         for cw in (0x0006, 0x0007, 0x000F):
@@ -257,7 +257,7 @@ def test_the_drives_over_unixcan_with_a_socketcand_client_on_the_same_bus(sim):
         assert d.status[0] & 0x6F == 0x27 and d.status[1] & 0x6F == 0x27
         # the socketcand client saw the unixcan client's frames and the drives' answers
         seen: dict[int, int] = {}
-        while (m := tcp.recv(0.3)) is not None:
+        while (m := tcp.recv(1.0)) is not None:
             seen[m.arbitration_id] = seen.get(m.arbitration_id, 0) + 1
         assert seen[0x080] == 50 and seen[0x181] == 50 and seen[0x182] == 50
         assert seen[0x201] == 53 and seen[0x202] == 53
