@@ -120,6 +120,8 @@ class Hub:
         self.timing = timing or BusTiming()
         self._attachments: list[Attachment] = []
         self._ports: list[Port] = []
+        # Their deliver methods, bound once: the fan-out calls them for every frame.
+        self._delivers: tuple[Callable[[Frame, object], None], ...] = ()
         self._queue: deque[tuple[Frame, Any]] = deque()
         self._pumping = False
         self._unflushed: list[Frame] = []
@@ -151,6 +153,7 @@ class Hub:
 
     def add_port(self, port: Port) -> None:
         self._ports.append(port)
+        self._delivers = tuple(p.deliver for p in self._ports)
 
     # ------------------------------------------------------------------ frames
     def _put_internal(self, can_id: int, data: bytes, extended: bool,
@@ -218,8 +221,8 @@ class Hub:
             except Exception:  # noqa: BLE001 - a node's bug must not take the bus down
                 self.n_delivery_errors += 1
                 report_error(f"node {a.name} failed on {f!r}")
-        for p in self._ports:
-            p.deliver(f, src)
+        for deliver in self._delivers:
+            deliver(f, src)
 
     # ------------------------------------------------------------------ output
     def flush(self) -> None:
@@ -266,3 +269,4 @@ class Hub:
         for p in self._ports:
             p.close()
         self._ports = []
+        self._delivers = ()

@@ -49,7 +49,7 @@ import selectors
 import socket
 import time
 from collections import deque
-from typing import Any, cast
+from typing import Any
 
 from .hub import EXIT_DRAIN_S, BusError, Frame, Hub
 from .reactor import Timer
@@ -457,7 +457,7 @@ class SocketcandServer:
             if c.lazy:
                 data = _materialise(c.wbuf)
             else:  # a sender's: formatted lines only
-                lines = cast("list[bytes]", c.wbuf)
+                lines: list[bytes] = c.wbuf  # type: ignore[assignment]
                 data = lines[0] if len(lines) == 1 else b"".join(lines)
             c.wbuf = []
             c.lazy = False

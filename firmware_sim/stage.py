@@ -595,7 +595,16 @@ class SimulatedStage:
             c = self._cycle = _Cycle(self.timing, self.now_us(), -1, f.t)
         if not c.begun:
             self._begin_rpdos(c, f)
-        ends, host_s = self._rpdo_ends(c, self.nodes[axis].node_id, f)
+        node_id = self.nodes[axis].node_id
+        if self.lockstep:
+            host_s = self.host_time_s if c.has_tpdo else 0.0
+            ends = self._lockstep_ends(c, node_id, host_s)
+        else:
+            model = c.model
+            assert model is not None  # made by _begin_rpdos
+            host_s = max(0.0, f.t - c.t_ref_wall)
+            ends = {k: int(round(e * 1e6)) for k, e in
+                    model.add_rpdo(node_id, host_s, now_s=self._t_us * 1e-6).items()}
         self.host_stats.add(host_s * 1e6)
         key = max(ends)  # the newest offer has the highest key
         a = _Action(0, volts, key, c.t_sample_us)
@@ -618,19 +627,6 @@ class SimulatedStage:
             c.t_ref_wall = max(tp.t_out or tp.t for tp in c.tpdos)
         else:
             c.t_ref_wall = f.t
-
-    def _rpdo_ends(self, c: _Cycle, node_id: int,
-                   f: CanFrame) -> tuple[dict[int, int], float]:
-        """The action times (us) of the cycle's RPDOs with this one offered, and its
-        host time (s)."""
-        if self.lockstep:
-            host_s = self.host_time_s if c.has_tpdo else 0.0
-            return self._lockstep_ends(c, node_id, host_s), host_s
-        model = c.model
-        assert model is not None  # made by _begin_rpdos
-        host_s = max(0.0, f.t - c.t_ref_wall)
-        ends = model.add_rpdo(node_id, host_s, now_s=self._t_us * 1e-6)
-        return {k: int(round(e * 1e6)) for k, e in ends.items()}, host_s
 
     def _place(self, c: _Cycle, ends: dict[int, int], axis: int, a: _Action) -> None:
         """(Re)place the actions of the cycle not acted on yet, and queue ``a``."""
