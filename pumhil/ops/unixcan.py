@@ -151,13 +151,21 @@ class UnixCanBus(can.BusABC):
     :attr:`channel_info` and on received messages (the server has one bus: any name reaches
     it)."""
 
-    def __init__(self, channel: Any = None, path: str | None = None, *,
+    def __init__(self, channel: Any = None, path: str | None = None, *, poll_s: float = 0.0,
                  connect_timeout_s: float = CONNECT_TIMEOUT_S, can_filters: Any = None,
                  **kwargs: Any):
         if not path:
             raise can.CanInitializationError("unixcan needs path= (the simulator's socket, "
                                              "printed in its ready line as unixcan=...)")
         self.path = str(path)
+        try:
+            self.poll_s = float(poll_s)
+        except (TypeError, ValueError):
+            raise can.CanInitializationError(f"unixcan: poll_s={poll_s!r} is not a number of "
+                                             f"seconds") from None
+        if not 0.0 <= self.poll_s <= 0.1:
+            raise can.CanInitializationError(f"unixcan: poll_s={poll_s!r}: expected 0 to "
+                                             f"0.1 s")
         self.channel = channel
         self.channel_info = f"unixcan {self.path}" + (f" ({channel})" if channel else "")
         self._buf = bytearray(_READ_BYTES + RECORD_SIZE)
@@ -363,7 +371,8 @@ class UnixCanBus(can.BusABC):
             self._pos, self._end = 0, rest
             end = rest
         if timeout is None or timeout > 0:
-            if not _select((self._fd,), (), (), timeout)[0]:
+            ready, left = self._poll(timeout) if self.poll_s else (False, timeout)
+            if not ready and not _select((self._fd,), (), (), left)[0]:
                 return False
             want = _READ_BYTES
         else:
@@ -385,6 +394,22 @@ class UnixCanBus(can.BusABC):
         self._end = end + n
         self._t_read = _time()
         return True
+
+    def _poll(self, timeout: float | None) -> tuple[bool, float | None]:
+        """Busy-poll the socket for up to ``poll_s`` (at most ``timeout``): whether it
+        became readable, and what is left of ``timeout``. Waiting for an answer that comes
+        within microseconds (lockstep's TPDOs), the loop then never pays a sleeping CPU's
+        wake-up."""
+        now = time.perf_counter
+        t0 = now()
+        end = t0 + (self.poll_s if timeout is None or timeout > self.poll_s else timeout)
+        fds = (self._fd,)
+        while True:
+            if _select(fds, (), (), 0)[0]:
+                return True, timeout
+            t = now()
+            if t >= end:
+                return False, None if timeout is None else max(0.0, timeout - (t - t0))
 
     # ------------------------------------------------------------------ teardown
     def shutdown(self) -> None:

@@ -351,3 +351,25 @@ def test_record_format_is_the_simulators():
     assert (srv.CAN_EFF_FLAG, srv.CAN_RTR_FLAG, srv.CAN_ERR_FLAG) == \
         (cli.CAN_EFF_FLAG, cli.CAN_RTR_FLAG, cli.CAN_ERR_FLAG)
     assert struct.calcsize("=IB3x8s") == 16  # struct can_frame's layout
+
+
+def test_busy_poll_is_bounded_by_poll_s_and_the_timeout(server):
+    bus = server.client(poll_s=0.005)
+    try:
+        t0 = time.perf_counter()
+        assert bus.recv(0.001) is None          # the timeout caps the poll
+        assert time.perf_counter() - t0 < 0.004
+        t0 = time.perf_counter()
+        assert bus.recv(0.02) is None           # polls 5 ms, then sleeps the rest
+        assert 0.015 < time.perf_counter() - t0 < 0.2
+        threading.Timer(0.002, server.conn.sendall, (rec(0x181, b"p"),)).start()
+        m = bus.recv(1.0)                       # comes while polling
+        assert m is not None and bytes(m.data) == b"p"
+        threading.Timer(0.03, server.conn.sendall, (rec(0x182, b"s"),)).start()
+        m = bus.recv(1.0)                       # comes while sleeping
+        assert m is not None and bytes(m.data) == b"s"
+    finally:
+        bus.shutdown()
+    for bad in ("fast", -1, 1.0):
+        with pytest.raises(can.CanInitializationError, match="poll_s"):
+            can.Bus(interface="unixcan", path=unique(), poll_s=bad)
