@@ -285,7 +285,8 @@ def test_scheduler_fifo_where_permitted():
 
 _MAKE_WAY = """
 import json, os, threading
-from pumhil.ops.run import _make_way, _set_threads
+from pumhil.ops.run.execute import _make_way
+from pumhil.rt.osrt import set_threads as _set_threads
 ev = threading.Event()
 t = threading.Thread(target=ev.wait, daemon=True)
 t.start()
