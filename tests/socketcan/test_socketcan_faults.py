@@ -64,8 +64,10 @@ def drives_at_rest(m: dict) -> None:
         assert node["state"] != "operation enabled" and node["output_v"] == 0.0, (axis, node)
 
 
-def stopped_in_records(folder) -> None:
-    """Every cycle recorded, and from the tripping cycle on 0 V with the disable controlword."""
+def stopped_in_records(folder, *, trip_recorded: bool = True) -> None:
+    """Every cycle recorded, and from the tripping cycle on 0 V with the disable controlword
+    (``trip_recorded=False``: a lost bus ends the records before a cycle with the stop's
+    code was written, if it does)."""
     import csv
 
     with open(folder / "records.csv", newline="") as f:
@@ -75,8 +77,9 @@ def stopped_in_records(folder) -> None:
                   for r in rows[1:]])
     assert (np.diff(d[:, 0]) == 1).all() and d[0, 0] == 0
     trip = np.nonzero(d[:, 1] != 0)[0]
-    assert len(trip), "no cycle carries the stop's code"
-    assert (d[trip[0]:, 2:] == 0).all()
+    assert len(trip) or not trip_recorded, "no cycle carries the stop's code"
+    if len(trip):
+        assert (d[trip[0]:, 2:] == 0).all()
 
 
 # ---------------------------------------------------------------------------- cansend
@@ -214,11 +217,11 @@ def test_enobufs_for_good_is_a_lost_bus(tmp_path):
         code, err, m, wire = run.wait()
     assert code == 4, err
     assert m["stop"]["reason"] in ("bus_lost", "missing_samples"), m["stop_reason"]
-    # each refused frame dropped and counted, up to safety.missing_samples_limit (3): one
-    # more is the lost bus
-    assert 1 <= m["bus"]["frames_dropped"] <= 3, m["bus"]
+    # safety.missing_samples_limit (3) refused frames are dropped and counted; the next is a
+    # lost bus, unless 3 cycles without SYNC came first (tests/pumhil/test_reliability.py)
+    assert m["bus"]["frames_dropped"] == 3, m["bus"]
     assert "No buffer space available" in m["bus"]["last_error"], m["bus"]
-    stopped_in_records(run.out)
+    stopped_in_records(run.out, trip_recorded=m["stop"]["reason"] != "bus_lost")
     # vcan (without echo) hands a frame to the local sockets as it is queued: the flood's 4
     # that fit are on the wire, nothing else; none of pumhil's, the disable neither
     late = [f for f in wire if f.t > q.t_plugged]
