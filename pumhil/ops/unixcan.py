@@ -358,9 +358,8 @@ class UnixCanBus(can.BusABC):
         """Read what has arrived into the buffer, waiting up to ``timeout`` (None: for
         ever); False if nothing came. Raises at the end of the stream."""
         if self._eof or self._closed:
-            raise can.CanOperationError("Failed to receive: unixcan "
-                                        f"{self.path}: the simulator closed the connection",
-                                        errno.ECONNRESET)
+            raise can.CanOperationError(f"unixcan {self.path}: the simulator closed the "
+                                        f"connection", errno.ECONNRESET)
         # what is left of a record read in part goes to the front
         pos, end = self._pos, self._end
         buf = self._buf
@@ -388,9 +387,8 @@ class UnixCanBus(can.BusABC):
             raise self._lost("receive", exc) from None
         if not n:  # the end of the stream (a record cut short with it is lost with it)
             self._eof = True
-            raise can.CanOperationError("Failed to receive: unixcan "
-                                        f"{self.path}: the simulator closed the connection",
-                                        errno.ECONNRESET)
+            raise can.CanOperationError(f"unixcan {self.path}: the simulator closed the "
+                                        f"connection", errno.ECONNRESET)
         self._end = end + n
         self._t_read = _time()
         return True
