@@ -136,8 +136,11 @@ def run_loop(spec: LoopSpec, stop_flag: list[str | None]) -> LoopResult:
         return _finish(res, sup)
     try:
         _start_nodes(spec, drives, sup, watch)
-        res.warnings += setup_realtime(stage.loop.priority, stage.loop.cpu, stage.loop.realtime,
-                                       stage.loop.scheduler == "fifo")
+        # lockstep needs no real-time priority, and a SCHED_FIFO loop stepping as fast as it
+        # can would starve the parent that writes its records
+        if not spec.lockstep:
+            res.warnings += setup_realtime(stage.loop.priority, stage.loop.cpu,
+                                           stage.loop.realtime, stage.loop.scheduler == "fifo")
         for w in res.warnings:
             print(f"pumhil loop: warning: {w}", file=sys.stderr, flush=True)
         gc.collect()
@@ -389,6 +392,8 @@ def _cycles(spec: LoopSpec, res: LoopResult, sup: Supervisor, drives: Drives, st
         host_us = _NAN if step.missing else (t_rpdo - max(t_rx[0], t_rx[1])) * 1e-3
         meter.cycle(t_sync, late, lateness_us, host_us)
         code = int(sup.trip.reason) if sup.trip is not None else 0
+        if spec.lockstep:
+            _room_for_a_row(rec, watch)
         rec.push(step.fields() + (t_deadline, t_sync, t_rx[0] if fresh[0] else 0,
                                   t_rx[1] if fresh[1] else 0, t_ctrl, t_rpdo, lateness_us,
                                   host_us, 1 if late else 0, code) + tel)
@@ -398,6 +403,13 @@ def _cycles(spec: LoopSpec, res: LoopResult, sup: Supervisor, drives: Drives, st
         res.cycles = cycle
         if lost is not None:
             raise lost
+
+
+def _room_for_a_row(rec: ShmRing, watch: StopWatch) -> None:
+    """Lockstep is a simulation: rather than drop a record, it waits for the CSV writer
+    (a real-time loop never waits: there a full ring drops and counts the row)."""
+    while rec.pending() >= rec.capacity - 1 and watch.cause(_mono()) is None:
+        time.sleep(0.0005)
 
 
 def _send(drives: Drives, step: ControlStep) -> tuple[BusLost | None, int]:

@@ -98,6 +98,8 @@ def check_heartbeats_count_syncs(out: Path) -> None:
     syncs = 0
     beats: dict[int, list[int]] = {X: [], Y: []}
     for i, (cid, _) in enumerate(frames):
+        if cid == 0x000 and syncs:
+            break  # the host's NMT stop: its run is over, the heartbeat is the wall clock's again
         if cid == 0x080:
             syncs += 1
         elif cid in (0x700 + X, 0x700 + Y) and syncs:
