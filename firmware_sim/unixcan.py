@@ -132,7 +132,7 @@ class UnixClient:
     def __init__(self, sock: socket.socket, name: str):
         self.sock = sock
         self.name = name
-        self.state = "member"  # -> closed
+        self.state = "member"  # -> (leaving ->) closed
         self.rbuf = b""
         #: Records queued since the last write...
         self.wbuf: list[bytes] = []
@@ -355,7 +355,7 @@ class UnixCanServer:
                 except (BlockingIOError, InterruptedError):
                     n = 0
                 except OSError:
-                    self._drop(c, "send failed")
+                    self._peer_gone(c)
                     return
                 if n == len(data):
                     return
@@ -371,7 +371,7 @@ class UnixCanServer:
             except (BlockingIOError, InterruptedError):
                 break
             except OSError:
-                self._drop(c, "send failed")
+                self._peer_gone(c)
                 return
             c.out_bytes -= n
             if n < len(chunk):
@@ -382,6 +382,39 @@ class UnixCanServer:
             self._want_write(c, False)
         elif not self._over_limit(c):
             self._want_write(c, True)
+
+    def _peer_gone(self, c: UnixClient) -> None:
+        """A send failed: the client has closed its end (EPIPE, ECONNRESET). What it sent
+        before it left is still in the socket - a host's last NMT stop - and still goes on
+        the bus: nothing more is queued for it, and its input is read to the end (out of
+        the flush that found it gone), then it is dropped."""
+        if c.state != "member":
+            return
+        c.state = "leaving"
+        if c in self._members:
+            self._members.remove(c)
+        self._dirty.discard(c)
+        c.wbuf = []
+        c.out.clear()
+        c.out_bytes = 0
+        self._want_write(c, False)
+        self.reactor.call_later(0.0, lambda: self._read_to_the_end(c))
+
+    def _read_to_the_end(self, c: UnixClient) -> None:
+        for _ in range(64):
+            if c.state == "closed":
+                return
+            try:
+                data = c.sock.recv(_READ_BYTES)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:
+                break
+            if not data:
+                self._drop(c, None)  # it left, and everything it sent is on the bus
+                return
+            self._parse(c, c.rbuf + data if c.rbuf else data)
+        self._drop(c, "send failed")
 
     def _over_limit(self, c: UnixClient) -> bool:
         limit = MAX_BACKLOG_BYTES if c.frames_in else MAX_LISTENER_BACKLOG_BYTES

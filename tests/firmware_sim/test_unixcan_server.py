@@ -263,3 +263,39 @@ def test_disconnect_fault_closes_the_unixcan_host_and_keeps_the_listener(sim_fac
     assert recv_until(tcp, lambda m: m.arbitration_id == 0x080, timeout=2) is not None
     sim.stop()
     assert sim.stats["faults"]["events"][-1]["clients"] == 1
+
+
+def test_what_a_client_sent_before_it_left_still_goes_on_the_bus():
+    """A host sends its last frames (NMT stop, one per node) and closes at once; a drive's
+    answer to the first finds it gone (EPIPE). The second must reach the bus all the same."""
+    import selectors
+
+    from firmware_sim.hub import Hub
+    from firmware_sim.reactor import Reactor
+    from firmware_sim.unixcan import UnixCanServer
+
+    reactor = Reactor()
+    hub = Hub(reactor)
+    server = UnixCanServer(hub, f"@fwsim-test-{os.getpid()}-{time.monotonic_ns()}")
+    seen: list[int] = []
+    node = hub.attach("node", lambda f: (seen.append(f.can_id),
+                                        f.can_id == 0x000 and node.send(0x701, b"\x04")))
+    try:
+        client = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        client.connect(address(server.path))
+        reactor.run(until=time.perf_counter() + 0.05)  # accepted, hello sent
+        assert client.recv(16) == HELLO
+        [c] = server._clients.values()
+        client.send(rec(0x000, b"\x02\x01"))
+        time.sleep(0.01)
+        server._on_client(c, selectors.EVENT_READ)     # read: the node answers, queued
+        client.send(rec(0x000, b"\x02\x02"))           # the second, then gone
+        client.close()
+        hub.flush()                                    # the answer's send fails
+        reactor.run(until=time.perf_counter() + 0.05)
+        assert seen == [0x000, 0x000]
+        assert server.client_log == [{"client": c.name, "frames_in": 2, "frames_out": 1,
+                                      "end": "closed"}]
+    finally:
+        hub.close()
+        reactor.close()
