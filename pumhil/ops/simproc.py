@@ -44,21 +44,6 @@ __all__ = ["Simulator", "SimulatorError", "check_sim_inputs", "input_error", "si
 SIM_BUSES = ("hub", "socketcan")
 
 
-#: Lockstep on unixcan: the loop busy-polls this long for the TPDOs before it sleeps (they come
-#: some 100 us after the SYNC; the simulator polls for the RPDOs alike): neither side then pays a
-#: sleeping CPU's wake-up in the serial cycle. Only with more than one CPU (on one, the polling
-#: loop would keep the simulator from answering). Real time does not poll: it waits as it would
-#: on a lab PC's SocketCAN.
-LOCKSTEP_POLL_S = 0.001
-
-
-def _cpus() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        return os.cpu_count() or 1
-
-
 class SimulatorError(RuntimeError):
     pass
 
@@ -234,8 +219,6 @@ class Simulator:
                 if line.startswith("python-can:"):
                     self.bus_kwargs = _parse_ready(line)
                     self.unixcan_kwargs = _parse_unixcan(line)
-                    if self.unixcan_kwargs is not None and self.lockstep and _cpus() > 1:
-                        self.unixcan_kwargs["poll_s"] = LOCKSTEP_POLL_S
                     break
         finally:
             sel.close()
