@@ -149,7 +149,9 @@ class UnixCanBus(can.BusABC):
 
     ``path``: the server's socket (``@name``: abstract). ``channel``: shown in
     :attr:`channel_info` and on received messages (the server has one bus: any name reaches
-    it)."""
+    it). ``poll_s``: busy-poll the socket this long before a wait sleeps (0, the default:
+    never) - only for a client with a CPU of its own, which then never pays a sleeping CPU's
+    wake-up (17-25 us a frame on a VM); sharing a CPU, the poll takes it from the sender."""
 
     def __init__(self, channel: Any = None, path: str | None = None, *, poll_s: float = 0.0,
                  connect_timeout_s: float = CONNECT_TIMEOUT_S, can_filters: Any = None,
