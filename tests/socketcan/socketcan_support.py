@@ -25,9 +25,10 @@ ON_VCAN0 = ("--sim", "--sim-bus", "socketcan", "-c", "vcan0")
 #: can would starve pumhil run's heartbeat thread (SCHED_FIFO 1) behind them, and a cold
 #: start there takes seconds. The lockstep sample window stays a wall-clock bound (how long
 #: the loop waits for a simulator that does not answer at all): a guest on a loaded host can
-#: take longer than 0.5 s to answer. None of this is what these tests are about.
+#: take longer than 0.5 s to answer (2 s: a node that never answers, as a reset one, costs
+#: that much a cycle). None of this is what these tests are about.
 GUEST_SETS = ("--set", "loop.realtime=false", "--set", "safety.parent_timeout_s=10",
-              "--set", "loop.lockstep_sample_timeout_s=5")
+              "--set", "loop.lockstep_sample_timeout_s=2")
 GUEST = ("--lockstep", "--no-dashboard", "--no-report", *GUEST_SETS)
 
 

@@ -196,7 +196,7 @@ class FullQueue:
 def test_enobufs_once_drops_the_frame_and_the_run_goes_on(tmp_path):
     """docs/reliability.md: a transient send error (ENOBUFS) drops that one frame and counts
     it; the cycle's sample is missing; the run goes on. The queue is cleared within the
-    lockstep sample window of the first refused frame (5 s in the guest)."""
+    lockstep sample window of the first refused frame (2 s in the guest)."""
     run = Run(tmp_path)
     with FullQueue(run.loop_pid) as q:
         q.wait_for_pumhil()
