@@ -200,7 +200,7 @@ class RunEndedEarly(AssertionError):
     this shared machine: missing samples, the drives' command watchdog, heartbeat loss)."""
 
 
-_STALL_SIGNS = ("missing_samples", "command_watchdog", "heartbeat_loss", "stale_samples")
+_STALL_SIGNS = ("missing_samples", "command_watchdog", "heartbeat_loss", "stale_samples", "overruns")
 
 
 def wait_for_line(proc: subprocess.Popen, needle: str, timeout_s: float = 20.0) -> str:

@@ -128,7 +128,11 @@ def test_a_killed_writer_leaves_a_valid_csv_up_to_its_last_flush(tmp_path):
         for k in range(300):
             ring.push(_row(k, n_tel=0))
             time.sleep(0.0005)
-        time.sleep(0.3)  # > the flush interval
+        end = time.monotonic() + 60  # a loaded machine may take seconds to start the writer
+        while ring.pending() and time.monotonic() < end:
+            time.sleep(0.01)
+        assert ring.pending() == 0, "the writer never took the rows"
+        time.sleep(0.3)  # > the flush interval: what it took is on disk
         os.kill(p.pid, signal.SIGKILL)
         p.join(5)
         header, data = load_records(path)

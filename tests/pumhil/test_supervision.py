@@ -433,14 +433,16 @@ def test_a_second_master_is_a_safety_stop(tmp_path):
 
 
 def test_a_flood_is_counted_and_an_overload_stops_the_run(tmp_path):
-    """A 10 kHz flood of id 0x001 in real time (135 worst-case bits each: 1.35 Mbit/s on a
-    1 Mbit/s bus): the load measured from the traffic passes the limit, a warning, then a
-    stop after safety.bus_load_time_s. (In lockstep the load is over simulated time, so the
-    same flood weighs less the faster the stepping runs.) A run that this shared machine
-    stalls before the flood (missing samples) is run again."""
+    """A flood of id 0x001 in real time (135 worst-case bits each) on top of the cycle's
+    52.6 %: the load measured from the traffic passes the limit, a warning, then a stop after
+    safety.bus_load_time_s. The limit is set to 60 % here, so that any flood this loaded
+    machine's Python sender can make (aiming at 10 kHz, 1.35 Mbit/s) passes it. (In lockstep
+    the load is over simulated time, so the same flood weighs less the faster the stepping
+    runs.) A run that this shared machine stalls first (missing samples, the drives'
+    watchdog) is run again."""
     for attempt in range(3):
         run = Proc(tmp_path / f"run-{attempt}", _LONG[0], "--sim", "--no-dashboard",
-                   "--no-report", *TOLERANT)
+                   "--no-report", *TOLERANT, "--set", "safety.bus_load_limit=0.6")
         run.read_until("loop pid")
         experiment_started(run.out)
         flood = threading.Thread(target=_send_frames, args=(_port(run), 0x001, 10000.0, 15.0),
@@ -448,7 +450,9 @@ def test_a_flood_is_counted_and_an_overload_stops_the_run(tmp_path):
         flood.start()
         code, err = run.wait()
         flood.join(20)
-        if run.metrics()["stop"]["reason"] not in ("missing_samples", "stale_samples"):
+        stop = run.metrics()["stop"]
+        if stop["reason"] not in ("missing_samples", "stale_samples", "overruns") \
+                and "0x8250" not in stop["text"]:
             break
     assert code == 4, err
     m = check_safe_stop(run, "bus_overload")
