@@ -38,6 +38,7 @@ import math
 import socket
 import threading
 import time
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -54,11 +55,40 @@ __all__ = ["Recorder", "compute_metrics", "write_json", "summary_text", "load_re
 EXPERIMENT_PHASE = 2
 
 
+class ExactSum:
+    """A running sum whose result is the correctly rounded sum of every value added, however
+    they came in batches (Shewchuk's partials, math.fsum's algorithm kept open): the CSV
+    writer drains the ring in batches the wall clock sets, and the same lockstep run must
+    give the same metrics to the last bit."""
+
+    def __init__(self) -> None:
+        self.partials: list[float] = []
+
+    def add(self, values: Iterable[float]) -> None:
+        partials = self.partials
+        for x in values:
+            i = 0
+            for y in partials:
+                if abs(x) < abs(y):
+                    x, y = y, x
+                hi = x + y
+                lo = y - (hi - x)
+                if lo:
+                    partials[i] = lo
+                    i += 1
+                x = hi
+            partials[i:] = [x]
+
+    @property
+    def value(self) -> float:
+        return math.fsum(self.partials)
+
+
 class RunningMetrics:
     """What metrics.json needs, kept in constant memory while a run goes.
 
     Eq (33) as running sums over the evaluation window of the experiment phase (RMS and Ae
-    exact up to float rounding, maxima exact), and the timing percentiles from fixed
+    exact sums, correctly rounded whatever the batches; maxima exact), and the timing percentiles from fixed
     histograms of 0.1 µs bins up to 20 ms (exact maxima kept aside). A long run's parent
     process does not grow with it; the CSV on disk keeps every value.
     """
@@ -72,7 +102,7 @@ class RunningMetrics:
                                   "lateness_us", "host_us")]
         self.start_s, self.end_s = evaluation_start_s, evaluation_end_s
         self.n = 0
-        self.sx2 = self.sy2 = self.sae = 0.0
+        self.sx2, self.sy2, self.sae = ExactSum(), ExactSum(), ExactSum()
         self.mx = self.my = 0.0
         self.hist = {"lateness_us": np.zeros(self.N_BINS + 1, np.int64),
                      "host_us": np.zeros(self.N_BINS + 1, np.int64)}
@@ -91,9 +121,9 @@ class RunningMetrics:
             if m.any():
                 ex, ey = ex[m], ey[m]
                 self.n += int(m.sum())
-                self.sx2 += float(np.dot(ex, ex))
-                self.sy2 += float(np.dot(ey, ey))
-                self.sae += float(np.hypot(ex, ey).sum())
+                self.sx2.add((ex * ex).tolist())
+                self.sy2.add((ey * ey).tolist())
+                self.sae.add(np.hypot(ex, ey).tolist())
                 self.mx = max(self.mx, float(np.abs(ex).max()))
                 self.my = max(self.my, float(np.abs(ey).max()))
         for name, i in (("lateness_us", il), ("host_us", ih)):
@@ -107,9 +137,9 @@ class RunningMetrics:
     def eq33(self) -> dict | None:
         if self.n == 0:
             return None
-        return {"x": {"rms_um": math.sqrt(self.sx2 / self.n), "max_um": self.mx},
-                "y": {"rms_um": math.sqrt(self.sy2 / self.n), "max_um": self.my},
-                "ae_um": self.sae / self.n, "n_samples": self.n}
+        return {"x": {"rms_um": math.sqrt(self.sx2.value / self.n), "max_um": self.mx},
+                "y": {"rms_um": math.sqrt(self.sy2.value / self.n), "max_um": self.my},
+                "ae_um": self.sae.value / self.n, "n_samples": self.n}
 
     def percentiles(self, name: str, qs: tuple[float, ...]) -> list[float | None]:
         h = self.hist[name]

@@ -213,3 +213,22 @@ def test_running_metrics_equal_the_metrics_from_the_whole_csv(tmp_path):
         assert not any(isinstance(v, np.ndarray) and v.size == 3000 for v in vars(rec.running).values())
     finally:
         ring.close()
+
+
+def test_the_running_sums_do_not_depend_on_the_batches():
+    """The CSV writer drains the ring in batches the wall clock sets: the same rows in other
+    batches must give the same metrics to the last bit (and the sum correctly rounded)."""
+    import math
+
+    from pumhil.ops.recorder import ExactSum
+
+    rng = np.random.default_rng(7)
+    v = (rng.normal(0, 1, 5000) * 10.0 ** rng.integers(-8, 8, 5000)).tolist()
+    sums = []
+    for cuts in ([5000], [1, 4999], [17] * 294 + [2], [333] * 15 + [5]):
+        s, i = ExactSum(), 0
+        for n in cuts:
+            s.add(v[i:i + n])
+            i += n
+        sums.append(s.value)
+    assert len(set(sums)) == 1 and sums[0] == math.fsum(v)
