@@ -183,7 +183,6 @@ class _Run:
                              host_time_s=lc.host_time_s, log_path=plan.out_dir / "sim.log",
                              config_dir=plan.out_dir,
                              realtime_priority=(lc.priority - 1 if lc.sim_realtime and lc.realtime
-                                                and not plan.lockstep
                                                 and lc.priority > 1 else None),
                              cpus=others if lc.realtime else None, seed=plan.stage.simulation.seed,
                              extra_args=(["--truth", truth] if truth else []) + list(plan.sim_args),
