@@ -37,11 +37,15 @@ def run(out: Path, transport: str, *extra: str) -> dict:
     frames = [line.split()[2] for line in (out / "trace.log").read_text().splitlines()]
     trace = Counter(int(f.split("#")[0], 16) for f in frames)
     first_sync = next(i for i, f in enumerate(frames) if f.startswith("080#"))
+    nmt_stop = next((i for i, f in enumerate(frames) if i > first_sync and f.startswith("000#")),
+                    len(frames))
     return {"code": p.returncode, "out": p.stdout, "metrics": m, "cols": list(cols),
             "data": data, "sim": json.loads(sim.split(": ", 1)[1]), "trace": trace,
-            # from the first SYNC on, lockstep's frames are the simulated clock's alone (the
-            # heartbeats before it run on the wall clock, while the loop connects)
-            "trace_from_sync": frames[first_sync:]}
+            # from the first SYNC to the host's NMT stop, lockstep's frames are the simulated
+            # clock's alone: the heartbeats before and after run on the wall clock (while the
+            # loop connects, and until the simulator is stopped)
+            "trace_from_sync": frames[first_sync:nmt_stop],
+            "trace_end": [f for f in frames[nmt_stop:] if not f.startswith("70")]}
 
 
 def assert_same_run(a: dict, b: dict) -> None:
@@ -67,6 +71,7 @@ def assert_same_run(a: dict, b: dict) -> None:
         assert sa[k] == sb[k], k
     # and the trace on socketcand holds every frame of both, the same frames in the same order
     assert a["trace_from_sync"] == b["trace_from_sync"]
+    assert a["trace_end"] == b["trace_end"] == ["000#0201", "000#0202"]  # both NMT stops
 
 
 def check_transport(r: dict, transport: str) -> None:

@@ -171,7 +171,7 @@ class _Run:
         self._start_loop(bus_kwargs)
 
     def _start_simulator(self) -> dict:
-        from pumhil.ops.simproc import Simulator, SimulatorError
+        from pumhil.ops.simproc import LOCKSTEP_POLL_S, Simulator, SimulatorError
 
         plan, lc = self.plan, self.plan.stage.loop
         cpus = sorted(os.sched_getaffinity(0))
@@ -187,7 +187,10 @@ class _Run:
                              cpus=others if lc.realtime else None, seed=plan.stage.simulation.seed,
                              extra_args=(["--truth", truth] if truth else []) + list(plan.sim_args),
                              socketcan_channel=plan.sim_channel,
-                             unixcan=lc.sim_transport == "unixcan")
+                             unixcan=lc.sim_transport == "unixcan",
+                             # lockstep: the loop, alone on its CPU, polls for the TPDOs
+                             loop_poll_s=(LOCKSTEP_POLL_S if plan.lockstep and lc.realtime
+                                          and others else 0.0))
         try:
             bus_kwargs = self.sim.start()
         except SimulatorError as exc:
