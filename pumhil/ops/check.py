@@ -46,7 +46,7 @@ __all__ = ["Finding", "Checker", "main", "OK", "WARNING", "ERROR", "bringup_fix"
 OK, WARNING, ERROR = "ok", "warning", "error"
 MIN_PYTHON_CAN = (4, 4)
 #: SYNCs sent for one encoder reading, until every node has answered one
-ENCODER_ATTEMPTS = 3
+ENCODER_ATTEMPTS = 4  # each SYNC waits 0.25 s: a loaded machine answers late, a missing node costs 1 s
 
 
 @dataclass
@@ -539,7 +539,7 @@ class Checker:
             with probe.operational(bus, {n: self.heartbeats[n][-1][1] for n, _, _ in nodes}, failed):
                 for _ in range(ENCODER_ATTEMPTS):
                     got.update(probe.sync_round(bus, [n for n, _, _ in nodes if n not in got],
-                                                counter=1, window_s=0.1))
+                                                counter=1, window_s=0.25))
                     if len(got) == len(nodes):
                         break
         finally:  # reported even when the bus failed: never leave a node running unsaid

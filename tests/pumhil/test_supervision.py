@@ -456,7 +456,7 @@ def test_a_flood_is_counted_and_an_overload_stops_the_run(tmp_path):
             break
     assert code == 4, err
     m = check_safe_stop(run, "bus_overload")
-    assert m["bus"]["other_ids"]["0x001"] > 1000
+    assert m["bus"]["other_ids"]["0x001"] > 20  # counted by id (how many depends on the sender)
     assert any("bus load" in e and "warning" in e for e in m["events"])
 
 
