@@ -1,6 +1,6 @@
 """The simulator's own cost per lockstep cycle, in one process: no host, no scheduler.
 
-    python benchmarks/bench_sim_cycle.py [--cycles 20000] [--monitor/--no-monitor]
+    python benchmarks/bench_sim_cycle.py [--cycles 20000] [--no-monitor] [--transport unixcan]
 
 A lockstep run's cycle is serial: the host waits for the TPDOs, the simulator waits for
 the RPDOs and the next SYNC. So the lockstep speed is bounded by (host time + simulator
@@ -10,7 +10,9 @@ with a plain TCP client (and, with ``--monitor``, a second client that only list
 ``pumhil run``'s trace connection does), the real ``SimulatedStage`` in lockstep. Each
 cycle writes a host's two RPDOs and the next SYNC in socketcand's wire format, lets the
 hub handle them exactly as its reactor would (read, parse, deliver, step the plant,
-flush) and reads the TPDOs back.
+flush) and reads the TPDOs back. ``--transport unixcan``: the host on the hub's unixcan
+server instead (16-byte records on a Unix socket, as ``pumhil run --sim`` does by default);
+the monitor stays on socketcand.
 
 Prints the per-cycle time split into the RPDO part, the SYNC part up to the TPDOs' flush
 (together: the simulator's share of the cycle's critical path) and the work done after
@@ -38,6 +40,7 @@ from firmware_sim.hub import Hub  # noqa: E402
 from firmware_sim.reactor import Reactor  # noqa: E402
 from firmware_sim.socketcand import SocketcandServer  # noqa: E402
 from firmware_sim.stage import SimulatedStage  # noqa: E402
+from firmware_sim.unixcan import HELLO, RECORD, UnixCanServer, socket_address  # noqa: E402
 
 NODE_X, NODE_Y = 1, 2
 
@@ -47,12 +50,12 @@ def _send_line(can_id: int, data: bytes) -> bytes:
             + " >").encode("ascii")
 
 
-def _rpdo(node: int, cw: int, mv: int) -> bytes:
-    return _send_line(0x200 + node, struct.pack("<Hh", cw, mv))
+def _record(can_id: int, data: bytes) -> bytes:
+    return RECORD.pack(can_id, len(data), data)
 
 
 class Harness:
-    def __init__(self, monitor: bool):
+    def __init__(self, monitor: bool, transport: str = "socketcand"):
         cfg = load_sim_config(None)
         cfg = with_overrides(cfg, {"clock.mode": "lockstep", "bus.port": 0,
                                    "drives.node_ids.x": NODE_X,
@@ -64,7 +67,16 @@ class Harness:
                                        rawmode_grace_s=0.0)
         self.stage = SimulatedStage(cfg, self.reactor, self.hub)
         self.stage.start()
-        self.host = self._client(cfg.bus.channel)
+        self.encode = _send_line if transport == "socketcand" else _record
+        if transport == "socketcand":
+            self.host = self._client(cfg.bus.channel)
+        else:
+            self.unixcan = UnixCanServer(self.hub, f"@bench-sim-cycle-{time.time_ns()}")
+            self.host = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            self.host.connect(socket_address(self.unixcan.path))
+            self._pump(0.05)
+            assert self.host.recv(16)[8:] == HELLO
+            self.host.setblocking(False)
         self.monitor = self._client(cfg.bus.channel) if monitor else None
         self.counter = 0
 
@@ -113,13 +125,16 @@ class Harness:
 
     def sync_line(self) -> bytes:
         self.counter = self.counter % 240 + 1
-        return _send_line(0x080, bytes((self.counter,)))
+        return self.encode(0x080, bytes((self.counter,)))
+
+    def _rpdo(self, node: int, cw: int, mv: int) -> bytes:
+        return self.encode(0x200 + node, struct.pack("<Hh", cw, mv))
 
     def cycle(self, cw: int, mv: int) -> tuple[float, float, float]:
         """RPDOs, then SYNC, each handled as the reactor would; returns the RPDO part,
         the SYNC part up to the TPDOs' flush, and the work after the flush (both
         passes)."""
-        self.host.sendall(_rpdo(NODE_X, cw, mv) + _rpdo(NODE_Y, cw, -mv))
+        self.host.sendall(self._rpdo(NODE_X, cw, mv) + self._rpdo(NODE_Y, cw, -mv))
         a, a_after = self._handle()
         self.host.sendall(self.sync_line())
         b, b_after = self._handle()
@@ -128,7 +143,7 @@ class Harness:
 
     def start_drives(self) -> None:
         self.host.setblocking(True)
-        self.host.sendall(_send_line(0x000, bytes((0x01, 0))))  # NMT start all
+        self.host.sendall(self.encode(0x000, bytes((0x01, 0))))  # NMT start all
         self.host.setblocking(False)
         self._pump(0.02)
         for cw in (0x06, 0x07, 0x0F):
@@ -142,8 +157,10 @@ def main() -> int:
     ap.add_argument("--no-monitor", dest="monitor", action="store_false",
                     help="without the listening second client (pumhil run has one: "
                          "trace.log)")
+    ap.add_argument("--transport", choices=("socketcand", "unixcan"), default="socketcand",
+                    help="the host's way onto the hub (the monitor is on socketcand)")
     args = ap.parse_args()
-    h = Harness(args.monitor)
+    h = Harness(args.monitor, args.transport)
     h.start_drives()
     for _ in range(500):                      # warm-up
         h.cycle(0x0F, 100)
@@ -155,8 +172,8 @@ def main() -> int:
         rp[k], sy[k], la[k] = h.cycle(0x0F, mv)
     enabled = [n.state.name for n in h.stage.nodes]
     tot = (rp + sy) * 1e6
-    print(f"simulator per lockstep cycle, {args.cycles} cycles, monitor client "
-          f"{'on' if args.monitor else 'off'}, drives {enabled}")
+    print(f"simulator per lockstep cycle, {args.cycles} cycles, host on {args.transport}, "
+          f"monitor client {'on' if args.monitor else 'off'}, drives {enabled}")
     for name, a in (("RPDOs (2 frames)", rp * 1e6), ("SYNC -> TPDOs out", sy * 1e6),
                     ("critical path", tot), ("after the TPDOs", la * 1e6)):
         print(f"  {name:18s} p50 {np.median(a):7.1f} us   "
