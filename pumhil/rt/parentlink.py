@@ -18,6 +18,8 @@ import time
 from multiprocessing.sharedctypes import RawArray
 from typing import Any
 
+from pumhil.rt.safety import Reason
+
 __all__ = ["ParentLink", "StopWatch", "Beater", "encode_request"]
 
 _STOP, _BEAT = 0, 1
@@ -84,8 +86,6 @@ class StopWatch:
         self._n = 0
 
     def cause(self, now_ns: int) -> tuple[int, str] | None:
-        from pumhil.rt.safety import Reason
-
         if self.stop_flag[0]:
             return int(Reason.OPERATOR), f"operator stop ({self.stop_flag[0]})"
         link = self.link
@@ -110,8 +110,6 @@ class StopWatch:
 
 def _requested(word: int) -> tuple[int, str]:
     import signal
-
-    from pumhil.rt.safety import Reason
 
     code, signum = word >> 8, word & 0xFF
     try:

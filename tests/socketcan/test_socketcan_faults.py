@@ -202,7 +202,9 @@ def test_enobufs_once_drops_the_frame_and_the_run_goes_on(tmp_path):
         q.wait_for_pumhil()
     code, err, m, _ = run.wait()
     assert code == 0, err
-    assert 1 <= m["bus"]["frames_dropped"] <= 3, m["bus"]
+    dropped = m["bus"]["frames_dropped"]
+    assert dropped >= 1, m["bus"]  # the refused frame, counted
+    assert dropped <= 3, m["bus"]  # and not a lost bus (that is the 4th in a row)
     assert "No buffer space available" in m["bus"]["last_error"], m["bus"]
     assert m["timing"]["missing_sample_cycles"] >= 1
     assert m["records"]["dropped"] == 0

@@ -371,8 +371,10 @@ def test_the_installed_plugin_runs_in_lockstep(plugin_python, tmp_path):
     e = np.array([float(r["pos_x_mm"]) - float(r["ref_x_mm"]) for r in exp])
     tel = np.array([float(r["tel_e_x_mm"]) for r in exp])
     assert np.max(np.abs(tel - e)) < 1e-12  # the controller's own error, recorded in its cycle
-    ff = np.array([float(r["tel_u_ff_x_v"]) for r in exp])
-    assert 1.0 < np.max(np.abs(ff)) < 10.0  # the 10 Hz circle's feedforward, in volts
+    ff_peak_v = float(np.max(np.abs([float(r["tel_u_ff_x_v"]) for r in exp])))
+    # the 10 Hz circle's feedforward, in volts: well above nothing, below saturation
+    assert ff_peak_v > 1.0, ff_peak_v
+    assert ff_peak_v < 10.0, ff_peak_v
     # it tracks: a PD's error on the 1 mm, 10 Hz circle (ASMC: a few µm), no divergence
     assert np.sqrt(np.mean(e[500:] ** 2)) * 1000 < 100 and np.max(np.abs(e)) * 1000 < 200
 

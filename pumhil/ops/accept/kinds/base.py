@@ -7,6 +7,7 @@ or one the step generates (a move, an approach to a soft limit), validated like 
 
 from __future__ import annotations
 
+import abc
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,7 +39,7 @@ class Context:
     script_dir: Path             # experiment files may sit next to the script
 
 
-class StepKind:
+class StepKind(abc.ABC):
     """One kind of step. A subclass names its settings (:attr:`keys`, besides ``name`` and
     ``set``) and metrics, validates a step's settings into an instance of itself
     (:meth:`prepare`) and runs it, appending its checks to the step (:meth:`run`)."""
@@ -49,17 +50,17 @@ class StepKind:
     stage: StageConfig
 
     @classmethod
+    @abc.abstractmethod
     def prepare(cls, step: Step, ctx: Context, where: str) -> StepKind | None:
         """The validated settings; None (with the problems in ``ctx.v``) if they are not."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def default_name(self, step: Step) -> str:
         """The step's name in the report when the script gives none."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def run(self, runner: Runner, step: Step) -> None:
         """Run the step, appending its checks (or setting its status and reason)."""
-        raise NotImplementedError
 
 
 def step_stage(ctx: Context, step: Step, extra: list[str] | None = None) -> StageConfig | None:
