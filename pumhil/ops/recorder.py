@@ -220,36 +220,34 @@ class Recorder:
         self._f.flush()
         write_json(legend_path(self.path), records_legend(columns, self.path.name))
         self._is_int = [c in INT_COLUMNS for c in columns]
+        # one %-format a row: a third faster than a value at a time (%r is repr: exact floats)
+        self._fmt = ",".join("%d" if i else "%r" for i in self._is_int)
         self.running = running
         self.written = 0
         self._last_flush = time.monotonic()
 
-    def poll(self) -> int:
-        """Write what the loop pushed since the last call; returns the number of rows."""
-        rows = self.ring.pop_all()
+    def poll(self, limit: int | None = None) -> int:
+        """Write what the loop pushed since the last call (at most ``limit`` rows); returns
+        the number of rows."""
+        rows = self.ring.pop_all(limit)
         n = len(rows)
         if n:
             if self.running is not None:
                 self.running.add(rows)
-            is_int = self._is_int
-            lines = []
-            for row in rows.tolist():
-                parts = []
-                for v, integer in zip(row, is_int):
-                    if v != v:
-                        parts.append("nan")
-                    elif integer:
-                        parts.append(str(int(v)))
-                    else:
-                        parts.append(repr(v))
-                lines.append(",".join(parts))
-            self._f.write("\n".join(lines) + "\n")
+            self._f.write("\n".join([self._line(r) for r in map(tuple, rows.tolist())]) + "\n")
             self.written += n
         now = time.monotonic()
         if n or now - self._last_flush >= self.flush_interval_s:
             self._f.flush()
             self._last_flush = now
         return n
+
+    def _line(self, row: tuple[float, ...]) -> str:
+        try:
+            return self._fmt % row
+        except ValueError:  # a NaN in an integer column (%d refuses it)
+            return ",".join("nan" if v != v else str(int(v)) if i else repr(v)
+                            for v, i in zip(row, self._is_int))
 
     @property
     def dropped(self) -> int:

@@ -107,8 +107,7 @@ def encode_sync(counter: int) -> bytes:
 
 def decode_sync(data: bytes | bytearray | memoryview) -> int:
     _check_len(data, SYNC_DLC, "SYNC")
-    counter: int
-    (counter,) = _SYNC.unpack(data)
+    counter = int(_SYNC.unpack(data)[0])
     if not d.SYNC_COUNTER_MIN <= counter <= d.SYNC_COUNTER_MAX:
         raise FrameError(f"SYNC: counter {counter} out of range "
                          f"{d.SYNC_COUNTER_MIN}..{d.SYNC_COUNTER_MAX}")

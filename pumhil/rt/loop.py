@@ -138,7 +138,7 @@ def run_loop(spec: LoopSpec, stop_flag: list[str | None]) -> LoopResult:
         _start_nodes(spec, drives, sup, watch)
         # also in lockstep: there it steps 2.3x faster (4.7x real time against 2.0x, 30 s
         # circle, same hour), and it cannot starve the parent of its records any more: it
-        # waits for the CSV writer when the ring is full (_room_for_a_row)
+        # waits for the CSV writer when the ring is full (_RoomForARow)
         res.warnings += setup_realtime(stage.loop.priority, stage.loop.cpu, stage.loop.realtime,
                                        stage.loop.scheduler == "fifo")
         for w in res.warnings:
@@ -364,6 +364,7 @@ def _cycles(spec: LoopSpec, res: LoopResult, sup: Supervisor, drives: Drives, st
     tel_fn = ctrl.telemetry if ctrl.telemetry_names() else None
     tel: tuple[float, ...] = (_NAN,) * len(ctrl.telemetry_names())
     fresh, t_rx = drives.fresh, drives.t_rx_ns
+    room = _RoomForARow(rec, watch) if spec.lockstep else None
     counter, cycle = 1, 0
     while not step.done:
         t_deadline = clock.wait(cycle)
@@ -392,8 +393,8 @@ def _cycles(spec: LoopSpec, res: LoopResult, sup: Supervisor, drives: Drives, st
         host_us = _NAN if step.missing else (t_rpdo - max(t_rx[0], t_rx[1])) * 1e-3
         meter.cycle(t_sync, late, lateness_us, host_us)
         code = int(sup.trip.reason) if sup.trip is not None else 0
-        if spec.lockstep:
-            _room_for_a_row(rec, watch)
+        if room is not None:
+            room()
         rec.push(step.fields() + (t_deadline, t_sync, t_rx[0] if fresh[0] else 0,
                                   t_rx[1] if fresh[1] else 0, t_ctrl, t_rpdo, lateness_us,
                                   host_us, 1 if late else 0, code) + tel)
@@ -405,11 +406,26 @@ def _cycles(spec: LoopSpec, res: LoopResult, sup: Supervisor, drives: Drives, st
             raise lost
 
 
-def _room_for_a_row(rec: ShmRing, watch: StopWatch) -> None:
-    """Lockstep is a simulation: rather than drop a record, it waits for the CSV writer
-    (a real-time loop never waits: there a full ring drops and counts the row)."""
-    while rec.pending() >= rec.capacity - 1 and watch.cause(_mono()) is None:
-        time.sleep(0.0005)
+class _RoomForARow:
+    """Lockstep is a simulation: rather than drop a record, it waits for the CSV writer (a
+    real-time loop never waits: there a full ring drops and counts the row). Also during
+    the stop sequence, whose rows show the stop: only a lost parent, or a stop whose wait
+    outlasts the parent timeout (the writer has failed), ends the waiting for good."""
+
+    def __init__(self, rec: ShmRing, watch: StopWatch):
+        self.rec, self.watch = rec, watch
+        self.gave_up = False
+
+    def __call__(self) -> None:
+        rec, watch = self.rec, self.watch
+        t0 = _mono()
+        while not self.gave_up and rec.pending() >= rec.capacity - 1:
+            now = _mono()
+            if not watch.parent_ok(now) or (now - t0 > watch.timeout_ns
+                                            and watch.cause(now) is not None):
+                self.gave_up = True
+            else:
+                time.sleep(0.0005)
 
 
 def _send(drives: Drives, step: ControlStep) -> tuple[BusLost | None, int]:

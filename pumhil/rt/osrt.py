@@ -93,10 +93,14 @@ def setup_realtime(priority: int, cpu: int | None, enable: bool = True,
     return [w for w in steps if w]
 
 
-def set_threads(cpus: set[int], nice: int) -> None:
-    """CPU affinity and nice value of every thread of this process (both are per thread on
-    Linux; threads started later inherit the starting thread's)."""
-    for tid in os.listdir("/proc/self/task"):
+def set_threads(cpus: set[int], nice: int, pid: int | None = None) -> None:
+    """CPU affinity and nice value of every thread of this process, or of process ``pid``
+    (both are per thread on Linux; threads started later inherit the starting thread's)."""
+    try:
+        tids = os.listdir(f"/proc/{pid or 'self'}/task")
+    except OSError:
+        return  # the process has ended
+    for tid in tids:
         try:
             os.sched_setaffinity(int(tid), cpus)
             os.setpriority(os.PRIO_PROCESS, int(tid), nice)

@@ -108,6 +108,13 @@ class StopWatch:
         return None
 
 
+    def parent_ok(self, now_ns: int) -> bool:
+        """The parent is there and beating (always, without a link): it drains the rings."""
+        link = self.link
+        return link is None or (link.parent_alive()
+                                and link.beat_age_ns(now_ns) <= self.timeout_ns)
+
+
 def _requested(word: int) -> tuple[int, str]:
     import signal
 

@@ -30,6 +30,7 @@ write index ahead of its row. (On a weakly ordered CPU this would need a fence.)
 from __future__ import annotations
 
 import atexit
+import mmap
 import os
 import re
 import secrets
@@ -57,7 +58,7 @@ _owned: set[str] = set()
 class ShmRing:
     """Create with :meth:`create` (the owner, who also unlinks), attach with :meth:`attach`."""
 
-    def __init__(self, shm: shared_memory.SharedMemory, owner: bool):
+    def __init__(self, shm: shared_memory.SharedMemory | _Attached, owner: bool):
         self.shm = shm
         self.owner = owner
         buf = _buffer(shm)
@@ -95,9 +96,7 @@ class ShmRing:
 
     @classmethod
     def attach(cls, name: str) -> ShmRing:
-        shm = shared_memory.SharedMemory(name=name)
-        _untrack(shm)
-        return cls(shm, owner=False)
+        return cls(_Attached(name), owner=False)
 
     @property
     def name(self) -> str:
@@ -113,8 +112,7 @@ class ShmRing:
         except BufferError:
             pass
         if self.owner:
-            # _name: the POSIX name with its leading "/" (as shm_unlink wants it); not in the stubs
-            _unlink(self.shm._name)  # type: ignore[attr-defined]
+            _unlink("/" + self.shm.name)  # the POSIX name, as shm_unlink wants it
             _owned.discard(self.shm.name)
 
     # ------------------------------------------------------------------ writer
@@ -186,7 +184,29 @@ class ShmRing:
         return row
 
 
-def _buffer(shm: shared_memory.SharedMemory) -> memoryview:
+class _Attached:
+    """A block opened as its file in /dev/shm. ``SharedMemory(name=...)`` would register it
+    with multiprocessing's resource tracker (Python < 3.13), whose record is a set: two
+    processes attaching at once (the loop and the CSV writer) unregister it twice, and the
+    tracker prints a KeyError traceback."""
+
+    def __init__(self, name: str):
+        fd = os.open(SHM_DIR / name, os.O_RDWR)
+        try:
+            self._mmap = mmap.mmap(fd, os.fstat(fd).st_size)
+        finally:
+            os.close(fd)
+        self.name = name
+        self.buf: memoryview | None = memoryview(self._mmap)
+
+    def close(self) -> None:
+        if self.buf is not None:
+            self.buf.release()
+            self.buf = None
+        self._mmap.close()
+
+
+def _buffer(shm: shared_memory.SharedMemory | _Attached) -> memoryview:
     buf = shm.buf
     if buf is None:  # only after shm.close()
         raise ValueError(f"shared memory block {shm.name} is closed")
@@ -194,13 +214,9 @@ def _buffer(shm: shared_memory.SharedMemory) -> memoryview:
 
 
 def _untrack(shm: shared_memory.SharedMemory) -> None:
-    """Take the block out of multiprocessing's resource tracker, on both sides.
-
-    Python < 3.13 registers every SharedMemory, created or attached, with the resource tracker,
-    which unlinks it when the registering process ends: an attached dashboard that exits would
-    destroy the ring under the running loop. A spawned child shares its parent's tracker, so
-    the registrations must balance per process or the tracker prints KeyErrors. So every
-    process unregisters at once, and the owner unlinks explicitly (:func:`_unlink`)."""
+    """Take a created block out of multiprocessing's resource tracker, which would unlink it
+    when this process ends (Python < 3.13 registers every SharedMemory): the owner unlinks
+    explicitly (:func:`_unlink`); attaching processes never register (:class:`_Attached`)."""
     try:
         from multiprocessing import resource_tracker
 

@@ -167,7 +167,7 @@ class Listener:
         self.bus = can.Bus(interface="socketcand", host="127.0.0.1", port=port, channel="vcan0",
                            tcp_tune=True)
         self.frames: list[tuple[int, int, bytes]] = []
-        self._stop = False
+        self._stop = self._draining = False
         self._t = threading.Thread(target=self._run, daemon=True)
         self._t.start()
         time.sleep(0.05)  # the server's rawmode grace
@@ -180,8 +180,14 @@ class Listener:
                 return
             if m is not None:
                 self.frames.append((time.monotonic_ns(), m.arbitration_id, bytes(m.data)))
+            elif self._draining:
+                return
 
-    def close(self) -> None:
+    def close(self, drain_s: float = 20.0) -> None:
+        """After reading what is still buffered: a lockstep run sends faster than this thread
+        reads, and its last frames are the stop sequence."""
+        self._draining = True
+        self._t.join(drain_s)
         self._stop = True
         self._t.join(2)
         self.bus.shutdown()

@@ -306,8 +306,8 @@ def small_tmpfs(tmp_path):
 
 
 def test_a_full_disk_is_a_safe_stop_with_one_clear_line(small_tmpfs):
-    run = Proc(small_tmpfs / "run", "circle-10hz", "--sim", "--duration", "4", "--no-dashboard",
-               "--no-report")
+    """In lockstep: what is tested is the writer's failure, not this machine's real time."""
+    run = Proc(small_tmpfs / "run", *LONG)
     run.read_until("loop pid")
     code, err = run.wait()
     assert code == 5, err
@@ -322,17 +322,17 @@ def test_an_error_in_the_parent_stops_the_loop_first(tmp_path, monkeypatch):
     sequence runs (no SIGKILL of a loop that commands), the reason is recorded."""
     import argparse
 
-    from pumhil.ops import recorder
     from pumhil.ops import run as run_mod
+    from pumhil.ops import writer
 
-    real_poll = recorder.Recorder.poll
+    real_check = writer.RecordWriter.check
 
-    def failing_poll(self):
-        if self.written > 1500:  # 1.5 s of cycles: the experiment is running
+    def failing_check(self):
+        if self.ring.written > 1500:  # 1.5 s of cycles: the experiment is running
             raise RuntimeError("a bug in the parent")
-        return real_poll(self)
+        return real_check(self)
 
-    monkeypatch.setattr(recorder.Recorder, "poll", failing_poll)
+    monkeypatch.setattr(writer.RecordWriter, "check", failing_check)
     args = argparse.Namespace(stage=None, overrides=[], experiment=_LONG[0],
                               controller="asmc", sim=True, lockstep=True, duration=None,
                               out=str(tmp_path / "run"), no_dashboard=True, quiet=True,
@@ -433,27 +433,20 @@ def test_a_second_master_is_a_safety_stop(tmp_path):
 
 
 def test_a_flood_is_counted_and_an_overload_stops_the_run(tmp_path):
-    """A flood of id 0x001 in real time (135 worst-case bits each) on top of the cycle's
-    52.6 %: the load measured from the traffic passes the limit, a warning, then a stop after
-    safety.bus_load_time_s. The limit is set to 60 % here, so that any flood this loaded
-    machine's Python sender can make (aiming at 10 kHz, 1.35 Mbit/s) passes it. (In lockstep
-    the load is over simulated time, so the same flood weighs less the faster the stepping
-    runs.) A run that this shared machine stalls first (missing samples, the drives'
-    watchdog) is run again."""
-    for attempt in range(3):
-        run = Proc(tmp_path / f"run-{attempt}", _LONG[0], "--sim", "--no-dashboard",
-                   "--no-report", *TOLERANT, "--set", "safety.bus_load_limit=0.6")
-        run.read_until("loop pid")
-        experiment_started(run.out)
-        flood = threading.Thread(target=_send_frames, args=(_port(run), 0x001, 10000.0, 15.0),
-                                 daemon=True)
-        flood.start()
-        code, err = run.wait()
-        flood.join(20)
-        stop = run.metrics()["stop"]
-        if stop["reason"] not in ("missing_samples", "stale_samples", "overruns") \
-                and "0x8250" not in stop["text"]:
-            break
+    """A flood of id 0x001 (135 worst-case bits each) on top of the cycle's 52.6 %: the load
+    measured from the traffic passes the limit, a warning, then a stop after
+    safety.bus_load_time_s. In lockstep, where the load is over simulated time: a sender
+    aiming at 10 kHz of wall time puts 10 kHz / (lockstep speed) on the simulated bus, over
+    2 kHz (27 %) at the 2-5x this machine steps, whatever its speed that day; the limit is
+    set to 60 % so that it passes."""
+    run = Proc(tmp_path / "run", *LONG, "--set", "safety.bus_load_limit=0.6")
+    run.read_until("loop pid")
+    experiment_started(run.out)
+    flood = threading.Thread(target=_send_frames, args=(_port(run), 0x001, 10000.0, 30.0),
+                             daemon=True)
+    flood.start()
+    code, err = run.wait()
+    flood.join(40)
     assert code == 4, err
     m = check_safe_stop(run, "bus_overload")
     assert m["bus"]["other_ids"]["0x001"] > 20  # counted by id (how many depends on the sender)

@@ -4,12 +4,13 @@ Processes::
 
     pumhil run (this, the parent)         records.csv, trace.log, metrics.json, progress lines
       |-- pumhil-loop (spawned)           pumhil/rt/loop.py: the 1 kHz loop and nothing else
+      |-- pumhil-records (spawned)        pumhil/ops/writer.py: the record ring into records.csv
       |-- python -m firmware_sim (--sim)  the simulated drives (its own session)
 
 Order of events: the run folder's config.yaml, the simulator (``--sim``), the record and
-snapshot rings, the CSV writer, the trace logger, the loop process (its own session) and the
-parent's beat thread. The parent drains the record ring into the CSV (flushed at least every
-100 ms), prints one progress line per second from the snapshot ring, and passes stop signals
+snapshot rings, the CSV writer process, the trace logger, the loop process (its own session)
+and the parent's beat thread. The writer drains the record ring into the CSV (flushed at least
+every 100 ms); the parent prints one progress line per second from the snapshot ring, and passes stop signals
 to the loop through the parent link (pumhil/rt/parentlink.py). Whatever ends the parent, the
 loop is asked to stop first and its stop sequence runs. When the loop has exited:
 metrics.json, summary.txt, the simulator stopped. The exit code is the loop's (0, 3, 4, 5, 130).
@@ -47,9 +48,9 @@ STOP_GRACE_S = 5.0
 _OWN_NICE = 10
 
 
-def _make_way(cpu: int | None) -> tuple[set[int], int] | None:
-    """Make way for the loop: every thread of this process (CSV writer, trace logger, the
-    dashboard process started after this) off the loop's CPU, at nice 10. Without SCHED_FIFO
+def _make_way(cpu: int | None, writer_pid: int) -> tuple[set[int], int] | None:
+    """Make way for the loop: every thread of this process (trace logger, the dashboard
+    process started after this) and of the CSV writer's off the loop's CPU, at nice 10. Without SCHED_FIFO
     the scheduler would otherwise share the loop's CPU between them and the spinning loop;
     niced, they still get a share under load (the records ring holds 16 s), where SCHED_IDLE
     would starve them behind any busy process. Needs no privilege. Returns what to restore
@@ -64,6 +65,7 @@ def _make_way(cpu: int | None) -> tuple[set[int], int] | None:
     if not others or loop_cpu not in cpus:
         return None
     set_threads(others, max(nice, _OWN_NICE))
+    set_threads(others, max(nice, _OWN_NICE), writer_pid)
     return cpus, nice
 
 
@@ -208,7 +210,8 @@ class _Run:
         return bus_kwargs
 
     def _start_recording(self, bus_kwargs: dict) -> None:
-        from pumhil.ops.recorder import Recorder, RunningMetrics, TraceLogger
+        from pumhil.ops.recorder import TraceLogger
+        from pumhil.ops.writer import RecordWriter, WriterFailed
         from pumhil.rt.records import record_columns
         from pumhil.rt.ring import ShmRing
         from pumhil.rt.snapshot import FIELDS, SNAPSHOT_ROWS
@@ -219,9 +222,18 @@ class _Run:
         self.snap_ring = ShmRing.create(len(FIELDS), SNAPSHOT_ROWS, "snapshot")
         (plan.out_dir / "snapshot.json").write_text(json.dumps(
             {"shm": self.snap_ring.name, "fields": list(FIELDS)}) + "\n")
-        self.recorder = Recorder(plan.out_dir / "records.csv", columns, self.rec_ring,
-                                 lc.flush_interval_s,
-                                 RunningMetrics(columns, ev.start_s, ev.end_s))
+        writer = RecordWriter(plan.out_dir / "records.csv", columns, self.rec_ring,
+                              lc.flush_interval_s, ev.start_s, ev.end_s)
+        with self.signals.spawning():
+            writer.start()
+        self.recorder = writer
+        try:
+            writer.wait_ready()
+        except WriterFailed as exc:
+            self.recorder_ok = False
+            self.host_failure(str(exc))
+            self.out.warn(f"error: {exc}")
+            raise _Abort from None
         try:
             self.trace = TraceLogger(bus_kwargs, plan.out_dir / "trace.log")
         except Exception as exc:  # noqa: BLE001 - the trace is a diagnostic, not the run
@@ -258,7 +270,7 @@ class _Run:
             self.signals.attach(self.link)
         w_conn.close()
         if lc.realtime and not plan.lockstep:
-            self.made_way = _make_way(lc.cpu)
+            self.made_way = _make_way(lc.cpu, self.recorder.proc.pid)
         self.beater = Beater(self.link, wakeup_fd=self.signals.wakeup_fd,  # off the loop's CPU
                              stop_code=int(Reason.OPERATOR)).start()
         self.out.say(f"pumhil: {plan.experiment.name} with {plan.controller} ({self.mode}), "
@@ -272,12 +284,9 @@ class _Run:
             self.beater.progress()
         elif self.link is not None:
             self.link.beat()
-        if self.recorder_ok:
-            try:
-                self.recorder.poll()
-            except Exception as exc:  # noqa: BLE001 - a full disk, or a bug: the CSV stops
-                self.recorder_ok = False
-                self.host_failure(f"cannot write {self.plan.out_dir / 'records.csv'}", exc)
+        if self.recorder_ok and self.recorder.check() is not None:
+            self.recorder_ok = False  # a full disk, or a bug: the CSV stops, and so does the run
+            self.host_failure(self.recorder.error)
         if self.out.failed and self.host_error is None:
             self.host_failure(self.out.failed)
         if self.result is None and self.conn.poll(0):
@@ -405,11 +414,16 @@ class _Run:
             self.sim.stop()
         if self.recorder is not None:
             try:
+                self.recorder.close()
+            except Exception as exc:  # noqa: BLE001 - WriterFailed names the file and error
                 if self.recorder_ok:
-                    self.recorder.close()
-            except Exception as exc:  # noqa: BLE001
-                self.recorder_ok = False
-                self.host_failure(f"cannot write {self.plan.out_dir / 'records.csv'}", exc)
+                    self.recorder_ok = False
+                    self.host_failure(str(exc))
+
+    @property
+    def _recorded(self) -> bool:
+        """Whether the CSV writer ran and sent its running metrics back."""
+        return self.recorder is not None and self.recorder.running is not None
 
     def _metrics(self) -> dict:
         from pumhil.ops.recorder import compute_metrics
@@ -417,7 +431,7 @@ class _Run:
         plan, lc, ev = self.plan, self.plan.stage.loop, self.plan.experiment.evaluation
         result = self.result or {}
         exit_code = int(result.get("exit_code", EXIT_BUS_FAILURE))
-        if self.recorder is not None:
+        if self._recorded:
             doc = compute_metrics(
                 None, None, running=self.recorder.running, evaluation_start_s=ev.start_s,
                 evaluation_end_s=ev.end_s, loop_result=result,
@@ -439,7 +453,7 @@ class _Run:
         plan, out_dir = self.plan, self.plan.out_dir
         name, ctrl = plan.experiment.name, plan.controller
         text = (summary_text(doc, experiment=name, controller=ctrl, run_dir=out_dir,
-                             mode=self.mode) if self.recorder is not None
+                             mode=self.mode) if self._recorded
                 else f"pumhil run: {name} with {ctrl}: {doc.get('stop_reason')}\n")
         failed = []
         for fname, write in (("metrics.json", lambda p: write_json(p, doc)),
@@ -453,7 +467,7 @@ class _Run:
         if self.dash is not None:
             self.dash.finish(doc)  # its final frame and state line, before the summary
         self._close_shared()
-        if self.recorder is not None:
+        if self._recorded:
             self.out.say(text.rstrip("\n"))
             if doc["records"]["dropped"]:
                 self.out.warn(f"warning: {doc['records']['dropped']} records dropped "
