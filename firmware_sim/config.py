@@ -200,6 +200,14 @@ def validate(cfg: SimConfig) -> SimConfig:
         cfg = dataclasses.replace(cfg, clock=c)
     _check_choice(s, "clock.spin", c.spin, SPIN)
     _check_int(s, "seed", cfg.seed, 0)
+    if cfg.faults:
+        from .bustime import BusTiming
+        from .faults import FaultSpecError, check_for_bus
+
+        try:  # a flood's rate and id, against this bus and these nodes
+            check_for_bus(cfg.faults, BusTiming(b.bitrate, b.fd, b.data_bitrate), (nx, ny))
+        except FaultSpecError as exc:
+            raise SimConfigError(str(exc)) from None
     return cfg
 
 

@@ -37,11 +37,29 @@ others (seeded by the simulator's seed).
 ``bus_off``           the bus refuses frames: from the clients (``who=host``, the
                       default: the host's frames are lost, the drives still talk) or
                       from everyone (``who=all``), for ``for=S`` (default: to the end)
+``flood``             a babbling node: frames of ``id=`` (required, an id foreign to the
+                      drives) at ``hz=`` frames per second (default 5000; at most what
+                      the bus' bit rate carries of such frames) with ``dlc=`` data bytes
+                      (default 8: the frame's number, little-endian, cut to ``dlc``),
+                      from ``at=`` for ``for=S`` (default: to the end)
 ====================  ==================================================================
 
 Frame selection (``drop``, ``delay``, ``reorder``): ``frame=`` one of sync, tpdo, rpdo,
 emcy, heartbeat, nmt, any; ``axis=x|y`` narrows the per-node frames to that node; or
 ``id=0x181``.
+
+A ``flood`` runs on the simulator's clock from the first SYNC at or after ``at``. With
+the lockstep clock each SYNC's cycle gets its share, put on the bus as that SYNC is
+simulated (after the drives' TPDOs and heartbeats): by the end of the cycle
+``floor(hz x t)`` frames in all, ``t`` the flood's time so far (exact: ``hz=5000,for=0.2``
+is 1000 frames, 5 a cycle at 1 ms, whatever the machine's speed). In real time a timer
+puts on what is due on the wall clock, at most every millisecond. Its frames are bus
+frames like the drives': every client receives them, the bus statistics count them, the
+other faults act on them (``bus_off:who=all`` refuses them; a SYNC a fault takes still
+counts on the fault clock, and its cycle's share goes out then). Its id must be foreign to
+the drives: not NMT (0x000), SYNC (0x080) nor any of the two nodes' CANopen ids
+(0x080..0x700 + node id); and its rate at most ``bitrate / frame bits`` (worst-case
+stuffing): 7407 frames/s of 8 bytes at 1 Mbit/s.
 
 Every activation is logged to stderr (``firmware_sim fault: {json}``, with the monotonic
 clock in ``mono_ns`` so the host's detection time can be measured against it) and listed
@@ -51,7 +69,9 @@ The simulator's hooks are small: the hub calls :meth:`FaultInjector.on_put` for 
 frame before it goes on the bus (``Hub.fault_filter``), the stage calls
 :meth:`FaultInjector.on_samples` with each SYNC's encoder counts
 (``SimulatedStage.sample_filter``); events use the drives' public API
-(``DriveNode.inject_fault``, an NMT frame to ``DriveNode.on_frame``).
+(``DriveNode.inject_fault``, an NMT frame to ``DriveNode.on_frame``); a flood sends
+through a bus attachment of its own (``fault-flood``, attached at the first SYNC, after
+the drives, so that it hears each SYNC after them).
 """
 
 from __future__ import annotations
@@ -64,15 +84,17 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
+from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
+from .bustime import BusTiming
 from .hub import Frame
 from .socketcand import Client
 from .unixcan import UnixClient
 
-__all__ = ["FaultSpec", "FaultSpecError", "FaultInjector", "KINDS", "parse_cli",
-           "parse_spec", "parse_specs", "load_faults_file"]
+__all__ = ["FaultSpec", "FaultSpecError", "FaultInjector", "KINDS", "check_for_bus",
+           "parse_cli", "parse_spec", "parse_specs", "load_faults_file"]
 
 _perf = time.perf_counter
 
@@ -89,12 +111,20 @@ KINDS: dict[str, tuple[str, ...]] = {
     "drive_fault": ("at", "p", "axis", "code", "detail", "persistent", "count"),
     "disconnect": ("at", "p", "count", "who"),
     "bus_off": ("at", "for", "p", "who"),
+    "flood": ("at", "for", "id", "hz", "dlc"),
 }
 FRAME_KINDS = ("sync", "tpdo", "rpdo", "emcy", "heartbeat", "nmt", "any")
 _FRAME_FAULTS = ("drop", "delay", "reorder")
 _WINDOWS = ("stuck_encoder", "heartbeat_stop", "bus_off")
 #: A held (reordered) frame is released after this even if no other frame came.
 _REORDER_MAX_HOLD_S = 0.002
+#: The CANopen function codes of a node's ids (id = code + node id): a flood may use
+#: none of the drives' (nor NMT 0x000, SYNC 0x080).
+_NODE_FUNCTION_CODES = (0x080, 0x180, 0x200, 0x280, 0x300, 0x380, 0x400, 0x480, 0x500,
+                        0x580, 0x600, 0x700)
+_FLOOD_BROADCAST_IDS = {0x000: "NMT", 0x080: "SYNC"}
+#: Real time: a flood's timer puts on what is due at most this often.
+_FLOOD_TICK_S = 0.001
 
 
 class FaultSpecError(ValueError):
@@ -117,6 +147,8 @@ class FaultSpec:
     detail: int = 0
     persistent: bool = False
     who: str = "host"
+    hz: float = 5000.0
+    dlc: int = 8
     source: str = field(default="", compare=False)
 
     def describe(self) -> str:
@@ -213,6 +245,8 @@ _FIELDS: dict[str, tuple[str, Callable[[str, str, Any], Any]]] = {
     "detail": ("detail", lambda s, k, v: _int(s, k, v, -(1 << 31), (1 << 31) - 1)),
     "persistent": ("persistent", _bool),
     "who": ("who", lambda s, k, v: _choice(s, k, v, ("host", "all"))),
+    "hz": ("hz", lambda s, k, v: _num(s, k, v, lo=0.0, lo_open=True)),
+    "dlc": ("dlc", lambda s, k, v: _int(s, k, v, 0, 8)),
 }
 
 
@@ -248,8 +282,18 @@ def _check_spec(spec: FaultSpec, data: dict, source: str) -> None:
     at = f"{source}: " if source else ""
     kind = spec.kind
     if spec.at is None and spec.p is None:
+        if "p" not in KINDS[kind]:
+            raise FaultSpecError(f"{at}{kind} fault needs at= (s after the first SYNC)")
         raise FaultSpecError(f"{at}{kind} fault needs at= (s after the first SYNC) or "
                              f"p= (a probability)")
+    if kind == "flood":
+        if spec.id is None:
+            raise FaultSpecError(f"{at}flood fault needs id= (the CAN id it puts on the "
+                                 "bus, e.g. id=0x001)")
+        if spec.id in _FLOOD_BROADCAST_IDS:
+            raise _err(source, "id", data["id"],
+                       f"the drives' {_FLOOD_BROADCAST_IDS[spec.id]} id: a flood needs an "
+                       "id foreign to the drives")
     if kind == "delay" and "ms" not in data:
         raise FaultSpecError(f"{at}delay fault needs ms= (the delay in milliseconds)")
     framed = kind in _FRAME_FAULTS
@@ -261,6 +305,32 @@ def _check_spec(spec: FaultSpec, data: dict, source: str) -> None:
                    "or heartbeat)")
     if kind == "drive_fault" and spec.code == 0:
         raise _err(source, "code", "0x0000", "0x0000 is 'no error', not a fault")
+
+
+def check_for_bus(specs: tuple[FaultSpec, ...] | list[FaultSpec], timing: BusTiming,
+                  node_ids: tuple[int, ...] = ()) -> None:
+    """What only the bus can tell of a spec: a flood's rate against the bit rate (at most
+    the frames of its size the bus carries a second), its id against the drives' (the
+    CANopen ids of ``node_ids``). Raises :class:`FaultSpecError`."""
+    for s in specs:
+        if s.kind != "flood":
+            continue
+        t_frame = timing.frame_time_s(s.dlc)
+        if s.hz * t_frame > 1.0 + 1e-12:
+            max_hz = math.floor(10.0 / t_frame) / 10.0
+            rate = f"{timing.bitrate} bit/s"
+            if timing.fd:
+                rate += (f" CAN FD (data phase {timing.data_bitrate or timing.bitrate} "
+                         "bit/s)")
+            raise _err(s.source, "hz", int(s.hz) if s.hz.is_integer() else s.hz,
+                       f"more than the bus carries: a frame of {s.dlc} data bytes is "
+                       f"{timing.frame_bits(s.dlc)} bits (worst-case stuffing), so a "
+                       f"{rate} bus takes at most {max_hz:g} of them a second")
+        for axis, node in zip("xy", node_ids):
+            if s.id is not None and s.id - node in _NODE_FUNCTION_CODES:
+                raise _err(s.source, "id", f"0x{s.id:03X}",
+                           f"an id of drive {axis} (node {node}: 0x{s.id - node:03X} + "
+                           f"{node}): a flood needs an id foreign to the drives")
 
 
 def parse_cli(text: str, source: str = "--fault") -> FaultSpec:
@@ -333,6 +403,33 @@ class _State:
         self.started = False
 
 
+class _Flood:
+    """A flood's run-time state. Its frames due after ``dt_us`` of it: ``floor(hz x dt)``,
+    in integers (``hz`` as the exact fraction of its decimal value: 0.3 is 3/10)."""
+
+    __slots__ = ("spec", "started", "active", "t0_us", "t0_wall", "for_us", "sent",
+                 "num", "den", "timer")
+
+    def __init__(self, spec: FaultSpec):
+        self.spec = spec
+        self.started = False
+        self.active = False
+        self.t0_us = 0          # lockstep: its start on the fault clock
+        self.t0_wall = 0.0      # real time: its start, perf_counter
+        self.for_us = None if spec.for_s is None else int(round(spec.for_s * 1e6))
+        self.sent = 0
+        hz = Fraction(repr(spec.hz))
+        self.num = hz.numerator
+        self.den = hz.denominator * 1_000_000
+        self.timer: Any = None
+
+    def due(self, dt_us: int) -> int:
+        """The frames due by ``dt_us`` after the start (capped at ``for``)."""
+        if self.for_us is not None and dt_us > self.for_us:
+            dt_us = self.for_us
+        return (self.num * dt_us) // self.den if dt_us > 0 else 0
+
+
 class FaultInjector:
     """Applies the specs to one simulated stage on one hub. :meth:`install` hooks it in.
 
@@ -350,7 +447,8 @@ class FaultInjector:
             else (server,))
         self.server = self.servers[0] if self.servers else None
         self.lockstep = bool(stage.lockstep)
-        self.period_s = stage.period_us * 1e-6
+        self.period_us = int(stage.period_us)
+        self.period_s = self.period_us * 1e-6
         self.rng = random.Random(seed ^ 0x5EED)
         self.log = log
         self.node_ids = tuple(n.node_id for n in stage.nodes)  # axis order
@@ -359,11 +457,15 @@ class FaultInjector:
         self.events: list[dict[str, Any]] = []
         self.counts = {"dropped": 0, "delayed": 0, "reordered": 0, "refused": 0,
                        "stuck_samples": 0, "jumped_samples": 0,
-                       "heartbeats_suppressed": 0}
+                       "heartbeats_suppressed": 0, "flood_frames": 0}
         self.last_heartbeat_mono_ns: dict[int, int] = {}
-        self._states = [_State(s, self._ids(s)) for s in self.specs]
+        check_for_bus(self.specs, hub.timing, self.node_ids)
+        self._states = [_State(s, self._ids(s)) for s in self.specs if s.kind != "flood"]
         self._frame_states = [s for s in self._states if s.spec.kind in _FRAME_FAULTS]
         self._other = [s for s in self._states if s.spec.kind not in _FRAME_FAULTS]
+        self._floods = [_Flood(s) for s in self.specs if s.kind == "flood"]
+        #: The floods' bus attachment (their node), made at the first SYNC.
+        self._flood_att: Any = None
         # The frame being put back on the bus (not filtered again).
         self._skip: Any = None
 
@@ -408,7 +510,7 @@ class FaultInjector:
         except (OSError, ValueError):
             pass
 
-    def _event(self, st: _State, what: str, **extra: Any) -> None:
+    def _event(self, st: _State | _Flood, what: str, **extra: Any) -> None:
         rec = {"kind": st.spec.kind, "event": what, "t_s": round(self.now_s(), 6),
                "sync": self.n_sync, "mono_ns": time.monotonic_ns(), **extra}
         if st.spec.axis is not None:
@@ -435,18 +537,38 @@ class FaultInjector:
             self._skip = None
             return False
         cid = f.can_id
-        if cid == 0x080 and not f.extended and len(f.data) == 1:
+        is_sync = cid == 0x080 and not f.extended and len(f.data) == 1
+        if is_sync:
             self.n_sync += 1
             if self.t0 is None:
                 self.t0 = _perf()
+                if self._floods and self._flood_att is None:
+                    # Attached now, after the stage's members: it hears each SYNC after
+                    # the drives, so its frames follow their answers on the bus.
+                    self._flood_att = self.hub.attach("fault-flood", self._on_flood_sync,
+                                                      accept=frozenset((0x080,)))
             if self._on_sync(src):
+                self._sync_taken(f)
                 return True
         t = self.now_s()
         if self._window_takes(f, src, t):
+            if is_sync:
+                self._sync_taken(f)
             return True
         if 0x701 <= cid <= 0x77F and not f.extended:
             self.last_heartbeat_mono_ns[cid - 0x700] = time.monotonic_ns()
-        return self._frame_fault_takes(f, src, t)
+        if self._frame_fault_takes(f, src, t):
+            if is_sync:
+                self._sync_taken(f)
+            return True
+        return False
+
+    def _sync_taken(self, f: Any) -> None:
+        """A SYNC that a fault took (refused, dropped, delayed, held, consumed) still
+        counts on the fault clock: the floods put on this cycle's share now (its frames
+        face the same faults), not all at the next SYNC that gets through."""
+        if self._flood_att is not None:
+            self._on_flood_sync(f)
 
     def _window_takes(self, f: Any, src: Any, t: float) -> bool:
         """Whether an active window takes ``f`` (bus off, a heartbeat stopped); the
@@ -608,6 +730,83 @@ class FaultInjector:
                 consumed = True
         # a window that began at this SYNC may refuse the SYNC itself
         return consumed
+
+    # ------------------------------------------------------------------ floods
+    def _on_flood_sync(self, f: Any) -> None:
+        """A SYNC on the bus (after the drives heard it): the floods due start; in
+        lockstep each active one puts on its share of the cycle this SYNC begins."""
+        if f.extended or len(f.data) != 1:
+            return
+        t = self.now_s()
+        for fl in self._floods:
+            if not fl.started:
+                if fl.spec.at is not None and t < fl.spec.at:
+                    continue
+                self._flood_start(fl)
+            if fl.active and self.lockstep:
+                self._flood_cycle(fl)
+
+    def _flood_start(self, fl: _Flood) -> None:
+        s = fl.spec
+        fl.started = fl.active = True
+        if self.lockstep:
+            fl.t0_us = (self.n_sync - 1) * self.period_us
+        else:
+            fl.t0_wall = _perf()
+            fl.timer = self.hub.reactor.call_at(fl.t0_wall + self._flood_tick_s(fl),
+                                                lambda fl=fl: self._flood_tick(fl))
+        self._event(fl, "start", id=f"0x{s.id or 0:03X}", hz=s.hz, dlc=s.dlc)
+
+    def _flood_cycle(self, fl: _Flood) -> None:
+        """Lockstep: the frames due by the end of the cycle that begins now (a SYNC at
+        or after the flood's end puts on what is left and ends it)."""
+        t_us = (self.n_sync - 1) * self.period_us - fl.t0_us
+        if fl.for_us is not None and t_us >= fl.for_us:
+            self._flood_emit(fl, fl.due(fl.for_us))
+            self._flood_end(fl)
+            return
+        self._flood_emit(fl, fl.due(t_us + self.period_us))
+
+    @staticmethod
+    def _flood_tick_s(fl: _Flood) -> float:
+        return max(_FLOOD_TICK_S, 1.0 / fl.spec.hz)
+
+    def _flood_tick(self, fl: _Flood) -> None:
+        """Real time: what is due on the wall clock, then the next tick (or the end)."""
+        fl.timer = None
+        if not fl.active:
+            return
+        now = _perf()
+        dt_us = int((now - fl.t0_wall) * 1e6)
+        self._flood_emit(fl, fl.due(dt_us))
+        if fl.for_us is not None and dt_us >= fl.for_us:
+            self._flood_end(fl)
+            return
+        nxt = now + self._flood_tick_s(fl)
+        if fl.for_us is not None:
+            nxt = min(nxt, fl.t0_wall + fl.for_us * 1e-6)
+        fl.timer = self.hub.reactor.call_at(nxt, lambda fl=fl: self._flood_tick(fl))
+
+    def _flood_emit(self, fl: _Flood, target: int) -> None:
+        """Put the flood's frames on the bus up to ``target`` in all (each carries its
+        number, little-endian, cut to ``dlc``)."""
+        if target <= fl.sent or self._flood_att is None:
+            return
+        send = self._flood_att.send
+        cid = fl.spec.id or 0
+        n = fl.spec.dlc
+        counts = self.counts
+        for k in range(fl.sent, target):
+            fl.sent = k + 1
+            counts["flood_frames"] += 1
+            send(cid, k.to_bytes(8, "little")[:n])
+
+    def _flood_end(self, fl: _Flood) -> None:
+        fl.active = False
+        if fl.timer is not None:
+            fl.timer.cancel()
+            fl.timer = None
+        self._event(fl, "end", frames=fl.sent)
 
     # ----------------------------------------------------------------- the encoder hook
     def on_samples(self, counts: tuple[int, int]) -> tuple[int, int]:

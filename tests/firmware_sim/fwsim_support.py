@@ -7,6 +7,7 @@ socketcand clients, and a small CANopen "host" that speaks the protocol decision
 from __future__ import annotations
 
 import json
+import math
 import os
 import queue
 import signal
@@ -16,6 +17,7 @@ import subprocess
 import sys
 import threading
 import time
+from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
@@ -256,3 +258,22 @@ class Host:
     def emcys(self, node: int | None = None) -> list[tuple[int, int, int, int]]:
         ids = {0x080 + n for n in ((node,) if node else (self.nx, self.ny))}
         return [EMCY.unpack(bytes(m.data)) for m in self.log if m.arbitration_id in ids]
+
+
+# ---------------------------------------------------------------------------- faults
+
+def flood_expected(hz, at_s: float, for_s: float | None, n_syncs: int,
+                   period_s: float) -> list[int]:
+    """A flood's frames in the cycle of each SYNC 1..n_syncs, worked out from the spec in
+    exact fractions: SYNC n is at (n - 1) x period on the fault clock; the flood starts at
+    the first SYNC at or after ``at`` and by the end of a cycle has put on
+    floor(hz x its time so far, at most ``for``)."""
+    hz, p = Fraction(str(hz)), Fraction(str(period_s))
+    dur = None if for_s is None else Fraction(str(for_s))
+    start = next(n for n in range(1, n_syncs + 1) if (n - 1) * p >= Fraction(str(at_s)))
+
+    def total(t: Fraction) -> int:
+        return math.floor(hz * (t if dur is None else min(t, dur)))
+
+    return [0 if n < start else total((n - start + 1) * p) - total((n - start) * p)
+            for n in range(1, n_syncs + 1)]

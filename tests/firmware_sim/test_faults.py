@@ -8,15 +8,20 @@ tested in tests/pumhil/test_reliability.py.
 
 from __future__ import annotations
 
+import math
 import struct
 import time
+from fractions import Fraction
 
 import pytest
+from fwsim_support import flood_expected
 
+from firmware_sim.bustime import BusTiming, classic_frame_bits
 from firmware_sim.config import SimConfigError, from_dict
 from firmware_sim.faults import (
     FaultInjector,
     FaultSpecError,
+    check_for_bus,
     load_faults_file,
     parse_cli,
     parse_specs,
@@ -54,6 +59,22 @@ def test_cli_spec_parses_and_round_trips():
     ("drive_fault:at=1,code=0", "no error"),
     ("bus_off:at=1,who=me", "one of host, all"),
     ("drop:at", "key=value"),
+    ("flood:at=1", "flood fault needs id="),
+    ("flood:id=0x001", r"flood fault needs at= \(s after the first SYNC\)$"),
+    ("flood:at=1,id=0x001,hz=0", r"fault hz = 0.0: must be > 0"),
+    ("flood:at=1,id=0x001,hz=-5000", r"fault hz = -5000.0: must be > 0"),
+    ("flood:at=1,id=0x001,hz=inf", r"fault hz = inf: must be a finite number"),
+    ("flood:at=1,id=0x001,hz=fast", r"fault hz = 'fast': expected a number"),
+    ("flood:at=1,id=0x001,dlc=9", r"fault dlc = 9: must be 0..8"),
+    ("flood:at=1,id=0x001,dlc=-1", r"fault dlc = -1: must be 0..8"),
+    ("flood:at=1,id=0x800", r"fault id = 2048: must be 0..2047"),
+    ("flood:at=1,id=one", r"fault id = 'one': expected an integer"),
+    ("flood:at=1,id=0x080", r"fault id = '0x080': the drives' SYNC id"),
+    ("flood:at=1,id=0", r"fault id = '0': the drives' NMT id"),
+    ("flood:at=1,id=0x001,p=0.5", r"fault p = '0.5': unknown key for a flood fault; known: "
+                                  r"at, for, id, hz, dlc"),
+    ("flood:at=1,id=0x001,hzz=5", "unknown key for a flood fault .did you mean 'hz'.?"),
+    ("flood:at=1,id=0x001,for=0", r"fault for = 0.0: must be > 0"),
 ])
 def test_bad_cli_specs_name_the_key_and_value(text, fragment):
     with pytest.raises(FaultSpecError, match=fragment):
@@ -75,6 +96,62 @@ def test_yaml_specs_in_sim_config_and_file(tmp_path):
     with pytest.raises(FaultSpecError, match="unknown key"):
         load_faults_file(p)
     assert parse_specs(None, "x") == ()
+
+
+def test_flood_spec_parses_with_its_defaults():
+    s = parse_cli("flood:at=1,id=0x001,hz=5000")
+    assert (s.kind, s.at, s.for_s, s.id, s.hz, s.dlc) == ("flood", 1.0, None, 1, 5000.0, 8)
+    assert s.as_dict() == {"kind": "flood", "at": 1.0, "id": "0x0001"}  # hz=5000: the default
+    s = parse_cli("flood:at=0.5,for=0.2,id=2047,hz=100.5,dlc=0")
+    assert s.as_dict() == {"kind": "flood", "at": 0.5, "for": 0.2, "id": "0x07FF",
+                           "hz": 100.5, "dlc": 0}
+    cfg = from_dict({"faults": [{"kind": "flood", "at": 0, "id": 0x123, "hz": 100, "dlc": 2}]})
+    assert cfg.faults[0] == parse_cli("flood:at=0,id=0x123,hz=100,dlc=2")
+
+
+@pytest.mark.parametrize("bitrate", [1_000_000, 500_000, 125_000])
+@pytest.mark.parametrize("dlc", [0, 1, 8])
+def test_flood_rate_at_most_what_the_bus_carries(bitrate, dlc):
+    """The limit is bitrate / worst-case bits of one such frame: accepted up to it, refused
+    above it with the key and the value named."""
+    bits = classic_frame_bits(dlc)
+    top = bitrate // bits                      # the most whole frames a second
+    timing = BusTiming(bitrate)
+    check_for_bus([parse_cli(f"flood:at=0,id=0x001,hz={top},dlc={dlc}")], timing)
+    check_for_bus([parse_cli(f"flood:at=0,id=0x001,hz={bitrate / bits},dlc={dlc}")], timing)
+    over = parse_cli(f"flood:at=0,id=0x001,hz={top + 1},dlc={dlc}")
+    with pytest.raises(FaultSpecError,
+                       match=rf"^--fault flood:at=0,id=0x001,hz={top + 1},dlc={dlc}: fault hz = "
+                             rf"{top + 1}: more than the bus carries: a frame of {dlc} data "
+                             rf"bytes is {bits} bits .* a {bitrate} bit/s bus takes at most "
+                             rf"{math.floor(10 * bitrate / bits) / 10:g} of them a second"):
+        check_for_bus([over], timing)
+
+
+def test_flood_rate_and_id_checked_against_the_config_bus_and_nodes():
+    with pytest.raises(SimConfigError, match=r"sim.yaml: faults\[0\].*fault hz = 1000: more "
+                                             r"than the bus carries.*125000 bit/s"):
+        from_dict({"bus": {"bitrate": 125_000}, "faults": ["flood:at=0,id=0x001,hz=1000"]},
+                  "sim.yaml")
+    assert from_dict({"bus": {"bitrate": 125_000}, "faults": ["flood:at=0,id=0x001,hz=900"]})
+    nodes = {"drives": {"node_ids": {"x": 5, "y": 2}}}
+    for cid, owner in ((0x185, r"drive x \(node 5: 0x180 \+ 5\)"),
+                       (0x702, r"drive y \(node 2: 0x700 \+ 2\)"),
+                       (0x605, r"drive x \(node 5: 0x600 \+ 5\)")):
+        with pytest.raises(SimConfigError, match=rf"fault id = '0x{cid:03X}': an id of {owner}: "
+                                                 "a flood needs an id foreign to the drives"):
+            from_dict({**nodes, "faults": [f"flood:at=0,id=0x{cid:03X}"]}, "sim.yaml")
+    # node 1's TPDO id is foreign when the drives are nodes 5 and 2
+    assert from_dict({**nodes, "faults": ["flood:at=0,id=0x181"]}).faults[0].id == 0x181
+
+
+def test_flood_file_errors_name_the_file(tmp_path):
+    p = tmp_path / "f.yaml"
+    p.write_text("- {kind: flood, at: 0.5, id: 0x001, hz: 2000, dlc: 4}\n")
+    assert load_faults_file(p)[0].hz == 2000.0
+    p.write_text("- {kind: flood, at: 0.5, id: 0x001, hz: 0}\n")
+    with pytest.raises(FaultSpecError, match=rf"{p}: faults\[0\]: fault hz = 0: must be > 0"):
+        load_faults_file(p)
 
 
 # --------------------------------------------------------------------------- in-process
@@ -238,3 +315,111 @@ def test_probability_faults_are_seeded():
 
     a, b = run(1), run(1)
     assert a == b and 10 < a.count(0) < 70
+
+
+@pytest.mark.parametrize("hz, dlc, at, dur", [
+    (5000, 8, 0.010, 0.2),      # 5 a cycle, 1000 in all
+    (3333, 3, 0.0105, 0.0505),  # 3 or 4 a cycle; starts at the 12th SYNC; ends mid-cycle
+    (7407, 8, 0.0, 0.03),       # the most a 1 Mbit/s bus carries of 8-byte frames
+    (250, 0, 0.004, None),      # one every 4th cycle, to the end
+])
+def test_flood_lockstep_puts_each_cycles_share_on_the_bus(hz, dlc, at, dur):
+    spec = {"kind": "flood", "at": at, "id": 0x001, "hz": hz, "dlc": dlc}
+    if dur is not None:
+        spec["for"] = dur
+    rig = Rig([spec])
+    try:
+        rig.start_and_enable()                      # SYNCs 1..3
+        frames = []
+        per_cycle = []
+        for _ in range(int(round(((dur or 0.2) + at) / PERIOD)) + 20):
+            f = rig.cycle()
+            frames += f
+            per_cycle.append(sum(1 for cid, _ in f if cid == 0x001))
+            # the drives answer as always, and before the flood's share of the cycle
+            ids = [cid for cid, _ in f]
+            assert ids[:2] == [0x181, 0x182], ids
+            first = ids.index(0x001) if 0x001 in ids else len(ids)
+            assert set(ids[first:]) <= {0x001}, ids
+            assert all(sw & 0x6F == 0x27 for _, sw, _ in rig.tpdos(f, 1) + rig.tpdos(f, 2))
+        n = rig.inj.n_sync
+        want = flood_expected(hz, at, dur, n, PERIOD)
+        # SYNCs 1..3 (enabling the drives) had theirs too
+        assert sum(1 for cid, _ in rig.rx if cid == 0x001) == sum(want[:3]) + sum(per_cycle)
+        assert per_cycle == want[3:], [(i + 4, a, b) for i, (a, b) in
+                                       enumerate(zip(per_cycle, want[3:])) if a != b][:5]
+        flood = [d for cid, d in rig.rx if cid == 0x001]
+        assert len(flood) == sum(want)
+        if dur is not None:
+            assert len(flood) == math.floor(Fraction(str(hz)) * Fraction(str(dur)))
+        assert flood == [k.to_bytes(8, "little")[:dlc] for k in range(len(flood))]
+        assert not [cid for cid, _ in frames if cid in (0x081, 0x082)]      # no EMCY
+        # bus frames like any other: counted, and their bits in the bus load (the host
+        # sent one NMT and a SYNC and two RPDOs a cycle, and heard every other frame)
+        hub = rig.hub
+        assert rig.host.frames_sent == 1 + 3 * n
+        assert hub.n_frames == len(rig.rx) + rig.host.frames_sent
+        host_bits = classic_frame_bits(2) + n * (classic_frame_bits(1) + 2 * classic_frame_bits(4))
+        assert hub.load.total_bits == sum(classic_frame_bits(len(d)) for _, d in rig.rx) + host_bits
+        assert hub.stats()["frames"] == hub.n_frames
+        assert rig.inj.counts["flood_frames"] == len(flood)
+        ev = [e for e in rig.inj.events if e["kind"] == "flood"]
+        start = next(k for k in range(1, n + 1) if (k - 1) * Fraction(str(PERIOD))
+                     >= Fraction(str(at)))
+        assert ev[0]["event"] == "start" and ev[0]["sync"] == start
+        assert ev[0]["t_s"] == pytest.approx((start - 1) * PERIOD)
+        if dur is not None:
+            assert ev[1]["event"] == "end" and ev[1]["frames"] == len(flood)
+        else:
+            assert len(ev) == 1
+        # the drives heard every flood frame and ignored it (not theirs)
+        for node in rig.stage.nodes:
+            assert node.counters["unknown"] == len(flood)
+    finally:
+        rig.close()
+
+
+def test_flood_frames_go_through_the_other_faults():
+    """A bus off for everyone refuses the flood's frames too; they are the flood's
+    nonetheless (counted as sent), and the flood goes on after it."""
+    rig = Rig([{"kind": "flood", "at": 0.0, "for": 0.02, "id": 0x7FF, "hz": 5000, "dlc": 1},
+               {"kind": "bus_off", "at": 0.010, "for": 0.005, "who": "all"}])
+    try:
+        rig.start_and_enable()
+        per_cycle = [sum(1 for cid, _ in rig.cycle() if cid == 0x7FF) for _ in range(25)]
+        # SYNCs 4..10 (t = 3..9 ms) flood, 11..15 and their shares are refused (the
+        # fault clock runs on), 16..20 flood again
+        assert per_cycle[:7] == [5] * 7 and per_cycle[7:12] == [0] * 5
+        assert per_cycle[12:17] == [5] * 5 and per_cycle[17:] == [0] * 8
+        assert rig.inj.counts["flood_frames"] == 100
+        assert sum(1 for cid, _ in rig.rx if cid == 0x7FF) == 75
+        assert rig.inj.counts["refused"] >= 5 * 5 + 5    # the flood's, the SYNCs
+    finally:
+        rig.close()
+
+
+def test_flood_on_the_wall_clock_in_real_time():
+    hz, dur = 2000, 0.3
+    rig = Rig([{"kind": "flood", "at": 0.0, "for": dur, "id": 0x7FF, "hz": hz, "dlc": 2}],
+              mode="realtime")
+    times: list[float] = []
+    rig.hub.attach("rec", lambda f: times.append(f.t) if f.can_id == 0x7FF else None)
+    try:
+        rig.start_and_enable()
+        rig.reactor.run(until=time.perf_counter() + dur + 0.2)
+        flood = [d for cid, d in rig.rx if cid == 0x7FF]
+        assert len(flood) == len(times) == math.floor(hz * Fraction(str(dur)))
+        assert flood == [k.to_bytes(8, "little")[:2] for k in range(len(flood))]
+        # on the wall clock: never ahead of the rate (frame k not before k / hz after the
+        # start), and in many small batches over the window, not one burst (a stalled
+        # machine may catch up in a larger one)
+        t0 = rig.inj._floods[0].t0_wall
+        assert all(t - t0 >= k / hz - 1e-6 for k, t in enumerate(times))
+        assert times[-1] - t0 >= dur - 0.002
+        batches = 1 + sum(1 for a, b in zip(times, times[1:]) if b - a > 2e-4)
+        assert batches >= 30, batches
+        ev = [e for e in rig.inj.events if e["kind"] == "flood"]
+        assert [e["event"] for e in ev] == ["start", "end"]
+        assert ev[1]["t_s"] - ev[0]["t_s"] >= dur - 1e-3
+    finally:
+        rig.close()
