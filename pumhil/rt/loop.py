@@ -61,6 +61,8 @@ _mono = time.monotonic_ns
 _NAN = float("nan")
 #: The bus load is measured over windows of this many cycles (50 ms at 1 kHz).
 LOAD_WINDOW_CYCLES = 50
+#: Lockstep: the most rows the loop runs ahead of the CSV writer (1 s of simulated time).
+LOCKSTEP_BACKLOG_ROWS = 1000
 _CW_DISABLE = int(Controlword.DISABLE_VOLTAGE)
 
 
@@ -408,18 +410,21 @@ def _cycles(spec: LoopSpec, res: LoopResult, sup: Supervisor, drives: Drives, st
 
 class _RoomForARow:
     """Lockstep is a simulation: rather than drop a record, it waits for the CSV writer (a
-    real-time loop never waits: there a full ring drops and counts the row). Also during
-    the stop sequence, whose rows show the stop: only a lost parent, or a stop whose wait
-    outlasts the parent timeout (the writer has failed), ends the waiting for good."""
+    real-time loop never waits: there a full ring drops and counts the row), and it keeps
+    records.csv at most :data:`LOCKSTEP_BACKLOG_ROWS` behind, so that whoever watches the
+    file (an operator's script, a test) sees the run as it goes. Also during the stop
+    sequence, whose rows show the stop: only a lost parent, or a stop whose wait outlasts
+    the parent timeout (the writer has failed), ends the waiting for good."""
 
     def __init__(self, rec: ShmRing, watch: StopWatch):
         self.rec, self.watch = rec, watch
+        self.limit = min(rec.capacity - 1, LOCKSTEP_BACKLOG_ROWS)
         self.gave_up = False
 
     def __call__(self) -> None:
         rec, watch = self.rec, self.watch
         t0 = _mono()
-        while not self.gave_up and rec.pending() >= rec.capacity - 1:
+        while not self.gave_up and rec.pending() >= self.limit:
             now = _mono()
             if not watch.parent_ok(now) or (now - t0 > watch.timeout_ns
                                             and watch.cause(now) is not None):

@@ -433,23 +433,18 @@ def test_a_second_master_is_a_safety_stop(tmp_path):
 
 
 def test_a_flood_is_counted_and_an_overload_stops_the_run(tmp_path):
-    """A flood of id 0x001 (135 worst-case bits each) on top of the cycle's 52.6 %: the load
-    measured from the traffic passes the limit, a warning, then a stop after
-    safety.bus_load_time_s. In lockstep, where the load is over simulated time: a sender
-    aiming at 10 kHz of wall time puts 10 kHz / (lockstep speed) on the simulated bus, over
-    2 kHz (27 %) at the 2-5x this machine steps, whatever its speed that day; the limit is
-    set to 60 % so that it passes."""
-    run = Proc(tmp_path / "run", *LONG, "--set", "safety.bus_load_limit=0.6")
+    """A babbling node (the simulator's flood fault: id 0x001 at 4 kHz of simulated time,
+    135 worst-case bits each, 54 %) on top of the cycle's 52.6 %: the load measured from the
+    traffic passes safety.bus_load_limit (90 %), a warning, then a stop after
+    safety.bus_load_time_s. In lockstep the flood is exact, whatever this machine's speed."""
+    run = Proc(tmp_path / "run", *LONG, "--sim-fault", "flood:at=3,id=0x001,hz=4000")
     run.read_until("loop pid")
-    experiment_started(run.out)
-    flood = threading.Thread(target=_send_frames, args=(_port(run), 0x001, 10000.0, 30.0),
-                             daemon=True)
-    flood.start()
     code, err = run.wait()
-    flood.join(40)
     assert code == 4, err
     m = check_safe_stop(run, "bus_overload")
-    assert m["bus"]["other_ids"]["0x001"] > 20  # counted by id (how many depends on the sender)
+    # 50-cycle windows over 0.2 s: the stop comes 0.2-0.3 s into the flood
+    n = m["bus"]["other_ids"]["0x001"]
+    assert 0.2 * 4000 <= n <= 0.35 * 4000, n
     assert any("bus load" in e and "warning" in e for e in m["events"])
 
 

@@ -44,6 +44,10 @@ __all__ = ["execute", "STOP_GRACE_S"]
 STOP_GRACE_S = 5.0
 
 
+#: Lockstep's busy-poll needs this many CPUs besides the loop's: the simulator polls on one,
+#: and the CSV writer, the trace and this process need another (overridable for the A/B).
+_POLL_MIN_OTHERS = int(os.environ.get("PUMHIL_POLL_MIN_OTHERS", "2"))
+
 #: The nice value of pumhil's own threads during a real-time run (see _make_way).
 _OWN_NICE = 10
 
@@ -190,9 +194,11 @@ class _Run:
                              extra_args=(["--truth", truth] if truth else []) + list(plan.sim_args),
                              socketcan_channel=plan.sim_channel,
                              unixcan=lc.sim_transport == "unixcan",
-                             # lockstep: the loop, alone on its CPU, polls for the TPDOs
+                             # lockstep: the loop, alone on its CPU, polls for the TPDOs,
+                             # where a CPU is left for the CSV writer and this process
                              loop_poll_s=(LOCKSTEP_POLL_S if plan.lockstep and lc.realtime
-                                          and others else 0.0))
+                                          and others and len(others) >= _POLL_MIN_OTHERS
+                                          else 0.0))
         try:
             bus_kwargs = self.sim.start()
         except SimulatorError as exc:

@@ -95,14 +95,16 @@ class Stop(base.StepKind):
                 if (d / "snapshot.json").exists():
                     folder = d
             time.sleep(0.02)
-        # wait for the experiment to run for after_s: the records say when it started
-        t_start = None
-        while time.monotonic() < end:
-            if folder is not None and t_start is None:
-                t_start = experiment_started(folder / "records.csv")
-            if t_start is not None and time.monotonic() >= t_start + self.after:
-                break
-            time.sleep(0.01)
+        # wait until the experiment is after_s in, by its own time in the records (in
+        # lockstep an experiment of after_s + 5 s can end within a second of wall time)
+        tail = _RecordsTail(folder / "records.csv") if folder is not None else None
+        while tail is not None and time.monotonic() < end:
+            t_s = tail.experiment_time_s()
+            if (t_s is not None and t_s >= self.after) or tail.ended():
+                break  # (or the run has ended before: the checks say so)
+            time.sleep(0.005)
+        if tail is not None:
+            tail.close()
         sent.append(time.monotonic_ns())
         # to the main thread, where Python runs signal handlers: a SIGINT a helper thread
         # took would wait for the main thread's next bytecode (up to its 20 ms poll)
@@ -126,16 +128,47 @@ def _latencies(c: dict[str, int], d: Any, sent_ns: int) -> dict[str, float | Non
     return {"stop_latency_ms": lat, "disabled_after_ms": dis}
 
 
-def experiment_started(records: Path) -> float | None:
-    """monotonic time (s) of the first experiment-phase row in a records.csv being written."""
-    try:
-        with open(records, encoding="ascii") as f:
-            header = f.readline().strip().split(",")
-            iphase, it = header.index("phase"), header.index("t_sync_ns")
-            for line in f:
-                parts = line.split(",")
-                if len(parts) > it and parts[iphase] == str(int(Phase.EXPERIMENT)):
-                    return int(parts[it]) / 1e9
-    except (OSError, ValueError):
-        return None
-    return None
+class _RecordsTail:
+    """The newest experiment time (``t_s`` of an experiment-phase row) of a records.csv
+    being written, reading only what was added since the last call."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self._f: Any = None
+        self._cols: tuple[int, int] = (0, 0)
+        self._part = ""
+        self.t_s: float | None = None
+
+    def experiment_time_s(self) -> float | None:
+        if self._f is None and not self._open():
+            return None
+        text = self._part + self._f.read()
+        lines = text.split("\n")
+        self._part = lines.pop()  # an incomplete last line: read again next time
+        iphase, it = self._cols
+        for line in lines:
+            parts = line.split(",")
+            if len(parts) > max(iphase, it) and parts[iphase] == str(int(Phase.EXPERIMENT)):
+                self.t_s = float(parts[it])
+        return self.t_s
+
+    def _open(self) -> bool:
+        try:
+            f = open(self.path, encoding="ascii")
+        except OSError:
+            return False
+        header = f.readline()
+        if not header.endswith("\n"):  # the writer has just created it
+            f.close()
+            return False
+        names = header.strip().split(",")
+        self._f, self._cols = f, (names.index("phase"), names.index("t_s"))
+        return True
+
+    def ended(self) -> bool:
+        """The run has ended (its metrics.json is there)."""
+        return (self.path.parent / "metrics.json").exists()
+
+    def close(self) -> None:
+        if self._f is not None:
+            self._f.close()
