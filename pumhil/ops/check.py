@@ -470,7 +470,7 @@ class Checker:
 
     def _listen(self, bus: can.BusABC) -> None:
         """Heartbeats of every node for up to ``listen_s`` (early out once every configured
-        node has sent three, which also measures their period)."""
+        node has sent probe.BEATS_FOR_PERIOD, which also measures their period)."""
         heard = probe.listen(bus, self.listen_s,
                              enough=(self.stage.axes.x.node_id, self.stage.axes.y.node_id))
         self.heartbeats, self.other_frames = heard.heartbeats, heard.other_frames

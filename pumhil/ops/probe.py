@@ -26,8 +26,10 @@ __all__ = ["Heard", "listen", "heartbeat_period_s", "nmt_name", "operational", "
 Tpdo = tuple[int, int, int]
 #: A socketcand server passes frames only once the client's rawmode is set up.
 SOCKETCAND_GRACE_S = 0.05
-#: Heartbeats per node that measure a period (two intervals, their median).
-BEATS_FOR_PERIOD = 3
+#: Heartbeats per node that measure a period: three intervals, their median. A heartbeat is
+#: only ever late, never early: one late beat makes one interval long and the next short, and
+#: the median of three is still the period (of two it was the long one).
+BEATS_FOR_PERIOD = 4
 
 _NMT_NAMES = {int(s): s.name.lower() for s in NmtState}
 
@@ -79,7 +81,8 @@ def listen(bus: can.BusABC, seconds: float, *, enough: Collection[int] = ()) -> 
 
 
 def heartbeat_period_s(beats: list[tuple[float, int]]) -> float | None:
-    """The median interval of a node's heartbeats; None with fewer than three."""
+    """The median interval of a node's heartbeats; None with fewer than
+    :data:`BEATS_FOR_PERIOD`."""
     if len(beats) < BEATS_FOR_PERIOD:
         return None
     dts = sorted(b[0] - a[0] for a, b in zip(beats, beats[1:]))

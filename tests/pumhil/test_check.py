@@ -15,6 +15,9 @@ pytestmark = [pytest.mark.timeout(60), pytest.mark.usefixtures("no_leftover_proc
 
 # These depend on the machine (kernel modules, privileges, cores), not on pumhil or the bus.
 MACHINE = {"kernel CAN", "vcan", "SCHED_FIFO", "memory lock", "CPUs", "kernel", "real time"}
+#: measured on the wall clock, so on this shared machine too (the decision is tested in
+#: tests/pumhil/test_probe.py on given timestamps)
+WALL_CLOCK = {"heartbeat period node 1 (axis x)", "heartbeat period node 2 (axis y)"}
 # The classic-CAN latency is beyond the paper's gains on the nominal model (pumhil budget):
 # with delay compensation at the latency the check calls it compensated.
 COMPENSATED = ["--set", "controllers.delay_compensation_s=0.00066"]
@@ -57,7 +60,8 @@ def test_against_the_simulator_everything_but_the_machine_is_ok(sim):
         listener.close()
     assert code == 0, out
     f = by_check(findings)
-    not_ok = {k: v["message"] for k, v in f.items() if v["level"] != "ok" and k not in MACHINE}
+    not_ok = {k: v["message"] for k, v in f.items()
+              if v["level"] != "ok" and k not in MACHINE | WALL_CLOCK}
     assert not not_ok, not_ok
     assert "NMT pre_operational" in f["heartbeat node 1 (axis x)"]["message"]
     assert "heartbeat every" in f["heartbeat node 2 (axis y)"]["message"]

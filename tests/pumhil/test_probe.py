@@ -62,16 +62,18 @@ def test_a_listen_files_heartbeats_and_counts_the_rest():
 
 
 def test_a_listen_ends_early_once_each_node_sent_enough_for_a_period():
-    bus = FakeBus([heartbeat(n) for _ in range(3) for n in (1, 2)] + [heartbeat(3)])
-    t = time.monotonic()
+    n = probe.BEATS_FOR_PERIOD
+    bus = FakeBus([heartbeat(k) for _ in range(n) for k in (1, 2)] + [heartbeat(3)])
     heard = probe.listen(bus, 5.0, enough=(1, 2))
-    assert time.monotonic() - t < 1.0
-    assert len(heard.heartbeats[1]) == len(heard.heartbeats[2]) == 3 and 3 not in heard.heartbeats
-    assert probe.listen(FakeBus([heartbeat(1)] * 3), 0.05).heartbeats[1]  # no early out: all
+    assert len(bus.queue) == 1  # node 3's heartbeat: never received, the listen had ended
+    assert len(heard.heartbeats[1]) == len(heard.heartbeats[2]) == n and 3 not in heard.heartbeats
+    assert probe.listen(FakeBus([heartbeat(1)] * n), 0.05).heartbeats[1]  # no early out: all
 
 
 def test_the_heartbeat_period_is_the_median_interval():
-    assert probe.heartbeat_period_s([(0.0, 5), (0.1, 5)]) is None
+    assert probe.heartbeat_period_s([(0.0, 5), (0.1, 5), (0.2, 5)]) is None
+    # one beat 186 ms late (a stalled machine): the median of three intervals is the period
+    assert probe.heartbeat_period_s([(0.0, 5), (0.286, 5), (0.3, 5), (0.4, 5)]) == pytest.approx(0.1)
     assert probe.heartbeat_period_s([(0.0, 5), (0.1, 5), (0.3, 5), (0.4, 5)]) == pytest.approx(0.1)
     assert probe.nmt_name(NmtState.PRE_OPERATIONAL) == "pre_operational"
     assert probe.nmt_name(0x42) == "0x42" and probe.nmt_name(0x42, "?") == "?"
