@@ -151,22 +151,12 @@ def cmd_compare(args) -> int:
         Path(args.markdown).write_text(markdown_tables(doc))
         print(f"wrote {args.markdown}")
     if args.figures:
-        import inspect
-
-        from pumhil.offline.progress import status
         from pumhil.ops.report import compare_figures
 
         assert not isinstance(latency, tuple)  # refused with --figures above
-        fig_args = (doc, args.figures, args.stage, args.overrides, latency)
-        if "progress" in inspect.signature(compare_figures).parameters:
-            with Reporter("figures") as progress:
-                # only where compare_figures takes progress= (asked just above)
-                made = compare_figures(*fig_args, jobs=args.jobs, progress=progress)  # type: ignore[call-arg]
-        else:  # the figures re-simulate every run: say so, they take as long as the tables
-            n_runs = sum(len(per) for per in doc.values())
-            with status(f"figures: re-simulating {n_runs} run{'s' if n_runs != 1 else ''} and "
-                        f"drawing them into {args.figures}"):
-                made = compare_figures(*fig_args, jobs=args.jobs)
+        with Reporter("figures") as progress:  # the figures re-simulate every run
+            made = compare_figures(doc, args.figures, args.stage, args.overrides, latency,
+                                   jobs=args.jobs, progress=progress)
         n = sum(len(f) for f in made.values())
         print(f"wrote {n} figures and {args.figures}/summary.md")
     return EXIT_OK

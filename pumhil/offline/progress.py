@@ -9,10 +9,9 @@ from __future__ import annotations
 
 import sys
 import time
-from contextlib import contextmanager
 from typing import IO, Any
 
-__all__ = ["Reporter", "status"]
+__all__ = ["Reporter"]
 
 
 def _is_tty(stream: IO[str]) -> bool:
@@ -76,20 +75,3 @@ class Reporter:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-
-@contextmanager
-def status(text: str, stream: IO[str] | None = None, tty: bool | None = None):
-    """One step without a count: a spinner with ``text`` on a terminal, else ``text`` as one
-    line when it starts and the time it took when it ends."""
-    out = stream if stream is not None else sys.stderr
-    on_tty = _is_tty(out) if tty is None else tty
-    t0 = time.monotonic()
-    if on_tty:
-        from rich.console import Console
-
-        with Console(file=out).status(text):
-            yield
-        return
-    print(f"{text} ...", file=out, flush=True)
-    yield
-    print(f"{text}: done ({time.monotonic() - t0:.0f} s)", file=out, flush=True)

@@ -198,7 +198,54 @@ def test_compare_figures_reports_progress_off_a_terminal(tmp_path):
     assert r.returncode == 0, r.stderr
     lines = r.stderr.splitlines()
     assert "compare: 1/1 circle-1hz asmc" in r.stderr
-    # the figures' phase: a line per item, or (figures without a progress hook) a start and an end
+    # the figures' phase: a line per item - each re-simulated run, then each experiment drawn
     figures = [x for x in lines if x.startswith("figures")]
-    assert len(figures) >= 2 and ("done" in figures[-1] or figures[-1].startswith("figures: 1/1")), lines
+    assert figures[0] == "figures: 2 to do", lines
+    assert figures[1].startswith("figures: 1/2 circle-1hz asmc (")
+    assert figures[2].startswith("figures: 2/2 circle-1hz drawn (") and len(figures) == 3, lines
+    assert "figures:" not in r.stdout and "wrote 4 figures" in r.stdout
     assert (tmp_path / "f" / "summary.md").exists()
+
+
+def on_a_terminal(*args: str, timeout: float = 200) -> tuple[int, str, str]:
+    """``pumhil ARGS`` with stderr on a pseudo-terminal (stdout a pipe): (exit code, stdout,
+    what the terminal got)."""
+    import os
+    import pty
+    import select
+
+    master, slave = pty.openpty()
+    p = subprocess.Popen([sys.executable, "-m", "pumhil", *args], cwd=ROOT,
+                         env={**env(), "TERM": "xterm", "COLUMNS": "120"}, stdin=subprocess.DEVNULL,
+                         stdout=subprocess.PIPE, stderr=slave, text=True)
+    os.close(slave)
+    got = b""
+    while True:
+        ready, _, _ = select.select([master], [], [], timeout)
+        if not ready:
+            p.kill()
+            raise AssertionError(f"no output for {timeout} s: {got[-2000:]!r}")
+        try:
+            chunk = os.read(master, 65536)
+        except OSError:  # EIO: the process closed its end
+            break
+        if not chunk:
+            break
+        got += chunk
+    os.close(master)
+    out = p.stdout.read() if p.stdout else ""
+    return p.wait(timeout=30), out, got.decode(errors="replace")
+
+
+@pytest.mark.timeout(240)
+def test_on_a_terminal_the_long_commands_draw_a_progress_bar(tmp_path):
+    code, out, tty = on_a_terminal("sweep-latency", "--from-us", "50", "--to-us", "100", "-j", "1")
+    assert code == 0, tty
+    assert "━" in tty and "sweep-latency" in tty and "6/6" in tty, tty[-2000:]
+    assert "sweep-latency: 1/6" not in tty  # the bar, not the plain lines
+    assert "| latency (µs) |" in out and "━" not in out  # stdout keeps only the table
+    code, out, tty = on_a_terminal("compare", "-e", "circle-1hz", "--controller", "asmc",
+                                   "--figures", str(tmp_path / "f"), "-j", "1")
+    assert code == 0, tty
+    assert "━" in tty and "compare" in tty and "figures" in tty and "2/2" in tty, tty[-2000:]
+    assert "figures: 1/2" not in tty and "eta" not in out

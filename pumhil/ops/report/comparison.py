@@ -5,6 +5,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -23,7 +24,7 @@ from pumhil.ops.report.summary import fmt
 
 if TYPE_CHECKING:
     from pumhil.config import Experiment
-    from pumhil.offline.compare import SimRun
+    from pumhil.offline.compare import Progress, SimRun
 
 __all__ = ["compare_figures", "compare_summary_md"]
 
@@ -43,15 +44,14 @@ def _simulate_job(args: Job) -> tuple[str, str, SimRun]:
     return exp.name, controller, run
 
 
-def _simulate_all(work: list[Job], jobs: int) -> dict[str, dict[str, SimRun]]:
-    """Every job's run, ``{experiment: {controller: run}}``; ``jobs`` processes at a time."""
-    from concurrent.futures import ProcessPoolExecutor
+def _simulate_all(work: list[Job], jobs: int, progress: Progress | None = None,
+                  label: Callable[[Job], str] | None = None) -> dict[str, dict[str, SimRun]]:
+    """Every job's run, ``{experiment: {controller: run}}``; ``jobs`` processes at a time,
+    each finished one reported to ``progress`` as ``label(job)``."""
+    from pumhil.offline.compare import run_jobs
 
-    if jobs > 1 and len(work) > 1:
-        with ProcessPoolExecutor(max_workers=jobs) as pool:
-            results = list(pool.map(_simulate_job, work))
-    else:
-        results = [_simulate_job(w) for w in work]
+    results = run_jobs(_simulate_job, work, jobs, progress,
+                       label or (lambda w: f"{Path(w[0]).stem} {w[1]}"))
     runs: dict[str, dict[str, SimRun]] = {}
     for name, c, r in results:
         runs.setdefault(name, {})[c] = r
@@ -81,9 +81,12 @@ def _experiment_figures(series: list[Series], exp: Experiment, note: str, out: P
 
 def compare_figures(doc: dict[str, Any], out_dir: str | Path, stage_path: str | None = None,
                     overrides: list[str] | None = None, latency_s: float | None = None,
-                    jobs: int = 2) -> dict[str, dict[str, Path]]:
+                    jobs: int = 2, progress: Progress | None = None) -> dict[str, dict[str, Path]]:
     """Per experiment of ``doc`` (:func:`pumhil.offline.compare.with_paper`): the figures of every
-    controller overlaid, and ``summary.md``. Returns ``{experiment: {kind: path}}``."""
+    controller overlaid, and ``summary.md``. Returns ``{experiment: {kind: path}}``.
+
+    ``progress`` (``pumhil.offline.compare.Progress``): one item per re-simulated run
+    (``"<experiment> <controller>"``), then one per experiment drawn (``"<experiment> drawn"``)."""
     from pumhil.config import load_experiment, load_stage
     from pumhil.config.schema import to_plain
     from pumhil.offline.tables import markdown_tables
@@ -92,16 +95,26 @@ def compare_figures(doc: dict[str, Any], out_dir: str | Path, stage_path: str | 
     out.mkdir(parents=True, exist_ok=True)
     stage = load_stage(stage_path, overrides)
     exps = {name: load_experiment(name, stage.limits) for name in doc}
-    runs = _simulate_all([(e.source, c, stage_path, overrides, latency_s) for e in exps.values()
-                          for c in doc[e.name]], jobs)
+    work: list[Job] = [(e.source, c, stage_path, overrides, latency_s) for e in exps.values()
+                       for c in doc[e.name]]
+    names = {e.source: e.name for e in exps.values()}
+    total = len(work) + len(exps)
+
+    def simulated(done: int, _n: int, item: str) -> None:
+        if progress is not None:
+            progress(done, total, item)
+
+    runs = _simulate_all(work, jobs, simulated, lambda w: f"{names[w[0]]} {w[1]}")
     plain = to_plain(stage)
     lat = stage.simulation.latency_s if latency_s is None else latency_s
     note = f"simulated, latency {lat * 1e6:g} µs"
     made: dict[str, dict[str, Path]] = {}
-    for name, e in exps.items():
+    for k, (name, e) in enumerate(exps.items(), 1):
         series = [sim_series(runs[name][c], plain) for c in doc[name] if c in runs.get(name, {})]
         if series:
             made[name] = _experiment_figures(series, e, note, out)
+        if progress is not None:
+            progress(len(work) + k, total, f"{name} drawn")
     (out / "summary.md").write_text(compare_summary_md(doc, exps, made, note, markdown_tables(doc)))
     return made
 
