@@ -204,6 +204,30 @@ def test_a_bus_failure_exits_4_and_the_rest_is_not_run(tmp_path):
     assert "node 5" in doc["steps"][0]["reason"]
 
 
+def test_a_bus_that_does_not_open_exits_4_with_the_error_in_junit(tmp_path):
+    """Nothing listens at the socketcand address: no step runs, exit 4 (a bus failure, as
+    pumhil check has it), and the JUnit file CI reads says why - a ``00 bus`` testcase in error
+    and every step in error as not run. ``--check`` says the same, and writes nothing."""
+    xml = tmp_path / "c.xml"
+    flags = ["-i", "socketcand", "-c", "vcan0", "--bus-kwargs", "host=127.0.0.1", "port=1"]
+    script = str(ROOT / "configs/acceptance/commissioning.yaml")
+    code, out, err = accept(script, "--junit", str(xml), "--out", str(tmp_path / "runs"), *flags)
+    assert code == 4, out + err
+    why = "cannot open the CAN bus (interface=socketcand channel=vcan0 host=127.0.0.1 port=1)"
+    assert why in err and "no socketcand server there" in err and "Traceback" not in err
+    suite, cases = junit(xml)
+    assert (suite.get("tests"), suite.get("errors"), suite.get("failures")) == ("9", "9", "0")
+    bus = cases["00 bus"].find("error")
+    assert why in bus.get("message") and why in bus.text
+    steps = [c for n, c in cases.items() if n != "00 bus"]
+    assert len(steps) == 8
+    assert all(c.find("error").get("message") == "the bus did not open" for c in steps)
+    assert not (tmp_path / "runs").exists()  # no run folder: nothing ran
+    xml.unlink()
+    code, out, err = accept(script, "--check", "--junit", str(xml), *flags)
+    assert code == 4 and why in err and not xml.exists()
+
+
 def test_check_only_validates(tmp_path):
     code, out, _ = accept(str(ROOT / "configs/acceptance/paper-replication.yaml"), "--sim",
                           "--check", "--out", str(tmp_path / "x"))

@@ -168,17 +168,24 @@ def test_a_kernel_without_can_is_one_message_and_exit_4_for_run_and_check(monkey
 
 
 @pytest.mark.skipif(NO_KERNEL_CAN is None, reason="this kernel has CAN")
-def test_on_this_kernel_without_can_run_and_check_agree(tmp_path):
+def test_on_this_kernel_without_can_run_check_and_accept_agree(tmp_path):
+    import xml.etree.ElementTree as ET
+
     from pumhil.ops.kernelcan import KERNEL_CAN_FIX
 
     run = pumhil("run", "circle-10hz", "-i", "socketcan", "-c", "can0", "--no-dashboard",
                  "--out", str(tmp_path / "run"))
     chk = pumhil("check", "-i", "socketcan", "-c", "can0", "--listen", "0.1")
-    assert run.returncode == chk.returncode == 4, run.stderr + chk.stdout
-    assert "this kernel has no CAN" in run.stderr and KERNEL_CAN_FIX in run.stderr
+    acc = pumhil("accept", "configs/acceptance/commissioning.yaml", "-i", "socketcan", "-c", "can0",
+                 "--junit", str(tmp_path / "c.xml"), "--out", str(tmp_path / "acc"))
+    assert run.returncode == chk.returncode == acc.returncode == 4, run.stderr + chk.stdout + acc.stderr
+    for r in (run, acc):
+        assert NO_KERNEL_CAN in r.stderr and KERNEL_CAN_FIX in r.stderr and "Traceback" not in r.stderr
     text = " ".join(chk.stdout.split())
     assert f"{NO_KERNEL_CAN}" in text and " ".join(KERNEL_CAN_FIX.split()) in text
-    assert not (tmp_path / "run").exists()
+    assert not (tmp_path / "run").exists() and not (tmp_path / "acc").exists()
+    bus = ET.parse(tmp_path / "c.xml").getroot().find("testsuite/testcase[@name='00 bus']/error")
+    assert NO_KERNEL_CAN in bus.get("message") and KERNEL_CAN_FIX in bus.get("message")
 
 
 def test_no_readme_command_writes_into_a_tracked_file():

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from pumhil.config.schema import ConfigError
-from pumhil.exitcodes import EXIT_BAD_INPUT, EXIT_OK
+from pumhil.exitcodes import EXIT_BAD_INPUT, EXIT_BUS_FAILURE, EXIT_OK
 from pumhil.ops.accept.junit import write_junit
 from pumhil.ops.accept.model import Script, ScriptError
 from pumhil.ops.accept.render import render
@@ -33,7 +33,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
         description="Run an acceptance script (configs/acceptance/*.yaml): every step's checks, "
                     "measured value against threshold, a table and optionally JUnit XML. The "
                     "script is validated before anything moves. Exit 0 all passed, 1 a step "
-                    "failed, 2 bad script, 4 bus failure, 130 operator stop.")
+                    "failed, 2 bad script, 4 bus failure (a bus that does not open too: "
+                    "--junit then has its error), 130 operator stop.")
     p.add_argument("script", metavar="SCRIPT.yaml", help="the acceptance script")
     p.add_argument("--sim", action="store_true", help="against the simulated drives (one "
                    "simulator per run, started for it)")
@@ -64,8 +65,19 @@ def main(args: argparse.Namespace) -> int:
     if isinstance(script, int):
         return script
     bus_args = argparse.Namespace(**{k: getattr(args, k) for k in BUS_FLAGS if k in vars(args)})
-    if not args.sim and not _bus_opens(script, bus_args):
-        return EXIT_BAD_INPUT
+    if not args.sim:
+        failure = _bus_failure(script, bus_args)
+        if failure is not None:  # nothing was run: said why, and JUnit says so to CI
+            code, why = failure
+            print(f"pumhil accept: error: {why}", file=sys.stderr)
+            if code == EXIT_BUS_FAILURE and args.junit and not args.check:
+                for s in script.steps:
+                    if s.status != "deselected":
+                        s.status, s.reason = "not run", "the bus did not open"
+                write_junit(script, args.junit, 0.0, bus_error=why)
+                print(f"wrote {args.junit}")
+            print(f"pumhil accept: {script.path}: nothing was run (exit {code})", file=sys.stderr)
+            return code
     n = sum(s.status != "deselected" for s in script.steps)
     if args.check:
         print(f"pumhil accept: {script.path}: {n} step(s) valid")
@@ -97,20 +109,26 @@ def _load(args: argparse.Namespace) -> Script | int:
         return EXIT_BAD_INPUT
 
 
-def _bus_opens(script: Script, bus_args: argparse.Namespace) -> bool:
-    """The bus is checked before anything moves, like a bad script (False: said why)."""
+def _bus_failure(script: Script, bus_args: argparse.Namespace) -> tuple[int, str] | None:
+    """The bus is checked before anything moves: None when it opens, else the exit code and
+    why - a bus setting that does not validate is a bad input (2), a bus that does not open
+    (nothing at that address, no such channel, a kernel without CAN and its fix) a bus
+    failure (4), as ``pumhil check`` has it."""
     from pumhil.ops.run import bus_source, probe_bus, resolve_bus_kwargs
 
     st = next((s.prepared.stage for s in script.steps if s.prepared is not None), None)
     if st is None:
-        return True
+        return None
     ns = argparse.Namespace(**vars(bus_args), stage=script.stage_path)
     try:
-        probe_bus(resolve_bus_kwargs(st, ns), bus_source(st, ns))
+        kwargs = resolve_bus_kwargs(st, ns)
     except ConfigError as exc:
-        print(f"pumhil accept: error: {exc}", file=sys.stderr)
-        return False
-    return True
+        return int(getattr(exc, "exit_code", EXIT_BAD_INPUT)), str(exc)
+    try:
+        probe_bus(kwargs, bus_source(st, ns))
+    except ConfigError as exc:
+        return EXIT_BUS_FAILURE, str(exc)
+    return None
 
 
 def _default_out(script: Script) -> Path:

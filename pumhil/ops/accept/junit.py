@@ -10,16 +10,24 @@ from pumhil.ops.accept.model import Script, Step
 __all__ = ["write_junit"]
 
 
-def write_junit(script: Script, path: str | Path, seconds: float) -> None:
-    """JUnit XML: one testcase per step; a failure's message names measured vs threshold."""
+def write_junit(script: Script, path: str | Path, seconds: float, bus_error: str | None = None) -> None:
+    """JUnit XML: one testcase per step; a failure's message names measured vs threshold.
+
+    ``bus_error``: the bus did not open, so no step ran - a first testcase ``00 bus`` is an
+    error with it (and the fix, where there is one), so that CI shows why."""
     steps = [s for s in script.steps if s.status != "deselected"]
     stem = Path(script.path).stem
     suite = ET.Element("testsuite", name=f"pumhil accept {stem}",
-                       tests=str(len(steps)),
+                       tests=str(len(steps) + (bus_error is not None)),
                        failures=str(sum(s.status == "failed" for s in steps)),
-                       errors=str(sum(s.status in ("error", "not run") for s in steps)),
+                       errors=str(sum(s.status in ("error", "not run") for s in steps)
+                                  + (bus_error is not None)),
                        skipped=str(sum(s.status == "skipped" for s in steps)),
                        time=f"{seconds:.3f}")
+    if bus_error is not None:
+        case = ET.SubElement(suite, "testcase", classname=f"acceptance.{stem}", name="00 bus",
+                             time="0.000")
+        ET.SubElement(case, "error", message=bus_error, type="bus failure").text = bus_error
     for s in steps:
         _testcase(suite, s, stem)
     root = ET.Element("testsuites")
