@@ -228,6 +228,42 @@ def test_a_bus_that_does_not_open_exits_4_with_the_error_in_junit(tmp_path):
     assert code == 4 and why in err and not xml.exists()
 
 
+EXPECTED_STOPS = """\
+sim: {lockstep: true}
+steps:
+  - soft_limit: {name: caught, axis: x, soft_limit_mm: 0.3, beyond_mm: 0.1, speed_mm_s: 0.5}
+  - stop: {name: the operator, after_s: 0.5}
+  - drive_fault: {name: reported, axis: x, at_s: 0.3}
+  - soft_limit:
+      name: not the stop it expects
+      axis: y
+      soft_limit_mm: -0.3
+      beyond_mm: 0.1
+      speed_mm_s: 0.5
+      expect_reason: drive_fault
+"""
+
+
+def test_a_stop_a_step_causes_on_purpose_is_no_fault_line(tmp_path):
+    """The soft limit, the operator's stop and the drive fault that a step is there to cause
+    print no ``pumhil: fault:``/``pumhil: stopped:`` line among the verdicts; a stop the step
+    did not expect still does (and the step fails)."""
+    script = tmp_path / "stops.yaml"
+    script.write_text(EXPECTED_STOPS)
+    code, out, err = accept(str(script), "--sim", "--out", str(tmp_path / "runs"))
+    assert code == 1, out[-3000:] + err[-2000:]
+    doc = json.loads((tmp_path / "runs" / "accept.json").read_text())
+    assert [s["status"] for s in doc["steps"]] == ["passed", "passed", "passed", "failed"], out
+    reasons = [c["measured"] for s in doc["steps"] for c in s["checks"] if c["name"] == "stop reason"]
+    assert reasons[:3] in (["soft_limit", "operator", "emcy"], ["stopping_distance", "operator", "emcy"],
+                           ["soft_limit", "operator", "drive_fault"],
+                           ["stopping_distance", "operator", "drive_fault"]), reasons
+    lines = [x for x in err.splitlines() if x.startswith(("pumhil: fault:", "pumhil: stopped:"))]
+    # only the last step's stop, which it did not expect: y's soft-stroke guard
+    assert len(lines) == 1 and lines[0].startswith("pumhil: fault: ") and " y: " in lines[0], err
+    assert "x: " not in lines[0] and "operator" not in err and "EMCY" not in err, err
+
+
 def test_check_only_validates(tmp_path):
     code, out, _ = accept(str(ROOT / "configs/acceptance/paper-replication.yaml"), "--sim",
                           "--check", "--out", str(tmp_path / "x"))

@@ -83,15 +83,18 @@ class Runner:
 
     def run(self, step: Step, stage: StageConfig, experiment: Experiment, controller: str, *,
             duration: float | None = None, sim_faults: tuple[str, ...] = (), cache: bool = False,
-            tag: str = "", during: Callable[[], None] | None = None) -> RunResult:
+            tag: str = "", during: Callable[[], None] | None = None,
+            expect_stop: tuple[str, ...] = ()) -> RunResult:
         """One pumhil run of ``experiment`` for ``step`` (``during``: a thread alongside it).
-        With ``cache``, a run already made with the same settings is reused."""
+        With ``cache``, a run already made with the same settings is reused. ``expect_stop``:
+        the stop reasons the step causes on purpose (not printed as a fault; any other is)."""
         key = (experiment.source, controller, tuple(step.overrides), duration,
                self.script.lockstep) if cache else None
         if key is not None and key in self.cache:
             return self.cache[key]
         out = self._folder(step, tag or f"{experiment.name}-{controller}")
-        plan = self._plan(step, stage, experiment, controller, duration, sim_faults, out)
+        plan = dataclasses.replace(self._plan(step, stage, experiment, controller, duration,
+                                              sim_faults, out), expected_stops=expect_stop)
         t0 = time.monotonic()
         code = self._execute(plan, during)
         res = RunResult(code, out, _metrics(out), time.monotonic() - t0)

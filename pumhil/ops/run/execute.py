@@ -480,7 +480,8 @@ class _Run:
                               f"(the CSV writer fell behind)")
         if failed:
             self.out.warn(f"error: could not write {', '.join(failed)} in {out_dir}")
-        if doc.get("stop_reason") and int(doc["exit_code"]) != EXIT_OK:
+        expected = (doc.get("stop") or {}).get("reason") in plan.expected_stops  # an accept step's aim
+        if doc.get("stop_reason") and int(doc["exit_code"]) != EXIT_OK and not expected:
             self.out.warn(f"{doc['status']}: {doc['stop_reason']}")
 
     def _close_shared(self) -> None:

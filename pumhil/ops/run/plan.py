@@ -41,6 +41,10 @@ class RunPlan:
     #: --sim --sim-bus socketcan: the kernel CAN channel of the simulated drives (None: the
     #: userspace hub)
     sim_channel: str | None = None
+    #: stop reasons (rt.safety.Reason labels) this run is meant to end with - an acceptance
+    #: step that causes them on purpose (soft_limit, drive_fault, stop): such a stop is the
+    #: step's result, reported by the step, not a ``pumhil: fault:`` line on stderr
+    expected_stops: tuple[str, ...] = ()
 
 
 # ---------------------------------------------------------------------------- validation

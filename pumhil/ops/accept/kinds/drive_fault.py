@@ -85,7 +85,8 @@ class DriveFault(base.StepKind):
             runner.say(f"  operator: {self.real['operator_action']} (within "
                        f"{self.real.get('within_s', 30)} s)")
         res = runner.run(step, self.stage, self.experiment, self.controller,
-                         sim_faults=(self.fault,), tag="drive-fault")
+                         sim_faults=(self.fault,), tag="drive-fault",
+                         expect_stop=tuple(self.reasons))
         m = res.metrics
         stop = m.get("stop") or {}
         reason = stop.get("reason")

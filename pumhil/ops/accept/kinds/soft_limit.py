@@ -83,7 +83,8 @@ class SoftLimit(base.StepKind):
         return f"soft limit {step.cfg.get('axis', 'x')} at {step.cfg.get('soft_limit_mm')} mm"
 
     def run(self, runner: Runner, step: Step) -> None:
-        res = runner.run(step, self.stage, self.experiment, self.controller, tag="soft-limit")
+        res = runner.run(step, self.stage, self.experiment, self.controller, tag="soft-limit",
+                         expect_stop=tuple(self.reasons))
         m = res.metrics
         reason = (m.get("stop") or {}).get("reason")
         exit_check(step, res, EXIT_SAFETY_STOP)

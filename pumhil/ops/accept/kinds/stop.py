@@ -72,7 +72,8 @@ class Stop(base.StepKind):
     def run(self, runner: Runner, step: Step) -> None:
         sent: list[int] = []
         res = runner.run(step, self.stage, self.experiment, self.controller, tag="stop",
-                         during=lambda: self._operator(runner.out, step, sent))
+                         during=lambda: self._operator(runner.out, step, sent),
+                         expect_stop=("operator",))
         m = res.metrics
         exit_check(step, res, EXIT_OPERATOR_STOP)
         reason = (m.get("stop") or {}).get("reason")
