@@ -335,13 +335,14 @@ class _Meter:
         self.res, self.sup = res, sup
         self.bitrate = float(spec.bus_kwargs.get("bitrate") or spec.stage.bus.bitrate or 1_000_000)
         self.load_bits, self.load_t = 0, t0_ns
+        self.load = _NAN   # the latest window's, for the snapshots
         self.lat_max = self.host_max = 0.0
 
     def bus_load(self, cycle: int, t_ns: int, drives: Drives) -> None:
         if cycle % LOAD_WINDOW_CYCLES == 0 and t_ns > self.load_t:
             bits = drives.bits_sent + drives.bits_received
-            self.sup.check_bus_load(t_ns, (bits - self.load_bits)
-                                    / (self.bitrate * (t_ns - self.load_t) * 1e-9))
+            self.load = (bits - self.load_bits) / (self.bitrate * (t_ns - self.load_t) * 1e-9)
+            self.sup.check_bus_load(t_ns, self.load)
             self.load_bits, self.load_t = bits, t_ns
 
     def cycle(self, t_sync: int, late: bool, lateness_us: float, host_us: float) -> None:
@@ -452,7 +453,7 @@ def _snapshot(snap: ShmRing, step: ControlStep, drives: Drives, sup: Supervisor,
                (step.q_x - r[0]) * 1000.0, (step.q_y - r[1]) * 1000.0, step.u_x_v, step.u_y_v,
                lateness_us, meter.lat_max, meter.host_max, res.overruns, rec.dropped,
                step.missing_cycles, code, step.sw[0], step.sw[1], hb[0], hb[1],
-               drives.frames_sent, drives.frames_received))
+               drives.frames_sent, drives.frames_received, meter.load, res.t_start_ns))
     meter.lat_max = meter.host_max = 0.0
 
 

@@ -40,6 +40,8 @@ FIELDS = (
     "status_x", "status_y",
     "nmt_x", "nmt_y",   # the NMT state of each drive's latest heartbeat (-1: none yet)
     "frames_sent", "frames_received",  # the loop's bus counters since the start
+    "bus_load",         # measured over the latest load window (fraction; NaN before the first)
+    "t_start_ns",       # the loop's start (time.monotonic_ns): metrics.json's wall_s counts from it
 )
 
 SNAPSHOT_ROWS = 8
