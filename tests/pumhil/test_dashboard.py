@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import json
 import re
 import shutil
 import subprocess
@@ -15,6 +16,7 @@ import pytest
 from procs import ROOT, env
 
 from pumhil.ops.dashboard import DashSpec, DashState, RecordsTail, final_line, render, sparkline
+from pumhil.ops.dashboard.panels import _fmt_s
 
 pytestmark = pytest.mark.timeout(90)
 
@@ -138,6 +140,245 @@ def test_render_the_final_state():
     assert final_line({"status": "ok", "exit_code": 0}, st.spec) == "FINISHED circle-10hz with ASMC (exit 0)"
 
 
+def _emcy_end(**kw) -> dict:
+    """What pumhil run sends at the end of a run that X's EMCY 0x5000 stopped."""
+    doc = {"status": "fault", "exit_code": 3, "mode": "simulator, lockstep",
+           "stop_reason": "emcy: x: EMCY 0x5000 (hardware_fault), error register 0x01, detail 0",
+           "stop": {"reason": "emcy", "code": 9, "axis": "x", "value": 20480.0,
+                    "text": "x: EMCY 0x5000 (hardware_fault), error register 0x01, detail 0"},
+           "events": ["node 1 (axis x): EMCY 0x5000 register 0x01 detail 0"],
+           "drives_disabled_confirmed": True, "timing": {"wall_s": 0.6}, "bus": {"load_measured": 0.5282}}
+    doc.update(kw)
+    return doc
+
+
+def _stopped_at(t_stop: float, duration_s: float = 4.0) -> DashState:
+    """A run whose records end at experiment time ``t_stop``, its last snapshot in the stop."""
+    st = DashState(spec(duration_s=duration_s))
+    t = np.arange(0.0, t_stop + 1e-9, 0.001)
+    st.on_records(rows(t, np.ones(len(t)), np.ones(len(t))), COLS)
+    st.on_snapshot(snapshot(t_s=t_stop - 0.05), 1.0)
+    st.on_snapshot(snapshot(phase=5, t_s=float("nan"), safety=9), 1.1)
+    return st
+
+
+def test_header_after_a_fault_shows_where_and_why_it_ended():
+    st = _stopped_at(0.11)
+    st.final = _emcy_end()
+    text, html = recorded(st)
+    assert "fault at t 0.11 s / 4.0 s: emcy: x: EMCY 0x5000 (hardware_fault) · wall 0.6 s" in text
+    assert "done" not in text and "remaining" not in text
+    assert RED in styled(html, "fault at t 0.11 s")
+    # the bar stops where the run did: 0.11 of 4 s is a sliver of its width (the rest after ╸)
+    bar = re.search(r"ASMC  simulator, real time ([━╸╺ ]+) fault", text).group(1).strip()
+    assert re.fullmatch(r"━?[╸╺]━{15,}", bar), bar
+
+
+def test_header_after_q_says_stopped_by_the_operator():
+    st = _stopped_at(17.9, duration_s=120.0)
+    st.final = {"status": "stopped", "exit_code": 130, "drives_disabled_confirmed": True,
+                "stop_reason": "operator: operator stop from the dashboard (q)",
+                "stop": {"reason": "operator", "code": 18, "text": "operator stop from the dashboard (q)"},
+                "timing": {"wall_s": 7.3}}
+    text, html = recorded(st)
+    assert "stopped at t 17.90 s / 2:00.0: operator (q) · wall 7.3 s" in text
+    assert YELLOW in styled(html, "stopped at t")
+    assert "stop: operator: operator stop from the dashboard (q)" in text and "SIGINT" not in text
+
+
+def test_header_after_a_stop_before_the_experiment():
+    st = DashState(spec())
+    st.on_snapshot(snapshot(phase=1, t_s=float("nan")), 1.0)   # the lead-in
+    st.final = _emcy_end()
+    assert "fault before the experiment: emcy: x: EMCY 0x5000 (hardware_fault) · wall 0.6 s" in recorded(st)[0]
+
+
+def test_header_while_a_trip_stops_the_drives():
+    st = _stopped_at(0.11)
+    text, _ = recorded(st)
+    assert "stopping · t 0.1 s / 4.0 s · remaining 3.9 s" in text  # not 4.0 s done
+
+
+def test_drives_after_an_emcy_show_the_fault_not_the_last_snapshot():
+    st = _stopped_at(0.11)   # its snapshots: both drives 0x0237, operation enabled
+    st.final = _emcy_end()
+    text, html = recorded(st)
+    assert re.search(r"1 \(X\)\s+stop sent\s+fault\s+EMCY 0x5000 hardware fault", text)
+    assert re.search(r"2 \(Y\)\s+stop sent\s+switch on disabled\s+none", text)
+    assert "operation enabled" not in text
+    assert RED in styled(html, "EMCY 0x5000 hardware fault")
+
+
+def test_drives_after_a_watchdog_fault_and_an_unconfirmed_stop():
+    st = _stopped_at(1.0)
+    st.final = _emcy_end(events=[], drives_disabled_confirmed=False, stop={
+        "reason": "drive_fault", "axis": "y", "value": float(0x0308),
+        "text": "y: drive reports a fault (command watchdog), statusword 0x0308"})
+    text, html = recorded(st)
+    assert re.search(r"1 \(X\)\s+stop sent\s+last seen: operation enabled\s+0x0237\s+unknown", text)
+    assert re.search(r"2 \(Y\)\s+stop sent\s+fault\s+0x0308\s+watchdog tripped", text)
+    assert "drives NOT confirmed disabled" in text
+    assert RED in styled(html, "last seen: operation enabled")
+
+
+def test_drives_after_a_lost_bus_keep_the_last_heartbeats_nmt_state():
+    st = _stopped_at(1.0)
+    st.on_snapshot(snapshot(phase=5, t_s=float("nan"), nmt_x=0x05, nmt_y=0x05), 1.2)
+    st.final = _emcy_end(events=[], drives_disabled_confirmed=False,
+                         stop={"reason": "bus_lost", "text": "bus lost: connection reset"})
+    text, _ = recorded(st)
+    assert re.search(r"1 \(X\)\s+operational\s+last seen: operation enabled", text)
+
+
+def test_wall_is_the_runs_own_time():
+    st = DashState(spec())
+    st.tick(101.0)
+    assert "wall —" in recorded(st)[0]                  # the loop has not said when it started
+    st.on_snapshot(snapshot(t_start_ns=100e9), 102.0)   # it started at 100 s; its first snapshot
+    st.tick(103.5)
+    assert "wall 3.5 s" in recorded(st)[0]
+    st.final = {"status": "ok", "exit_code": 0, "timing": {"wall_s": 7.3}}
+    st.tick(109.0)                                      # the end: the loop's own, metrics.json's
+    assert "done · t 4.0 s / 4.0 s · wall 7.3 s" in recorded(st)[0]
+
+
+def test_bus_load_is_the_loops_measurement():
+    st = DashState(spec())
+    st.on_snapshot(snapshot(cycle=1000, frames_sent=3000, frames_received=2000, bus_load=0.531), 10.0)
+    st.on_snapshot(snapshot(cycle=2000, frames_sent=6000, frames_received=4000, bus_load=0.534), 11.0)
+    assert "load   53 % of 1 Mbit/s (measured, last 50 cycles)" in recorded(st)[0]
+    st.final = {"status": "ok", "exit_code": 0, "bus": {"load_measured": 0.5282}}
+    assert "load   53 % of 1 Mbit/s (measured over the run)" in recorded(st)[0]
+    # without the loop's figure (a snapshot before its first window): the estimate, said so
+    st = DashState(spec())
+    st.on_snapshot(snapshot(cycle=1000, bus_load=float("nan")), 10.0)
+    st.on_snapshot(snapshot(cycle=2000, bus_load=float("nan")), 11.0)
+    assert re.search(r"load\s+5\d % of 1 Mbit/s \(estimate, worst-case bits\)", recorded(st)[0])
+
+
+def test_the_loop_publishes_its_bus_load_in_the_snapshots(tmp_path, no_leftover_processes):
+    """The loop's meter's latest 50-cycle window in the snapshots, read from another process
+    while a lockstep run goes: steady traffic, so it is the run's measured load, within 2 %."""
+    from procs import pumhil
+
+    from pumhil.rt.snapshot import SnapshotReader
+
+    out = tmp_path / "run"
+    p = pumhil("run", "circle-10hz", "--sim", "--lockstep", "--no-dashboard", "--no-report",
+               "--out", str(out))
+    try:
+        loads = _snapshot_loads(out / "snapshot.json", SnapshotReader)
+        p.communicate(timeout=60)
+    finally:
+        p.kill()
+    assert p.returncode == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert loads and all(abs(v - m["bus"]["load_measured"]) < 0.02 for v in loads), (loads, m["bus"])
+
+
+def _snapshot_loads(info, reader_cls, n: int = 5, timeout_s: float = 30.0) -> list[float]:
+    """The bus load of ``n`` snapshots from the experiment's second 1 on."""
+    end = time.monotonic() + timeout_s
+    while not info.exists() and time.monotonic() < end:
+        time.sleep(0.02)
+    reader = reader_cls(json.loads(info.read_text())["shm"])
+    loads: list[float] = []
+    try:
+        while len(loads) < n and time.monotonic() < end:
+            s = reader.latest()
+            if s is not None and s["phase"] == 2 and s["t_s"] >= 1.0:
+                loads.append(s["bus_load"])
+            time.sleep(0.01)
+    finally:
+        reader.close()
+    return loads
+
+
+def test_stale_snapshots_are_said_in_the_header():
+    st = DashState(spec())
+    st.on_snapshot(snapshot(t_s=0.5), 1.0)
+    st.tick(1.4)                        # 0.4 s: the next one is merely due
+    assert "stale" not in recorded(st)[0]
+    st.tick(6.2)
+    text, html = recorded(st)
+    assert "stale 5.2 s: no snapshot from the loop · t 0.5 s / 4.0 s" in text
+    assert "remaining" not in text
+    assert YELLOW in styled(html, "stale 5.2 s")
+    st.on_snapshot(snapshot(t_s=0.6), 6.3)
+    assert "stale" not in recorded(st)[0]
+    st.on_snapshot(snapshot(phase=4, t_s=float("nan")), 6.4)
+    st.tick(8.0)
+    assert "stale" not in recorded(st)[0]   # the loop is ending: no more snapshots to come
+    st.final = {"status": "ok", "exit_code": 0}
+    assert "stale" not in recorded(st)[0]
+
+
+def test_q_names_itself_in_the_stop_text():
+    """The dashboard stops the loop with SIGINT (its safe stop path), so the loop's text says
+    SIGINT; pumhil run puts the key back, from the key the dashboard shares with it."""
+    from pumhil.ops.dashboard import Dashboard
+
+    d = Dashboard(spec())
+    try:
+        assert d.stop_text("operator stop (SIGINT)") == "operator stop (SIGINT)"   # no key: Ctrl-C, kill
+        d._stop_key.value = 1                                                       # process.STOP_KEYS: q
+        assert d.stop_text("operator stop (SIGINT)") == "operator stop from the dashboard (q)"
+        assert d.stop_text("operator stop (SIGTERM)") == "operator stop (SIGTERM)"  # not the q's signal
+        d._stop_key.value = 2                                                       # Ctrl-C
+        assert d.stop_text("operator stop (SIGINT)") == "operator stop (SIGINT)"
+    finally:
+        d.close()
+
+
+def _stall_end(reason: str, text: str, mode: str = "simulator", value: float | None = 3.0) -> dict:
+    return {"status": "fault", "exit_code": 4, "mode": mode, "timing": {"lockstep": "lockstep" in mode},
+            "stop_reason": f"{reason}: {text}", "stop": {"reason": reason, "text": text, "axis": "x",
+                                                         "value": value}}
+
+
+def test_a_stalled_real_time_run_ends_with_a_hint():
+    from pumhil.ops.dashboard.ending import stall_hint
+
+    st = _stopped_at(1.0)
+    st.final = _stall_end("missing_samples", "x: no TPDO for 3 consecutive cycles")
+    text, _ = recorded(st)
+    assert "hint: the host or the simulator stalled" in text
+    assert "--lockstep" in text and "pumhil check" in text
+    narrow, _ = recorded(st, width=80)   # the Safety panel grows to hold the hint
+    assert "pumhil check" in narrow and "ready" in narrow
+    for reason, text, value in (("stale_samples", "y: sample_time_us did not advance for 3 consecutive cycles", 3.0),
+                                ("overruns", "11 consecutive loop overruns (limit 10)", 11.0),
+                                ("emcy", "x: EMCY 0x8250 (command_watchdog), error register 0x11, detail 0", 0x8250),
+                                ("emcy", "x: EMCY 0x8130 (sync_lost), error register 0x11, detail 0", 0x8130),
+                                ("drive_fault", "x: drive reports a fault (command watchdog), statusword 0x0308",
+                                 0x0308)):
+        assert "--lockstep" in stall_hint(_stall_end(reason, text, value=value))
+        assert stall_hint(_stall_end(reason, text, "simulator, lockstep", value)) is None  # no deadlines
+        assert "pumhil check" in stall_hint(_stall_end(reason, text, "bus", value))
+        assert "--lockstep" not in stall_hint(_stall_end(reason, text, "bus", value))
+    assert stall_hint(_emcy_end(mode="simulator")) is None          # a hardware fault is no stall
+    assert stall_hint({"status": "ok", "exit_code": 0, "mode": "simulator"}) is None
+    st.final = _stall_end("following_error", "x: following error 210 µm")
+    assert "hint:" not in recorded(st)[0]
+
+
+@pytest.mark.timeout(120)
+def test_pumhil_runs_last_line_after_a_real_time_stall_is_the_hint(tmp_path, no_leftover_processes):
+    """Real time, the simulator dropping five of X's TPDOs: missing samples (or, on a loaded
+    machine, another stall first), and the hint last on stderr."""
+    out = tmp_path / "run"
+    r = subprocess.run([sys.executable, "-m", "pumhil", "run", "circle-10hz", "--sim", "--duration", "0.6",
+                        "--sim-fault", "drop:frame=tpdo,axis=x,at=0.3,count=5", "--no-dashboard",
+                        "--no-report", "--out", str(out)], cwd=ROOT, env=env(), capture_output=True,
+                       text=True, timeout=100)
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["stop"]["reason"] in ("missing_samples", "stale_samples", "overruns"), m["stop"]
+    lines = r.stderr.strip().splitlines()
+    assert lines[-2].startswith(f"pumhil: fault: {m['stop']['reason']}: ")
+    assert lines[-1] == ("pumhil: hint: the host or the simulator stalled (a loaded machine?): --lockstep "
+                         "runs the simulator without deadlines; pumhil check tells whether this machine is ready")
+
+
 def test_narrow_terminal_stacks_with_safety_first():
     st = DashState(spec())
     st.on_snapshot(snapshot(), 1.0)
@@ -233,11 +474,24 @@ def test_dashboard_in_a_terminal_and_q_stops_the_run(tmp_path, no_leftover_proce
             assert title in screen
         assert "long-move with ASMC" in screen
         t.wait_for("experiment · t")
+        t.wait_for("(measured, last 50 cycles, simulated time)")  # the loop's own bus load, live
         t.keys("q")
         screen = t.wait_for("EXIT=", 30)
         assert "EXIT=130" in screen
         final = [x for x in screen.splitlines() if x.startswith("STOPPED long-move with ASMC (exit 130)")]
-        assert final and "stop: operator: operator stop (SIGINT)" in final[-1]
+        # the key, not the SIGINT the dashboard sent the loop for it; the reason code is operator's
+        assert final and "stop: operator: operator stop from the dashboard (q)" in final[-1]
+        assert "SIGINT" not in screen
+        m = json.loads((out / "metrics.json").read_text())
+        assert m["stop"]["reason"] == "operator" and m["stop"]["text"] == "operator stop from the dashboard (q)"
+        # the header: where the experiment stopped, how, and the run's wall time
+        t_stop = _last_experiment_t(out)
+        assert f"stopped at t {t_stop:.2f} s / 2:00.0: operator (q) · wall {_fmt_s(m['timing']['wall_s'])}" in screen
+        assert "done · t" not in screen
+        # the drives as the stop left them, not as the last snapshot saw them
+        assert re.search(r"1 \(X\)\s+stop sent\s+switch on disabled", screen)
+        assert re.search(r"2 \(Y\)\s+stop sent\s+switch on disabled", screen)
+        assert "operation enabled" not in screen
         assert "status: stopped (exit 130)" in screen  # then the run's own summary
         # the terminal is back in its normal mode
         modes = screen.split("EXIT=130", 1)[1]
@@ -257,10 +511,45 @@ def test_dashboard_final_frame_of_a_finished_run(tmp_path, no_leftover_processes
             assert title in screen
         assert "FINISHED circle-10hz with ASMC (exit 0)" in screen
         assert "after the run: both drives report disabled" in screen
-        assert "done · t 2.0 s / 2.0 s" in screen
+        m = json.loads((out / "metrics.json").read_text())
+        assert f"done · t 2.0 s / 2.0 s · wall {_fmt_s(m['timing']['wall_s'])}" in screen
+        load = m["bus"]["load_measured"]
+        assert f"load   {load * 100:.0f} % of 1 Mbit/s (measured over the run, simulated time)" in screen
         assert "[   1.0 s]" not in screen  # no progress lines next to the dashboard
     finally:
         t.close()
+
+
+@needs_tmux
+def test_dashboard_final_frame_after_a_drive_fault(tmp_path, no_leftover_processes):
+    """A drive fault 0.12 s into the run: the header says where and why it ended, the Drives
+    panel the faulted drive and its EMCY, the other one disabled."""
+    out = tmp_path / "run"
+    t = Tmux(_shell(f"pumhil run circle-10hz --sim --lockstep --duration 2 --no-report --out {out} "
+                    f"--sim-fault drive_fault:axis=x,at=0.12"))
+    try:
+        screen = t.wait_for("EXIT=", 40)
+        assert "EXIT=3" in screen
+        m = json.loads((out / "metrics.json").read_text())
+        assert m["stop"]["reason"] == "emcy"
+        head = (f"fault at t {_last_experiment_t(out):.2f} s / 2.0 s: emcy: x: EMCY 0x5000 (hardware_fault)"
+                f" · wall {_fmt_s(m['timing']['wall_s'])}")
+        assert head in screen and "done · t" not in screen
+        assert re.search(r"1 \(X\)\s+stop sent\s+fault\s+EMCY 0x5000 hardware fault", screen)
+        assert re.search(r"2 \(Y\)\s+stop sent\s+switch on disabled\s+none", screen)
+        assert "operation enabled" not in screen
+        assert "hint:" not in screen   # lockstep: nothing stalls
+    finally:
+        t.close()
+
+
+def _last_experiment_t(run_dir) -> float:
+    """The experiment time of the run's last experiment record."""
+    from pumhil.ops.recorder import load_records
+
+    cols, d = load_records(run_dir / "records.csv")
+    c = {n: i for i, n in enumerate(cols)}
+    return float(d[d[:, c["phase"]] == 2][-1, c["t_s"]])
 
 
 @needs_tmux

@@ -14,6 +14,7 @@ except to stop it:
   line printed on the normal screen at the end);
 * **stop**: ``q`` (or Ctrl-C) sends SIGINT to the loop process: the loop's own stop path
   (zero command and disable controlword in the same cycle, then NMT stop). It never kills.
+  The key goes to a value shared with ``pumhil run``, which names it in the stop's text.
 
 Not a terminal (a pipe, CI, ``--no-dashboard``): no dashboard; ``pumhil run`` prints its one
 plain progress line per second instead (``pumhil/ops/run.py``): exactly one of the two runs.
@@ -26,6 +27,8 @@ state      :class:`DashSpec` (what the process needs) and :class:`DashState` (ag
 feeds      the inputs: :class:`RecordsTail` (the CSV's new lines) and the snapshot ring
 panels     :func:`render` (a rich renderable of the state, one function per panel),
            :func:`sparkline`, :func:`final_line`
+ending     how the run ended, from metrics.json's keys: the stop in a few words, each drive's
+           final state, the stall hint (also ``pumhil run``'s last line)
 process    the dashboard process: its main loop, stop requests, pacing
 terminal   keys in cbreak mode, the foreground check, the terminal's mode saved and restored
 handle     ``pumhil run``'s side: :func:`wanted`, :func:`spec_for`, :class:`Dashboard`,

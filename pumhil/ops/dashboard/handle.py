@@ -17,8 +17,8 @@ if TYPE_CHECKING:
 __all__ = ["Dashboard", "wanted", "spec_for", "maybe_start"]
 
 #: What the dashboard's final frame needs of the run's metrics.
-_FINAL_KEYS = ("status", "stop_reason", "exit_code", "x", "y", "ae_um", "timing", "bus",
-               "drives_disabled_confirmed")
+FINAL_KEYS = ("status", "stop_reason", "stop", "exit_code", "x", "y", "ae_um", "timing", "bus",
+              "drives_disabled_confirmed", "events", "mode")
 
 
 class Dashboard:
@@ -28,9 +28,10 @@ class Dashboard:
         self.spec = spec
         ctx = mp.get_context("spawn")
         recv_end, self._tx = ctx.Pipe(duplex=False)
+        self._stop_key = ctx.RawValue("b", 0)   # process.STOP_KEYS index + 1 of the stop's key
         self._tty_saved = save_tty()
-        self.proc = ctx.Process(target=process.main, args=(spec, recv_end), name="pumhil-dashboard",
-                                daemon=True)
+        self.proc = ctx.Process(target=process.main, args=(spec, recv_end, self._stop_key),
+                                name="pumhil-dashboard", daemon=True)
         self._recv_end = recv_end
 
     def start(self) -> Dashboard:
@@ -38,10 +39,19 @@ class Dashboard:
         self._recv_end.close()
         return self
 
+    def stop_text(self, loop_text: str) -> str:
+        """An operator stop's text: ``q`` when the dashboard's SIGINT for it stopped the loop
+        (the loop can only name the signal; a Ctrl-C reached pumhil run too: SIGINT it is)."""
+        from pumhil.ops.dashboard.ending import operator_stop_text
+
+        if loop_text == "operator stop (SIGINT)" and self._stop_key.value == process.STOP_KEYS.index("q") + 1:
+            return operator_stop_text("q")
+        return loop_text
+
     def finish(self, doc: dict[str, Any], timeout_s: float = 5.0) -> None:
         """Tell the dashboard how the run ended; it draws the final frame and exits."""
         try:
-            self._tx.send({k: doc.get(k) for k in _FINAL_KEYS})
+            self._tx.send({k: doc.get(k) for k in FINAL_KEYS})
         except (OSError, BrokenPipeError):
             pass
         self.close(timeout_s)

@@ -103,13 +103,35 @@ def final_line(doc: dict[str, Any], spec: DashSpec | None = None) -> str:
 
 
 def _done_s(st: DashState) -> float:
-    """Experiment seconds done, for the progress bar."""
-    ph, t_exp, dur = st.phase(), st.t_exp(), st.spec.duration_s
-    if ph >= Phase.RAMP_DOWN or st.final is not None:
+    """Experiment seconds done, for the progress bar: all after a normal end, else up to the
+    latest experiment time seen (where a trip or a stop ended it)."""
+    dur, f, ph = st.spec.duration_s, st.final, st.phase()
+    if (f is not None and f.get("status") == "ok") or (f is None and Phase.RAMP_DOWN <= ph <= Phase.DISABLE):
         return dur
-    if ph == Phase.EXPERIMENT and t_exp == t_exp:
-        return min(max(t_exp, 0.0), dur)
-    return 0.0
+    t = st.t_exp() if f is None and ph == Phase.EXPERIMENT else st.t_reached()
+    return min(max(t, 0.0), dur) if t == t else 0.0
+
+
+def _status(st: DashState, done: float) -> Any:
+    """Phase, experiment time, wall time; at the end how it ended; a stale feed said first."""
+    from rich.text import Text
+
+    from pumhil.ops.dashboard.ending import stop_summary
+
+    f, dur = st.final, st.spec.duration_s
+    wall = f"wall {_fmt_s(st.elapsed_s())}"
+    if f is None:
+        stale = st.stale_s()
+        if stale is not None:   # the figures below are that old: no phase or time left to claim
+            return Text.assemble((f"stale {stale:.1f} s: no snapshot from the loop", "bold yellow"),
+                                 f" · t {_fmt_s(done)} / {_fmt_s(dur)} · {wall}")
+        phase = PHASE_TEXT.get(st.phase(), "starting")
+        return Text(f"{phase} · t {_fmt_s(done)} / {_fmt_s(dur)} · remaining {_fmt_s(dur - done)} · {wall}")
+    if f.get("status") == "ok":
+        return Text(f"done · t {_fmt_s(done)} / {_fmt_s(dur)} · {wall}")
+    how = "stopped" if f.get("status") == "stopped" else "fault"
+    where = f"at t {done:.2f} s / {_fmt_s(dur)}" if st.t_reached() == st.t_reached() else "before the experiment"
+    return Text.assemble((f"{how} {where}: {stop_summary(f)}", final_style(f)), f" · {wall}")
 
 
 def _header(st: DashState, wide: bool = True) -> Any:
@@ -120,22 +142,19 @@ def _header(st: DashState, wide: bool = True) -> Any:
     from pumhil.controllers.registry import label
 
     sp = st.spec
-    dur = sp.duration_s
     done = _done_s(st)
     title = Text.assemble(("pumhil run ", "bold"), (sp.experiment, "bold cyan"), " with ",
                           (label(sp.controller), "bold cyan"), f"  {sp.mode}")
-    phase = "done" if st.final is not None else PHASE_TEXT.get(st.phase(), "starting")
-    status = Text(f"{phase} · t {_fmt_s(done)} / {_fmt_s(dur)} · remaining {_fmt_s(dur - done)} · "
-                  f"wall {_fmt_s(st.elapsed_s())}")
-    bar = ProgressBar(total=dur, completed=done, width=None)
+    status = _status(st, done)
+    bar = ProgressBar(total=sp.duration_s, completed=done, width=None)
     g = Table.grid(expand=True, padding=(0, 1))
     if wide:
         g.add_column(no_wrap=True)
-        g.add_column(ratio=1)
-        g.add_column(no_wrap=True, justify="right")
+        g.add_column(ratio=1, min_width=10)
+        g.add_column(no_wrap=True, justify="right", overflow="ellipsis")
         g.add_row(title, bar, status)
     else:
-        g.add_column(ratio=1)
+        g.add_column(ratio=1, no_wrap=True, overflow="ellipsis")
         g.add_row(title)
         g.add_row(bar)
         g.add_row(status)
@@ -329,29 +348,58 @@ def _loop(st: DashState, wide: bool = True) -> Any:
     return t
 
 
-def _bus_load_rows(st: DashState, counted: bool) -> list[tuple[str, Any]]:
-    """Frames per second (estimated, unless the loop counts them) and the bus load."""
-    from rich.text import Text
+def _measured_load(st: DashState) -> tuple[float | None, str]:
+    """The loop's measured bus load and over what: the whole run at the end (metrics.json),
+    else its latest 50-cycle window (the snapshot)."""
+    if st.final is not None:
+        v = (st.final.get("bus") or {}).get("load_measured")
+        if v is not None:
+            return float(v), "measured over the run"
+    v = (st.snap or {}).get("bus_load")
+    if v is not None and v == v:
+        return float(v), "measured, last 50 cycles"
+    return None, ""
 
+
+def _bus_rate(st: DashState) -> float | None:
+    """Cycles per second of bus time: per simulated second in lockstep (the wall-clock rate
+    is not the bus's)."""
+    rate = st.rate_hz()
+    return 1.0 / st.spec.period_s if rate and st.spec.lockstep else rate
+
+
+def _estimated(st: DashState) -> tuple[float | None, float | None]:
+    """(frames/s, load) from the cycle rate and the frames of a cycle; None before a rate."""
     from pumhil.protocol.timing import cycle_budget
 
-    sp = st.spec
-    rate = st.rate_hz()
-    if rate and sp.lockstep:
-        rate = 1.0 / sp.period_s  # per simulated second: the wall-clock rate is not the bus's
-    rows: list[tuple[str, Any]] = []
+    sp, rate = st.spec, _bus_rate(st)
     if not rate:
-        if not counted:
-            rows.append(("frames/s", "—"))
-        rows.append(("load", f"— of {sp.bitrate / 1e6:g} Mbit/s"))
-        return rows
+        return None, None
     b = cycle_budget(sp.bitrate, 2, 0.0, period_s=sp.period_s)
     # a cycle: SYNC and two RPDOs out, the TPDOs that came back in (two until records tell)
     fps = rate * (3.0 + (st.tpdos / st.cycles_rec if st.cycles_rec else 2.0)) + _HEARTBEATS_PER_S
-    load = (rate * b.cycle_bits + b.heartbeat_load * sp.bitrate) / sp.bitrate
+    return fps, (rate * b.cycle_bits + b.heartbeat_load * sp.bitrate) / sp.bitrate
+
+
+def _bus_load_rows(st: DashState, counted: bool) -> list[tuple[str, Any]]:
+    """Frames per second (estimated, unless the loop counts them) and the bus load: the
+    loop's measurement, else an estimate from the cycle rate."""
+    from rich.text import Text
+
+    sp = st.spec
+    fps, est = _estimated(st)
+    load, how = _measured_load(st)
+    if load is None and est is not None:
+        load, how = est, "estimate, worst-case bits"
+    rows: list[tuple[str, Any]] = []
     if not counted:
-        rows.append(("frames/s", f"≈ {fps:.0f}" + (" per simulated second" if sp.lockstep else "")))
-    rows.append(("load", Text(f"≈ {load * 100:.0f} % of {sp.bitrate / 1e6:g} Mbit/s (worst-case bits)",
+        rows.append(("frames/s", "—" if fps is None else
+                     f"≈ {fps:.0f}" + (" per simulated second" if sp.lockstep else "")))
+    if load is None:
+        rows.append(("load", f"— of {sp.bitrate / 1e6:g} Mbit/s"))
+        return rows
+    per = ", simulated time" if sp.lockstep and how.startswith("measured") else ""
+    rows.append(("load", Text(f"{load * 100:.0f} % of {sp.bitrate / 1e6:g} Mbit/s ({how}{per})",
                               style="green" if load < 0.7 else "yellow")))
     return rows
 
@@ -417,6 +465,8 @@ def _drive_row(st: DashState, i: int, ax: str) -> list[Any]:
 
     s = st.snap or {}
     node = f"{st.spec.node_ids[i]} ({ax.upper()})"
+    if st.final is not None:
+        return [node, *_final_drive_cells(st.final, s, ax)]
     nmt = _nmt_text(s, ax)
     sw = s.get(f"status_{ax}")
     if sw is None or sw != sw:
@@ -427,6 +477,22 @@ def _drive_row(st: DashState, i: int, ax: str) -> list[Any]:
     flags = [name.replace("_", " ") for name in _DRIVE_FLAGS if getattr(d, name)]
     return [node, nmt, Text(d.state.name.lower().replace("_", " "), style=style), f"0x{int(sw):04X}",
             Text(", ".join(flags) or "none", style="bold red" if flags else "green")]
+
+
+def _final_drive_cells(final: dict[str, Any], s: dict[str, float], ax: str) -> list[Any]:
+    """NMT, CiA 402 state, statusword, faults of a drive after the run: from how the run
+    ended (its EMCYs, the trip, the disable it saw), not the last snapshot's operation enabled."""
+    from rich.text import Text
+
+    from pumhil.ops.dashboard.ending import drive_end
+
+    end = drive_end(final, ax, s.get(f"status_{ax}"))
+    # the loop sends NMT stop at its end, unless the bus was lost
+    nmt = _nmt_text(s, ax) if (final.get("stop") or {}).get("reason") == "bus_lost" else "stop sent"
+    bad = end.state == "fault" or not end.sure
+    return [nmt, Text(end.state if end.sure else f"last seen: {end.state}", style="bold red" if bad else "green"),
+            "" if end.statusword is None else f"0x{end.statusword:04X}",
+            Text(end.detail, style="bold red" if bad else "green")]
 
 
 def _drives(st: DashState) -> Any:
@@ -456,7 +522,7 @@ def _safety(st: DashState) -> Any:
     s = st.snap or {}
     code = int(s.get("safety", 0) or 0)
     if st.final is not None:
-        return Text(final_line(st.final, st.spec), style=final_style(st.final))
+        return Text("\n".join(_final_lines(st)), style=final_style(st.final))
     if code:
         try:
             label = Reason(code).label.replace("_", " ")
@@ -469,6 +535,23 @@ def _safety(st: DashState) -> Any:
         return Text("waiting for the loop's first snapshot…", style="dim")
     return Text("armed, no trip: limits, following error, samples, drives, heartbeats watched",
                 style="green")
+
+
+def _final_lines(st: DashState) -> list[str]:
+    """How the run ended, and the stall hint if it has one."""
+    from pumhil.ops.dashboard.ending import stall_hint
+
+    assert st.final is not None
+    hint = stall_hint(st.final)
+    return [final_line(st.final, st.spec)] + ([f"hint: {hint}"] if hint else [])
+
+
+def _safety_height(st: DashState, width: int) -> int:
+    """The Safety panel's height: its lines as wrapped in ``width`` columns, and the border."""
+    if st.final is None:
+        return 3
+    inner = max(10, width - 4)
+    return 2 + sum(-(-len(line) // inner) for line in _final_lines(st))
 
 
 def _safety_border(st: DashState) -> str:
@@ -514,7 +597,8 @@ class _Dashboard:
         drv = Panel(_drives(st), title="Drives", border_style="blue")
         bus = Panel(_bus(st), title="Bus", border_style="blue")
         loop = Layout(Panel(_loop(st, wide), title="Loop", border_style="blue"), size=5 if wide else 8)
-        safety = Layout(Panel(_safety(st), title="Safety", border_style=_safety_border(st)), size=3)
+        safety = Layout(Panel(_safety(st), title="Safety", border_style=_safety_border(st)),
+                        size=_safety_height(st, width))
         if wide:
             mid = Layout(size=max(est_h, drives_h + bus_h))
             right = Layout()

@@ -13,20 +13,25 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
+from pumhil.ops.dashboard.ending import stall_hint
 from pumhil.ops.dashboard.feeds import RecordsTail, SnapshotFeed, poll_inputs, take_records
 from pumhil.ops.dashboard.panels import final_line, final_style, render
 from pumhil.ops.dashboard.state import DashSpec, DashState
 from pumhil.ops.dashboard.terminal import Keys
 from pumhil.rt.osrt import set_parent_death_signal
 
-__all__ = ["main"]
+__all__ = ["main", "STOP_KEYS"]
+
+#: What can stop a run from the dashboard; the shared stop key is the index + 1 (0: none).
+STOP_KEYS = ("q", "Ctrl-C")
 
 
-def main(spec: DashSpec, conn: Connection) -> None:
-    """Entry of the dashboard process; ``conn`` brings the run's end (:meth:`Dashboard.finish`)."""
+def main(spec: DashSpec, conn: Connection, stop_key: Any = None) -> None:
+    """Entry of the dashboard process; ``conn`` brings the run's end (:meth:`Dashboard.finish`),
+    ``stop_key`` (shared with pumhil run) takes the key that stopped the run."""
     _step_aside(spec.loop_cpu)
     state = DashState(spec)
-    stops = _Stops(state, spec.loop_pid)
+    stops = _Stops(state, spec.loop_pid, stop_key)
     keys = Keys()
     snapshots = SnapshotFeed(spec.snapshot_ring)
     tail = RecordsTail(Path(spec.run_dir) / "records.csv")
@@ -38,6 +43,9 @@ def main(spec: DashSpec, conn: Connection) -> None:
             console.print(render(state))
             console.print(final_line(state.final, spec), style=final_style(state.final),
                           highlight=False)
+            hint = stall_hint(state.final)
+            if hint:
+                console.print(f"hint: {hint}", style="yellow", highlight=False)
     finally:
         keys.close()
         tail.close()
@@ -64,11 +72,14 @@ def _step_aside(loop_cpu: int | None) -> None:
 
 class _Stops:
     """``q`` and Ctrl-C ask the loop to stop (SIGINT to it: its own safe stop path); SIGTERM
-    (``pumhil run`` gave up waiting for the final frame) ends the dashboard."""
+    (``pumhil run`` gave up waiting for the final frame) ends the dashboard. The first stop's
+    key goes to ``stop_key`` before the signal: the loop's stop text can only name SIGINT, and
+    pumhil run names the key from it (:meth:`Dashboard.stop_text`)."""
 
-    def __init__(self, state: DashState, loop_pid: int):
+    def __init__(self, state: DashState, loop_pid: int, stop_key: Any = None):
         self.state = state
         self.loop_pid = loop_pid
+        self.stop_key = stop_key
         self.quit = False
         signal.signal(signal.SIGINT, self._on_sigint)
         signal.signal(signal.SIGTERM, self._on_sigterm)
@@ -76,6 +87,8 @@ class _Stops:
     def request(self, why: str) -> None:
         if self.state.stop_requested is None:
             self.state.stop_requested = why
+            if self.stop_key is not None:
+                self.stop_key.value = STOP_KEYS.index(why) + 1
         try:
             os.kill(self.loop_pid, signal.SIGINT)
         except ProcessLookupError:

@@ -12,10 +12,12 @@ import numpy as np
 
 from pumhil.rt.phases import Phase
 
-__all__ = ["DashSpec", "DashState", "ErrorSums", "TELEMETRY_ROWS"]
+__all__ = ["DashSpec", "DashState", "ErrorSums", "TELEMETRY_ROWS", "STALE_AFTER_S"]
 
 #: A controller's telemetry rows the panel shows at most (the rest: records.csv)
 TELEMETRY_ROWS = 12
+#: No new snapshot for longer than this (wall clock; they come ~15 Hz): the header says so.
+STALE_AFTER_S = 0.5
 _TRACE_LEN = 240                  # |error| trace: bins kept per axis
 
 
@@ -81,7 +83,8 @@ class DashState:
         self.spec = spec
         self.snap: dict[str, float] | None = None
         self.snaps = 0
-        self.t0: float | None = None
+        self.snap_at: float | None = None     # when the latest snapshot arrived
+        self.snap_exp_t = math.nan            # the latest experiment time in a snapshot
         self.now = 0.0
         self.rate_hist: deque[tuple[float, float]] = deque(maxlen=64)
         self.frames_hist: deque[tuple[float, float]] = deque(maxlen=64)
@@ -113,11 +116,11 @@ class DashState:
 
     # ------------------------------------------------------------------ inputs
     def on_snapshot(self, s: dict[str, float], now: float) -> None:
-        if self.t0 is None:
-            self.t0 = now
         self.snap = s
         self.snaps += 1
-        self.now = now
+        self.now = self.snap_at = now
+        if int(s.get("phase", -1)) == Phase.EXPERIMENT and s.get("t_s", math.nan) == s.get("t_s"):
+            self.snap_exp_t = float(s["t_s"])
         self.rate_hist.append((now, s.get("cycle", 0.0)))
         if "frames_sent" in s and "frames_received" in s:
             self.frames_hist.append((now, s["frames_sent"] + s["frames_received"]))
@@ -132,8 +135,6 @@ class DashState:
             self.trace[1].append(abs(ey))
 
     def tick(self, now: float) -> None:
-        if self.t0 is None:
-            self.t0 = now
         self.now = now
 
     def on_records(self, rows: np.ndarray, idx: dict[str, int]) -> None:
@@ -275,5 +276,26 @@ class DashState:
             return float(self.snap["t_s"])
         return self.exp_t
 
+    def t_reached(self) -> float:
+        """The latest experiment time seen (records or snapshots); NaN before the experiment."""
+        return max((t for t in (self.exp_t, self.snap_exp_t) if t == t), default=math.nan)
+
+    def stale_s(self) -> float | None:
+        """Seconds since the latest snapshot, while the run goes on and once that is longer
+        than :data:`STALE_AFTER_S`; else None."""
+        if self.final is not None or self.snap_at is None:
+            return None
+        if self.phase() >= Phase.DISABLE:
+            return None   # the loop's stop sequence: its last snapshots came, pumhil run finishes
+        age = self.now - self.snap_at
+        return age if age > STALE_AFTER_S else None
+
     def elapsed_s(self) -> float:
-        return 0.0 if self.t0 is None else self.now - self.t0
+        """The run's wall time, as metrics.json's timing.wall_s counts it: since the loop
+        started (its snapshots say when, on the monotonic clock all processes share), to its
+        end once the run is over; NaN before the first snapshot."""
+        wall = ((self.final or {}).get("timing") or {}).get("wall_s")
+        if wall:
+            return float(wall)
+        start_ns = (self.snap or {}).get("t_start_ns", 0.0)
+        return max(0.0, self.now - start_ns * 1e-9) if start_ns and start_ns == start_ns else math.nan

@@ -405,6 +405,8 @@ class _Run:
         stop = self.result.get("stop") or {}
         if stop.get("reason") == Reason.HOST_FAILURE.label and self.host_error:
             stop["text"] = self.host_error  # the loop knows only that it was asked
+        if stop.get("reason") == Reason.OPERATOR.label and self.dash is not None:
+            stop["text"] = self.dash.stop_text(stop.get("text", ""))  # the loop saw only SIGINT
         for key in ("error", "error_detail"):
             if self.result.get(key):
                 self.log.append(f"loop {key}: {self.result[key]}")
@@ -454,6 +456,7 @@ class _Run:
         return doc
 
     def _write_files(self, doc: dict) -> None:
+        from pumhil.ops.dashboard.ending import stall_hint
         from pumhil.ops.recorder import summary_text, write_json
 
         plan, out_dir = self.plan, self.plan.out_dir
@@ -483,6 +486,9 @@ class _Run:
         expected = (doc.get("stop") or {}).get("reason") in plan.expected_stops  # an accept step's aim
         if doc.get("stop_reason") and int(doc["exit_code"]) != EXIT_OK and not expected:
             self.out.warn(f"{doc['status']}: {doc['stop_reason']}")
+            hint = stall_hint(doc)   # a stall's stop: what to try next
+            if hint:
+                self.out.warn(f"hint: {hint}")
 
     def _close_shared(self) -> None:
         for ring in (self.rec_ring, self.snap_ring):
