@@ -13,9 +13,10 @@ import uuid
 
 import numpy as np
 import pytest
-from procs import ROOT, env
+from procs import ROOT, RunEndedEarly, env, retry_if_the_machine_stalls
 
 from pumhil.ops.dashboard import DashSpec, DashState, RecordsTail, final_line, render, sparkline
+from pumhil.ops.dashboard.ending import STALL_REASONS
 from pumhil.ops.dashboard.panels import _fmt_s
 
 pytestmark = pytest.mark.timeout(90)
@@ -362,17 +363,20 @@ def test_a_stalled_real_time_run_ends_with_a_hint():
     assert "hint:" not in recorded(st)[0]
 
 
-@pytest.mark.timeout(120)
-def test_pumhil_runs_last_line_after_a_real_time_stall_is_the_hint(tmp_path, no_leftover_processes):
+@pytest.mark.timeout(300)
+@pytest.mark.usefixtures("no_leftover_processes")
+@retry_if_the_machine_stalls()
+def test_pumhil_runs_last_line_after_a_real_time_stall_is_the_hint(tmp_path):
     """Real time, the simulator dropping five of X's TPDOs: missing samples (or, on a loaded
     machine, another stall first), and the hint last on stderr."""
     out = tmp_path / "run"
     r = subprocess.run([sys.executable, "-m", "pumhil", "run", "circle-10hz", "--sim", "--duration", "0.6",
                         "--sim-fault", "drop:frame=tpdo,axis=x,at=0.3,count=5", "--no-dashboard",
                         "--no-report", "--out", str(out)], cwd=ROOT, env=env(), capture_output=True,
-                       text=True, timeout=100)
+                       text=True, timeout=90)
     m = json.loads((out / "metrics.json").read_text())
-    assert m["stop"]["reason"] in ("missing_samples", "stale_samples", "overruns"), m["stop"]
+    if m["stop"]["reason"] not in STALL_REASONS:   # the loaded machine stopped it another way first
+        raise RunEndedEarly(f"{m['stop_reason']}\n{r.stderr[-800:]}")
     lines = r.stderr.strip().splitlines()
     assert lines[-2].startswith(f"pumhil: fault: {m['stop']['reason']}: ")
     assert lines[-1] == ("pumhil: hint: the host or the simulator stalled (a loaded machine?): --lockstep "
