@@ -447,7 +447,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             return int(args.func(args))
         except ConfigError as exc:
-            # a bad input (exit 2), or a bus this machine cannot have (kernelcan.BusUnavailable: 4)
+            # a bad input (exit 2), or a bus that does not open (kernelcan.BusUnavailable: 4)
             print(f"pumhil: error: {exc}", file=sys.stderr)
             return int(getattr(exc, "exit_code", EXIT_BAD_INPUT))
     except KeyboardInterrupt:

@@ -37,7 +37,13 @@ import can
 
 from pumhil.exitcodes import EXIT_BAD_INPUT, EXIT_BUS_FAILURE, EXIT_OK
 from pumhil.ops import probe
-from pumhil.ops.kernelcan import KERNEL_CAN_FIX, kernel_can_problem
+from pumhil.ops.kernelcan import (
+    KERNEL_CAN_FIX,
+    SOCKETCAND_FIX,
+    bringup_fix,
+    kernel_can_problem,
+    open_fix,
+)
 from pumhil.protocol.cia402 import decode_statusword
 from pumhil.protocol.definitions import NmtCommand, NmtState, State
 
@@ -59,12 +65,6 @@ class Finding:
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
-
-
-def bringup_fix(channel: str, bitrate: int) -> str:
-    return (f"sudo ip link set {channel} down; sudo ip link set {channel} type can bitrate "
-            f"{bitrate} && sudo ip link set {channel} txqueuelen 1000 && "
-            f"sudo ip link set up {channel}")
 
 
 def _version_tuple(v: str) -> tuple[int, ...]:
@@ -437,9 +437,7 @@ class Checker:
                 socket.create_connection((host, int(port)), timeout=1.0).close()
             except (OSError, TypeError, ValueError) as exc:
                 self.add("bus", ERROR, f"the bus is unreachable: no socketcand server at "
-                         f"{host}:{port} ({exc})",
-                         "start the simulator (`pumhil sim` or `pumhil check --sim`) or fix "
-                         "--bus-kwargs host=... port=...")
+                         f"{host}:{port} ({exc})", SOCKETCAND_FIX)
                 return
         try:
             bus = can.Bus(ignore_config=True, **kw)
@@ -449,8 +447,7 @@ class Checker:
                 self.add("bus", ERROR, f"the bus is unreachable: cannot open {where}: {problem}",
                          KERNEL_CAN_FIX)
                 return
-            fix = (bringup_fix(self.channel, self.bitrate) if self.interface == "socketcan" and self.channel
-                   else "check the adapter, its driver and the bus flags (-i, -c, -b, --bus-kwargs)")
+            fix = open_fix(self.interface, self.channel, self.bitrate)
             self.add("bus", ERROR, f"the bus is unreachable: cannot open {where}: "
                      f"{type(exc).__name__}: {exc}", fix)
             return

@@ -263,12 +263,6 @@ def test_every_bad_input_exits_2_naming_file_key_value_and_sends_nothing(tmp_pat
             out = tmp_path / f"out-{len(procs)}"
             procs.append((what, frags, absent[0] if absent else [], out,
                           pumhil("run", *args, "--no-dashboard", "--out", str(out), *bus)))
-        # an unreachable bus: a socketcand address where nothing listens
-        out = tmp_path / "out-unreachable"
-        procs.append(("unreachable bus", ["command line", "bus", "port=1", "no socketcand server"],
-                      [], out, pumhil("run", "circle-10hz", "--no-dashboard", "--out", str(out), "-i",
-                                  "socketcand", "-c", "vcan0", "--bus-kwargs", "host=127.0.0.1",
-                                  "port=1")))
         failures = []
         for what, frags, absent, out, p in procs:
             stdout, err = p.communicate(timeout=60)
@@ -289,6 +283,19 @@ def test_every_bad_input_exits_2_naming_file_key_value_and_sends_nothing(tmp_pat
     finally:
         lis.close()
         sim.close()
+
+
+def test_a_bus_that_does_not_open_is_a_bus_failure_exit_4_with_the_fix(tmp_path):
+    """Nothing listens at a socketcand address: exit 4 (as pumhil check and accept say), the
+    bus named, the fix given, nothing started."""
+    out = tmp_path / "out"
+    p = pumhil("run", "circle-10hz", "--no-dashboard", "--out", str(out), "-i", "socketcand",
+               "-c", "vcan0", "--bus-kwargs", "host=127.0.0.1", "port=1")
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 4, err
+    for frag in ("command line", "bus", "port=1", "no socketcand server", "fix: start the simulator"):
+        assert frag in err, (frag, err)
+    assert "Traceback" not in err and not (out.exists() and any(out.iterdir()))
 
 
 def cli(*args: str, timeout: float = 60) -> tuple[int, str, str]:

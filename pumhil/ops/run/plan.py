@@ -13,6 +13,13 @@ from typing import Any
 
 from pumhil.config import Experiment, StageConfig, load_experiment, load_stage
 from pumhil.config.schema import ConfigError
+from pumhil.ops.kernelcan import (
+    KERNEL_CAN_FIX,
+    SOCKETCAND_FIX,
+    BusUnavailable,
+    kernel_can_problem,
+    open_fix,
+)
 from pumhil.ops.run.signals import os_error_text
 from pumhil.protocol.timing import lockstep_latency_s  # re-exported: offline uses it too
 
@@ -206,36 +213,34 @@ def sim_fault_args(args: Any, truth: str | None = None) -> tuple[str, ...]:
 
 
 def probe_bus(bus_kwargs: dict[str, Any], source: str) -> None:
-    """Open the configured bus once and close it: a bus that cannot be opened (no such
-    interface or channel, nothing listening at a socketcand address) is a bad input, reported
-    before anything starts; a SocketCAN bus on a kernel without CAN is a bus failure
-    (:class:`pumhil.ops.kernelcan.BusUnavailable`, exit 4, the fix of ``pumhil check``).
-    Opening sends no frame."""
+    """Open the configured bus once and close it, before anything starts: a bus that cannot
+    be opened (no such interface or channel, nothing listening at a socketcand address, a
+    kernel without CAN) is a bus failure, :class:`pumhil.ops.kernelcan.BusUnavailable` (exit
+    4, with the fix ``pumhil check`` gives). Opening sends no frame."""
     import socket
 
-    from pumhil.rt.drives import open_bus
+    from pumhil.rt.drives import open_bus  # python-can: only when a bus is opened
 
     shown = " ".join(f"{k}={v}" for k, v in bus_kwargs.items()
                      if k in ("interface", "inner_interface", "channel", "host", "port"))
+    what = f"cannot open the CAN bus ({shown})"
     inner = bus_kwargs.get("inner_interface") or bus_kwargs.get("interface")
     if inner == "socketcand" and bus_kwargs.get("host") and bus_kwargs.get("port"):
         # python-can's socketcand client retries a refused connection for 10 s: ask first
         try:
             socket.create_connection((bus_kwargs["host"], int(bus_kwargs["port"])), 2.0).close()
         except OSError as exc:
-            raise ConfigError(source, "bus", f"cannot open the CAN bus ({shown}): no "
-                              f"socketcand server there ({exc.strerror or exc})") from None
+            raise BusUnavailable(source, "bus", f"{what}: no socketcand server there "
+                                 f"({exc.strerror or exc})", SOCKETCAND_FIX) from None
     try:
         bus = open_bus(bus_kwargs)
     except Exception as exc:  # noqa: BLE001 - any backend's error: the bus is not there
-        from pumhil.ops.kernelcan import KERNEL_CAN_FIX, BusUnavailable, kernel_can_problem
-
         problem = kernel_can_problem() if inner == "socketcan" else None
-        if problem:  # not this run's inputs but this machine: a bus failure, as pumhil check says
-            raise BusUnavailable(source, "bus", f"cannot open the CAN bus ({shown}): {problem}",
-                                 KERNEL_CAN_FIX) from None
-        raise ConfigError(source, "bus", f"cannot open the CAN bus ({shown}): "
-                          f"{type(exc).__name__}: {exc}") from None
+        if problem:
+            raise BusUnavailable(source, "bus", f"{what}: {problem}", KERNEL_CAN_FIX) from None
+        raise BusUnavailable(source, "bus", f"{what}: {type(exc).__name__}: {exc}",
+                             open_fix(inner, bus_kwargs.get("channel"),
+                                      int(bus_kwargs.get("bitrate") or 1_000_000))) from None
     try:
         bus.shutdown()
     except Exception:  # noqa: BLE001
