@@ -48,6 +48,42 @@ controllers:
     coupling_adaptation: true
     projection: false
     boundary_layer: null
+  # ASMC+ (docs/controllers.md, pumhil/controllers/asmc_plus.py): ASMC with the settings above,
+  # and the changes (P1)-(P8) of issue 17, each switched off by its key. All off (projection,
+  # gain_adaptation, friction_feedforward, breakaway, matched_velocity_error,
+  # desired_regressor false, feedforward_lead_s {x: 0, y: 0}, gamma_x/gamma_y null) it is ASMC.
+  asmc_plus:
+    # The friction rate 10x ASMC's on X (3x on Y): its regressor is the desired velocity's sign,
+    # which no encoder count flips (benchmarks/bench_asmc_plus.py, docs/benchmarks.md).
+    gamma_x: [10.0, 10.0, 10000.0, 10.0, 1.0]
+    gamma_y: [10.0, 10.0, 3000.0, 10.0]
+    projection: true                 # (P1) onto the boxes below
+    box_x:                           # [min, max], physical units (the gain is adapted)
+      a1_per_s: [0.0, 1000.0]
+      a0_per_s2: [0.0, 2000.0]
+      f1_mm_s2: [-10000.0, 0.0]      # Coulomb friction opposes the motion
+      c1_mm_s2: [-2000.0, 2000.0]
+      f2c2_mm_s2: [-2000.0, 2000.0]
+      fs_mm_s2: [-5000.0, 0.0]
+      b0_mm_s2_per_v: [1000.0, 20000.0]   # 0.2x to 4x the identified 4940
+    box_y:
+      a1_per_s: [0.0, 1000.0]
+      a0_per_s2: [0.0, 2000.0]
+      f1_mm_s2: [-5000.0, 0.0]
+      f2_mm_s2: [-2000.0, 2000.0]
+      fs_mm_s2: [-3000.0, 0.0]
+      b0_mm_s2_per_v: [500.0, 10000.0]    # 0.2x to 4x the identified 2299
+    leakage_per_s: 0.0               # (P2) sigma-modification, off
+    gain_adaptation: true            # (P3) 1/b0 of the feedforward
+    gamma_b0inv_v_s4_mm3: {x: 3.0e-8, y: 3.0e-8}
+    friction_feedforward: true       # (P4) friction columns on the desired velocity
+    friction_velocity_scale_mm_s: null   # (P4) sign (null) or tanh(w / scale)
+    breakaway: true                  # (P5) static-friction excess at reversals
+    breakaway_velocity_mm_s: 1.0
+    gamma_breakaway: {x: 1000.0, y: 1000.0}
+    feedforward_lead_s: null         # (P6) null: bus latency + half a period, per axis
+    matched_velocity_error: true     # (P7)
+    desired_regressor: true          # (P8)
   smc_eso:
     observer_bandwidth_hz: 150.0
   velocity_lowpass_hz: null

@@ -13,6 +13,7 @@ for section 5.4), and which cell of the paper's tables it reproduces. The file n
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -141,6 +142,103 @@ class AsmcOptions:
                                         doc="replace sign(sigma) by sat(sigma/phi) with this phi (off in the paper)")
 
 
+def _interval(key: str, value: tuple[float, float]) -> None:
+    if not value[0] <= value[1]:
+        raise FieldError(key, f"must be [min, max] with min <= max, got {list(value)!r}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class AsmcPlusBoxX:
+    """(P1) The X axis' box, [min, max] per estimate (theta_x = [a1, a0, f1, c1, f2+c2], the
+    break-away f_s and the input gain b0_hat), physical units: with the gain adapted, the
+    estimates are accelerations of the stage, not of its nominal model."""
+
+    a1_per_s: tuple[float, float] = spec((0.0, 1000.0), doc="a_x1: damping, 1/s (>= 0: passive)")
+    a0_per_s2: tuple[float, float] = spec((0.0, 2000.0), doc="a_x0: stiffness, 1/s^2 (>= 0)")
+    f1_mm_s2: tuple[float, float] = spec((-10000.0, 0.0), doc="f_x1: Coulomb friction, mm/s^2 (<= 0: it opposes "
+                                                                "the motion)")
+    c1_mm_s2: tuple[float, float] = spec((-2000.0, 2000.0), doc="c1: coupling from Y, mm/s^2")
+    f2c2_mm_s2: tuple[float, float] = spec((-2000.0, 2000.0), doc="f_x2 + c2: constant and asymmetric part, mm/s^2")
+    fs_mm_s2: tuple[float, float] = spec((-5000.0, 0.0), doc="f_s: break-away excess (P5), mm/s^2 (<= 0)")
+    b0_mm_s2_per_v: tuple[float, float] = spec((1000.0, 20000.0),
+                                               doc="b0_hat (P3), mm/(s^2 V): min > 0, away from zero; applied "
+                                                   "whenever gain_adaptation is on")
+
+    def validate(self):
+        for f in dataclasses.fields(self):
+            _interval(f.name, getattr(self, f.name))
+        if not self.b0_mm_s2_per_v[0] > 0:
+            raise FieldError("b0_mm_s2_per_v", f"min must be > 0 (the gain estimate stays away from zero), got "
+                                               f"{list(self.b0_mm_s2_per_v)!r}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class AsmcPlusBoxY:
+    """(P1) The Y axis' box (theta_y = [a1, a0, f1, f2], f_s, b0_hat)."""
+
+    a1_per_s: tuple[float, float] = spec((0.0, 1000.0), doc="a_y1: damping, 1/s (>= 0: passive)")
+    a0_per_s2: tuple[float, float] = spec((0.0, 2000.0), doc="a_y0: stiffness, 1/s^2 (>= 0)")
+    f1_mm_s2: tuple[float, float] = spec((-5000.0, 0.0), doc="f_y1: Coulomb friction, mm/s^2 (<= 0)")
+    f2_mm_s2: tuple[float, float] = spec((-2000.0, 2000.0), doc="f_y2: constant and asymmetric part, mm/s^2")
+    fs_mm_s2: tuple[float, float] = spec((-3000.0, 0.0), doc="f_s: break-away excess (P5), mm/s^2 (<= 0)")
+    b0_mm_s2_per_v: tuple[float, float] = spec((500.0, 10000.0),
+                                               doc="b0_hat (P3), mm/(s^2 V): min > 0; applied whenever "
+                                                   "gain_adaptation is on")
+
+    validate = AsmcPlusBoxX.validate
+
+
+@dataclass(frozen=True, kw_only=True)
+class AsmcPlusOptions:
+    """ASMC+ (pumhil/controllers/asmc_plus.py, docs/controllers.md): ASMC's settings
+    (controllers.asmc, controllers.feedback) with the changes (P1)-(P8), each one switched off
+    by its key; all off, ASMC+ is ASMC."""
+
+    gamma_x: tuple[float, float, float, float, float] | None = spec(
+        (10.0, 10.0, 10000.0, 10.0, 1.0), min=0,
+        doc="Gamma_x of eq (20) for [a_x1, a_x0, f_x1, c1, f_x2+c2]; null: controllers.asmc.gamma_x")
+    gamma_y: tuple[float, float, float, float] | None = spec(
+        (10.0, 10.0, 3000.0, 10.0), min=0, doc="Gamma_y of eq (18) for [a_y1, a_y0, f_y1, f_y2]; null: "
+                                               "controllers.asmc.gamma_y")
+    projection: bool = spec(True, doc="(P1) project theta and f_s onto box_x/box_y after every step")
+    box_x: AsmcPlusBoxX = spec(default_factory=AsmcPlusBoxX, doc="(P1) the X axis' box")
+    box_y: AsmcPlusBoxY = spec(default_factory=AsmcPlusBoxY, doc="(P1) the Y axis' box")
+    leakage_per_s: float = spec(0.0, min=0, max=10.0,
+                                doc="(P2) sigma-modification: every estimate leaks toward its initial value at "
+                                    "this rate, 1/s (0: off)")
+    gain_adaptation: bool = spec(True, doc="(P3) adapt 1/b0 of the feedforward, projected onto box_*.b0_mm_s2_per_v")
+    gamma_b0inv_v_s4_mm3: PerAxis = spec(default_factory=lambda: PerAxis(x=3e-8, y=3e-8),
+                                         doc="(P3) rate gamma_rho of the inverse gain, V s^4/mm^3")
+    friction_feedforward: bool = spec(True, doc="(P4) friction and coupling columns on the desired velocity at "
+                                                "actuation time (off: the measured velocity, the paper)")
+    friction_velocity_scale_mm_s: float | None = spec(None, min=0, exclusive_min=True,
+                                                      doc="(P4) tanh(w/scale) instead of sign(w), mm/s (null: sign)")
+    breakaway: bool = spec(True, doc="(P5) the break-away column -sign(w) exp(-(w/v_b)^2) and its estimate f_s")
+    breakaway_velocity_mm_s: float = spec(1.0, min=0, exclusive_min=True, max=100.0,
+                                          doc="(P5) v_b, the velocity below which static friction shows, mm/s")
+    gamma_breakaway: PerAxis = spec(default_factory=lambda: PerAxis(x=1000.0, y=1000.0),
+                                    doc="(P5) adaptation rate of f_s")
+    feedforward_lead_s: PerAxis | None = spec(None, doc="(P6) the feedforward is that of this long after the sample, s "
+                                                        "(0 to 0.005; {x: 0, y: 0}: off); null: each axis' bus "
+                                                        "latency (pumhil.protocol.timing) plus half a period")
+    matched_velocity_error: bool = spec(True, doc="(P7) the velocity error against the reference's backward difference "
+                                                  "(off: against its velocity, the paper)")
+    desired_regressor: bool = spec(True, doc="(P8) the a1, a0 columns on the desired state at actuation time, the "
+                                             "nominal a1 de + a0 e kept as feedback (off: the measured state)")
+
+    def validate(self):
+        for name in ("gamma_b0inv_v_s4_mm3", "gamma_breakaway"):
+            for ax in ("x", "y"):
+                v = getattr(getattr(self, name), ax)
+                if v < 0:
+                    raise FieldError(f"{name}.{ax}", f"must be >= 0, got {v!r}")
+        if self.feedforward_lead_s is not None:
+            for ax in ("x", "y"):
+                v = getattr(self.feedforward_lead_s, ax)
+                if not 0 <= v <= 0.005:
+                    raise FieldError(f"feedforward_lead_s.{ax}", f"must be in [0, 0.005] s, got {v!r}")
+
+
 @dataclass(frozen=True, kw_only=True)
 class SmcEsoOptions:
     observer_bandwidth_hz: float = spec(150.0, doc="ESO bandwidth w0/(2 pi), section 4.3", min=0, exclusive_min=True)
@@ -150,6 +248,9 @@ class SmcEsoOptions:
 class ControllersConfig:
     feedback: FeedbackGains = spec(default_factory=FeedbackGains, doc="gains shared by all three controllers")
     asmc: AsmcOptions = spec(default_factory=AsmcOptions, doc="ASMC adaptation")
+    asmc_plus: AsmcPlusOptions = spec(default_factory=AsmcPlusOptions,
+                                      doc="ASMC+: ASMC with bounded, gain-aware adaptation, friction at reversals and "
+                                          "a delay-aware feedforward (issue 17)")
     smc_eso: SmcEsoOptions = spec(default_factory=SmcEsoOptions, doc="SMC-ESO observer")
     velocity_lowpass_hz: float | None = spec(None, min=0, exclusive_min=True,
                                              doc="first-order low-pass on the velocity estimate (off: plain backward "
@@ -293,6 +394,25 @@ class StageConfig:
     bus: BusConfig = spec(default_factory=BusConfig, doc="CAN bus of pumhil run without --sim")
     loop: LoopConfig = spec(default_factory=LoopConfig, doc="the 1 kHz loop of pumhil run")
     safety: SafetyConfig = spec(default_factory=SafetyConfig, doc="timing limits of the safety supervisor")
+
+    def validate(self):
+        # ASMC+'s boxes must hold its initial estimates: the identified a1, a0 and b0 of
+        # axes.x/axes.y, and 0 for friction, coupling, offsets and break-away.
+        p = self.controllers.asmc_plus
+        for axis, box in (("x", p.box_x), ("y", p.box_y)):
+            ax = getattr(self.axes, axis)
+            checks = []
+            if p.projection:
+                checks += [(f.name, getattr(box, f.name), 0.0, "0") for f in dataclasses.fields(box)
+                           if f.name not in ("a1_per_s", "a0_per_s2", "b0_mm_s2_per_v")]
+                checks += [("a1_per_s", box.a1_per_s, ax.a1, f"axes.{axis}.a1 = {ax.a1:g}"),
+                           ("a0_per_s2", box.a0_per_s2, ax.a0, f"axes.{axis}.a0 = {ax.a0:g}")]
+            if p.gain_adaptation:
+                checks.append(("b0_mm_s2_per_v", box.b0_mm_s2_per_v, ax.b0, f"axes.{axis}.b0 = {ax.b0:g}"))
+            for name, (lo, hi), init, what in checks:
+                if not lo <= init <= hi:
+                    raise FieldError(f"controllers.asmc_plus.box_{axis}.{name}",
+                                     f"must contain the initial estimate {what}, got {[lo, hi]!r}")
 
 
 DEFAULT_STAGE = REPO_CONFIGS / "stage.yaml"
