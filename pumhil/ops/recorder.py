@@ -46,6 +46,7 @@ import numpy as np
 
 from pumhil.motion.metrics import windowed_metrics
 from pumhil.protocol.cobid import from_master
+from pumhil.rt.osrt import start_without_stop_signals
 from pumhil.rt.records import INT_COLUMNS
 from pumhil.rt.ring import ShmRing
 
@@ -532,7 +533,7 @@ class _SocketcandTrace:
         self.done = threading.Event()
         self.t_last_rx = time.monotonic()
         self.thread = threading.Thread(target=self._read, name="pumhil-trace", daemon=True)
-        self.thread.start()
+        start_without_stop_signals(self.thread)
 
     def _expect(self, want: bytes) -> None:
         """The server's next message must be ``want`` (its error line otherwise)."""

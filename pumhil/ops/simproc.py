@@ -36,6 +36,7 @@ from typing import Any, TextIO
 import yaml
 
 from pumhil.config.schema import ConfigError
+from pumhil.rt.osrt import start_without_stop_signals
 
 __all__ = ["Simulator", "SimulatorError", "check_sim_inputs", "input_error", "sim_yaml_path",
            "SIM_BUSES", "sim_socketcan_channel"]
@@ -241,7 +242,7 @@ class Simulator:
             err = self.log_path.read_text(errors="replace").strip()[-2000:]
             raise SimulatorError(f"the simulator did not start (exit {code}): {err or line}")
         self._reader = threading.Thread(target=self._drain, name="sim-stdout", daemon=True)
-        self._reader.start()
+        start_without_stop_signals(self._reader)
         return dict(self.bus_kwargs)
 
     def _drain(self) -> None:

@@ -9,9 +9,14 @@ import ctypes
 import ctypes.util
 import os
 import signal
+import threading
 
-__all__ = ["GRANT", "libc", "set_timer_slack_ns", "set_parent_death_signal", "pin_to",
-           "set_fifo", "lock_memory", "setup_realtime", "set_threads"]
+__all__ = ["GRANT", "STOP_SIGNALS", "libc", "set_timer_slack_ns", "set_parent_death_signal",
+           "pin_to", "set_fifo", "lock_memory", "setup_realtime", "set_threads",
+           "start_without_stop_signals"]
+
+#: The signals that stop a run safely (pumhil/ops/run/signals.py handles them).
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT)
 
 #: How to grant what a real-time step needs, for the warnings.
 GRANT = ("run as root, or `sudo setcap cap_sys_nice,cap_ipc_lock+ep "
@@ -106,3 +111,16 @@ def set_threads(cpus: set[int], nice: int, pid: int | None = None) -> None:
             os.setpriority(os.PRIO_PROCESS, int(tid), nice)
         except OSError:
             pass  # a thread that just ended, or a nice value only root may lower again
+
+
+def start_without_stop_signals(thread: threading.Thread) -> None:
+    """Start a helper thread with :data:`STOP_SIGNALS` blocked in it (a thread inherits its
+    starter's mask). A signal sent to the process then always waits for the main thread,
+    where Python runs its handlers: while the main thread blocks them around a spawn, with
+    the handlers set to ignore (StopSignals.spawning), a helper thread that took the signal
+    would drop it."""
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+    try:
+        thread.start()
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)

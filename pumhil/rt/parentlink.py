@@ -18,6 +18,7 @@ import time
 from multiprocessing.sharedctypes import RawArray
 from typing import Any
 
+from pumhil.rt.osrt import start_without_stop_signals
 from pumhil.rt.safety import Reason
 
 __all__ = ["ParentLink", "StopWatch", "Beater", "encode_request"]
@@ -154,7 +155,7 @@ class Beater:
         self._thread = threading.Thread(target=self._run, name="pumhil-parent-beat", daemon=True)
 
     def start(self) -> Beater:
-        self._thread.start()
+        start_without_stop_signals(self._thread)  # it reads them from the wake-up fd
         return self
 
     def progress(self) -> None:

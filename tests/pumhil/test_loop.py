@@ -284,19 +284,22 @@ def test_scheduler_fifo_where_permitted():
 
 
 _MAKE_WAY = """
-import json, os, threading
+import json, os, subprocess, threading
 from pumhil.ops.run.execute import _make_way
 from pumhil.rt.osrt import set_threads as _set_threads
 ev = threading.Event()
 t = threading.Thread(target=ev.wait, daemon=True)
 t.start()
-made = _make_way(None)
+writer = subprocess.Popen(["sleep", "30"])  # stands for the CSV writer's process
+made = _make_way(None, writer.pid)
 during = {tid: (sorted(os.sched_getaffinity(int(tid))), os.getpriority(os.PRIO_PROCESS, int(tid)))
           for tid in os.listdir("/proc/self/task")}
+w = (sorted(os.sched_getaffinity(writer.pid)), os.getpriority(os.PRIO_PROCESS, writer.pid))
+writer.kill()
 _set_threads(*made)
 after = (sorted(os.sched_getaffinity(0)), os.getpriority(os.PRIO_PROCESS, 0))
 ev.set()
-print(json.dumps({"during": list(during.values()), "after": after}))
+print(json.dumps({"during": list(during.values()) + [w], "after": after}))
 """
 
 
@@ -312,7 +315,7 @@ def test_parent_makes_way_for_the_loop_and_restores():
                        timeout=60)
     assert p.returncode == 0, p.stderr
     r = json.loads(p.stdout)
-    assert len(r["during"]) >= 2                   # the main thread and the other one
+    assert len(r["during"]) >= 3                   # the main thread, the other one, the writer
     nice = os.getpriority(os.PRIO_PROCESS, 0)
     for tcpus, tnice in r["during"]:
         assert max(cpus) not in tcpus and tcpus    # off the loop's CPU (the last)

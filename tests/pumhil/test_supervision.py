@@ -179,18 +179,27 @@ def test_a_stop_signal_as_the_loop_starts_is_never_lost(tmp_path, sig):
 def test_a_signal_while_validating_exits_130_without_a_traceback(tmp_path):
     """SIGINT while the fault spec is validated (by a ``firmware_sim --check`` subprocess):
     nothing has started, exit 130, one line."""
-    p = subprocess.Popen([sys.executable, "-m", "pumhil", "run", *LONG, "--sim-fault",
-                          "drop:frame=tpdo,axis=x,at=1.0", "--out", str(tmp_path / "run")],
-                         cwd=ROOT, env=env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                         text=True, start_new_session=True)
-    end = time.monotonic() + 60
-    while time.monotonic() < end and not _child_running(p.pid, "--check"):
-        time.sleep(0.005)
+    for attempt in range(3):  # a loaded machine can run the check before this test sees it
+        out_dir = tmp_path / f"run-{attempt}"
+        p = subprocess.Popen([sys.executable, "-m", "pumhil", "run", *LONG, "--sim-fault",
+                              "drop:frame=tpdo,axis=x,at=1.0", "--out", str(out_dir)],
+                             cwd=ROOT, env=env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                             text=True, start_new_session=True)
+        seen = False
+        while p.poll() is None and not (seen := _child_running(p.pid, "--check")):
+            if (out_dir / "config.yaml").exists():
+                break  # validated: the window has passed
+            time.sleep(0.002)
+        if seen:
+            break
+        os.killpg(p.pid, signal.SIGTERM)
+        p.communicate(timeout=60)
+    assert seen, "the validation's subprocess was never seen running"
     os.killpg(p.pid, signal.SIGINT)
     out, err = p.communicate(timeout=60)
     assert p.returncode == 130, (out, err)
     assert "Traceback" not in err
-    assert not (tmp_path / "run" / "records.csv").exists()
+    assert not (out_dir / "records.csv").exists()
 
 
 def _child_running(pid: int, needle: str) -> bool:

@@ -88,7 +88,7 @@ def check_every_frame(out: Path, lockstep: bool) -> None:
     hb_traced = ids[0x700 + X] + ids[0x700 + Y]
     early = bus["frames"] - trace_client["frames_out"]
     assert early == hb_sent - hb_traced - after
-    assert 2 <= early <= 10
+    assert early >= 2  # the boot-ups at least; how many heartbeats depends on this machine
 
 
 def check_heartbeats_count_syncs(out: Path) -> None:

@@ -27,6 +27,7 @@ from pumhil.config import Experiment, StageConfig
 from pumhil.config.schema import ConfigError
 from pumhil.exitcodes import EXIT_BAD_INPUT, EXIT_BUS_FAILURE, EXIT_FAILED, EXIT_OK, EXIT_OPERATOR_STOP
 from pumhil.ops.accept.model import Script, Step
+from pumhil.rt.osrt import start_without_stop_signals
 
 __all__ = ["Runner", "RunResult", "BusFailure", "OperatorStop", "run_script"]
 
@@ -142,7 +143,7 @@ class Runner:
         timer = None
         if during is not None:
             timer = threading.Thread(target=during, daemon=True)
-            timer.start()
+            start_without_stop_signals(timer)
         code = run_mod.execute(plan)
         if timer is not None:
             timer.join(5.0)

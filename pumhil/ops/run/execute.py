@@ -233,6 +233,10 @@ class _Run:
         with self.signals.spawning():
             writer.start()
         self.recorder = writer
+        try:  # while the writer's interpreter starts: the trace misses the fewest heartbeats
+            self.trace = TraceLogger(bus_kwargs, plan.out_dir / "trace.log")
+        except Exception as exc:  # noqa: BLE001 - the trace is a diagnostic, not the run
+            self.out.warn(f"warning: no trace.log ({first_line(exc)})")
         try:
             writer.wait_ready()
         except WriterFailed as exc:
@@ -240,10 +244,6 @@ class _Run:
             self.host_failure(str(exc))
             self.out.warn(f"error: {exc}")
             raise _Abort from None
-        try:
-            self.trace = TraceLogger(bus_kwargs, plan.out_dir / "trace.log")
-        except Exception as exc:  # noqa: BLE001 - the trace is a diagnostic, not the run
-            self.out.warn(f"warning: no trace.log ({first_line(exc)})")
 
     def _start_loop(self, bus_kwargs: dict) -> None:
 

@@ -12,14 +12,16 @@ from collections.abc import Iterator
 from typing import Any
 
 from pumhil.rt.drives import first_line
+from pumhil.rt.osrt import STOP_SIGNALS as _STOP_SIGNALS
 from pumhil.rt.parentlink import ParentLink, encode_request
 from pumhil.rt.safety import Reason
 
 __all__ = ["STOP_SIGNALS", "Interrupted", "StopSignals", "Output", "os_error_text"]
 
 
-#: The signals that stop a run safely, from the start of ``pumhil run`` to its last line.
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT)
+#: The signals that stop a run safely, from the start of ``pumhil run`` to its last line;
+#: pumhil's helper threads block them (osrt.start_without_stop_signals).
+STOP_SIGNALS = _STOP_SIGNALS
 class Interrupted(Exception):
     """A stop signal while the inputs were being validated: nothing was started."""
 
