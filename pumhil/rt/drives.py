@@ -286,7 +286,7 @@ class Drives:
             now = _mono()
             left = (until_ns - now) * 1e-9
             if left <= 0.0:
-                return False
+                return self._take_queued()
             msg = recv(left if left < _RECV_SLICE_S else _RECV_SLICE_S)
             if msg is None:
                 if left > _RECV_SLICE_S and self.closed():
@@ -294,6 +294,16 @@ class Drives:
                 continue
             if dispatch(msg, _mono()) and fresh[0] and fresh[1]:
                 return True
+
+    def _take_queued(self) -> bool:
+        """At the window's end, what is already queued: a TPDO that came while this process
+        was not running (preempted after its SYNC) came in time; one still on the wire after
+        the deadline is missing."""
+        fresh, recv, dispatch = self.fresh, self._recv, self._dispatch
+        while (msg := recv(0.0)) is not None:
+            if dispatch(msg, _mono()) and fresh[0] and fresh[1]:
+                return True
+        return False
 
     def wait_heartbeats(self, timeout_s: float,
                         should_stop: Callable[[], Any] | None = None) -> list[int]:
