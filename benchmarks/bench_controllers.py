@@ -1,4 +1,5 @@
-"""Time one controller update (both axes) for PID, SMC-ESO and ASMC, plus the velocity estimator.
+"""Time one controller update (both axes) for PID, SMC-ESO and ASMC, ASMC+ (asmc_plus, issue 17,
+as the stage config sets it), plus the velocity estimator.
 
 20 000 updates each on a 1 mm / 5 Hz circle with encoder-quantised positions (precomputed, so
 only the call is timed); ``time.perf_counter_ns`` around each call. Prints median and p99 in us.
@@ -42,7 +43,8 @@ def percentile(sorted_ns: list[int], p: float) -> float:
     return sorted_ns[min(len(sorted_ns) - 1, int(p / 100.0 * len(sorted_ns)))] / 1000.0
 
 
-def bench(name: str, call, data) -> None:
+def bench(name: str, call, data) -> tuple[float, float]:
+    """Time ``call(*args)`` for each of ``data``; prints and returns (median, p99) in us."""
     times = []
     perf = time.perf_counter_ns
     gc.disable()
@@ -54,7 +56,9 @@ def bench(name: str, call, data) -> None:
     finally:
         gc.enable()
     times.sort()
-    print(f"{name:<20} median {statistics.median(times) / 1000.0:6.2f} us   p99 {percentile(times, 99.0):6.2f} us")
+    med, p99 = statistics.median(times) / 1000.0, percentile(times, 99.0)
+    print(f"{name:<20} median {med:6.2f} us   p99 {p99:6.2f} us")
+    return med, p99
 
 
 def main() -> None:
@@ -68,6 +72,14 @@ def main() -> None:
     bench("asmc (L = 0.5 ms)", lambda q, v, ref: c.update(q, v, ref, DT_S), data)
     c = make_controller("asmc")
     bench("asmc telemetry()", lambda q, v, ref: c.telemetry(), data)
+    # ASMC+ with every change the stage config switches on (make_controller's defaults are ASMC's)
+    from pumhil.config import load_stage
+    from pumhil.controllers import registry
+
+    c = registry.build("asmc_plus", load_stage(None))
+    c.reset(data[0][0])
+    bench("asmc_plus", lambda q, v, ref: c.update(q, v, ref, DT_S), data)
+    bench("asmc_plus telemetry()", lambda q, v, ref: c.telemetry(), data)
     vel = VelocityEstimator()
     bench("velocity estimator", lambda q, v, ref: vel.update(q, DT_S), data)
 

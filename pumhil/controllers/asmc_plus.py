@@ -322,6 +322,8 @@ class AsmcPlusController(AsmcController):
         ref: Reference,
         dt_s: float,
     ) -> tuple[float, float]:
+        # The math of the functions above, inlined (one call each would double the update's
+        # time); tests/pumhil/controllers/test_asmc_plus.py checks both against the same cases.
         if not dt_s > 0.0:
             raise ValueError(f"dt_s must be > 0 s, got {dt_s!r}")
         qx, qy = q_mm
@@ -331,17 +333,22 @@ class AsmcPlusController(AsmcController):
         rax, ray = ref.acc_mm_s2
         have_prev = self._have_prev
 
-        # (P6): the feedforward's reference, at the time the command acts.
+        # (P6): the feedforward's reference, at the time the command acts (extrapolate_reference).
         if self._ff_on:
             if have_prev:
-                jx = reference_jerk(rax, self._acc_prev[0], dt_s)
-                jy = reference_jerk(ray, self._acc_prev[1], dt_s)
+                apx, apy = self._acc_prev
+                jx = (rax - apx) / dt_s
+                jy = (ray - apy) / dt_s
             else:
                 jx = jy = 0.0
             lx, ly = self._lead_ff
-            fpx, fvx, fax = extrapolate_reference(rx, rvx, rax, jx, lx)
-            fpy, fvy, fay = extrapolate_reference(ry, rvy, ray, jy, ly)
-            fvyx = extrapolate_reference(ry, rvy, ray, jy, lx)[1]  # Y at X's actuation (coupling)
+            fpx = rx + (rvx + 0.5 * rax * lx) * lx
+            fvx = rvx + (rax + 0.5 * jx * lx) * lx
+            fax = rax + jx * lx
+            fpy = ry + (rvy + 0.5 * ray * ly) * ly
+            fvy = rvy + (ray + 0.5 * jy * ly) * ly
+            fay = ray + jy * ly
+            fvyx = rvy + (ray + 0.5 * jy * lx) * lx  # Y at X's actuation time (the coupling column)
             self._acc_prev = (rax, ray)
         else:
             fpx, fvx, fax, fpy, fvy, fay, fvyx = rx, rvx, rax, ry, rvy, ray, rvy
@@ -353,15 +360,16 @@ class AsmcPlusController(AsmcController):
             qy, vy = predict_state(qy, vy, self._u_y, by, a1y, a0y, lead)
             rx, rvx = advance_reference(rx, rvx, rax, lead)
             ry, rvy = advance_reference(ry, rvy, ray, lead)
-        # (P7): the reference velocity as the estimator sees the stage's.
+        # (P7): the reference velocity as the estimator sees the stage's (matched_reference_velocity).
         if self._matched:
             if have_prev:
-                rvx = matched_reference_velocity(rx, self._pos_prev[0], dt_s)
-                rvy = matched_reference_velocity(ry, self._pos_prev[1], dt_s)
+                ppx, ppy = self._pos_prev
+                rvx = (rx - ppx) / dt_s
+                rvy = (ry - ppy) / dt_s
             self._pos_prev = (rx, ry)
         self._have_prev = True
 
-        # (18), (20), (P1), (P2): explicit Euler over the period that just ended.
+        # (18), (20), (P1), (P2): explicit Euler over the period that just ended (adapt).
         tx = self._theta_x
         ty = self._theta_y
         gx = self._grad_x
@@ -383,23 +391,44 @@ class AsmcPlusController(AsmcController):
                 tx[i] -= dt_s * (gx[i] + leak * (tx[i] - t0x[i]))
             for i in range(4):
                 ty[i] -= dt_s * (gy[i] + leak * (ty[i] - t0y[i]))
-        if self._proj_x is not None:
-            lo_x, hi_x = self._proj_x
-            for i in range(5):
-                tx[i] = min(max(tx[i], lo_x[i]), hi_x[i])
-        if self._proj_y is not None:
-            lo_y, hi_y = self._proj_y
-            for i in range(4):
-                ty[i] = min(max(ty[i], lo_y[i]), hi_y[i])
+        px = self._proj_x
+        if px is not None:
+            lo, hi = px
+            for i in (0, 1, 2, 3, 4):
+                t = tx[i]
+                if t < lo[i]:
+                    tx[i] = lo[i]
+                elif t > hi[i]:
+                    tx[i] = hi[i]
+        py = self._proj_y
+        if py is not None:
+            lo_y, hi_y = py
+            for i in (0, 1, 2, 3):
+                t = ty[i]
+                if t < lo_y[i]:
+                    ty[i] = lo_y[i]
+                elif t > hi_y[i]:
+                    ty[i] = hi_y[i]
         bw_v = self._bw_v
         if bw_v is not None:  # (P5)
-            (fx_lo, fx_hi), (fy_lo, fy_hi) = self._fs_box or ((-math.inf, math.inf),) * 2
-            self._fs_x = adapt(self._fs_x, self._grad_fs[0], dt_s, leak, 0.0, fx_lo, fx_hi)
-            self._fs_y = adapt(self._fs_y, self._grad_fs[1], dt_s, leak, 0.0, fy_lo, fy_hi)
-        if self._gain_on:  # (P3); the box is required with it
-            (rx_lo, rx_hi), (ry_lo, ry_hi) = self._rho_box or ((0.0, math.inf),) * 2
-            self._rho_x = adapt(self._rho_x, self._grad_rho[0], dt_s, leak, self._rho0[0], rx_lo, rx_hi)
-            self._rho_y = adapt(self._rho_y, self._grad_rho[1], dt_s, leak, self._rho0[1], ry_lo, ry_hi)
+            gfx, gfy = self._grad_fs
+            fsx = self._fs_x - dt_s * (gfx + leak * self._fs_x)
+            fsy = self._fs_y - dt_s * (gfy + leak * self._fs_y)
+            box = self._fs_box
+            if box is not None:
+                (flo, fhi), (glo, ghi) = box
+                fsx = flo if fsx < flo else (fhi if fsx > fhi else fsx)
+                fsy = glo if fsy < glo else (ghi if fsy > ghi else fsy)
+            self._fs_x = fsx
+            self._fs_y = fsy
+        if self._gain_on:  # (P3), always with its box (the parameters require it)
+            grx, gry = self._grad_rho
+            r0x, r0y = self._rho0
+            rhx = self._rho_x - dt_s * (grx + leak * (self._rho_x - r0x))
+            rhy = self._rho_y - dt_s * (gry + leak * (self._rho_y - r0y))
+            (rlo, rhi), (slo, shi) = self._rho_box  # type: ignore[misc]
+            self._rho_x = rlo if rhx < rlo else (rhi if rhx > rhi else rhx)
+            self._rho_y = slo if rhy < slo else (shi if rhy > shi else rhy)
 
         k1, k2, ks, beta = self._k1, self._k2, self._ks, self._beta
         # (13), (14), (P7)
@@ -418,8 +447,9 @@ class AsmcPlusController(AsmcController):
             rob_x = beta[0] * saturate(sx * self._inv_bl[0], 1.0)
             rob_y = beta[1] * saturate(sy * self._inv_bl[1], 1.0)
 
-        # the regressor: (P8) model columns, (P4) friction and coupling columns
-        if self._desired:
+        # the regressor: (P8) model columns, (P4) friction and coupling columns (friction_shape)
+        desired = self._desired
+        if desired:
             mvx, mqx, mvy, mqy = fvx, fpx, fvy, fpy
         else:
             mvx, mqx, mvy, mqy = vx, qx, vy, qy
@@ -439,13 +469,15 @@ class AsmcPlusController(AsmcController):
         # (19), (17): u_a = qdd_d + phi theta
         uax = fax + mvx * tx[0] + mqx * tx[1] - svx * tx[2] - svyx * tx[3] - tx[4]
         uay = fay + mvy * ty[0] + mqy * ty[1] - svy * ty[2] - ty[3]
-        if bw_v is not None:  # (P5): column -sign(w) exp(-(w/v_b)^2)
-            bwx = breakaway_shape(wx, bw_v)
-            bwy = breakaway_shape(wy, bw_v)
+        if bw_v is not None:  # (P5): the column -sign(w) exp(-(w/v_b)^2) (breakaway_shape)
+            zx = wx / bw_v
+            zy = wy / bw_v
+            bwx = (1.0 if wx > 0.0 else (-1.0 if wx < 0.0 else 0.0)) * math.exp(-zx * zx)
+            bwy = (1.0 if wy > 0.0 else (-1.0 if wy < 0.0 else 0.0)) * math.exp(-zy * zy)
             uax -= bwx * self._fs_x
             uay -= bwy * self._fs_y
         # (15), (P3), (P8)
-        if self._desired:
+        if desired:
             (a1x, a0x), (a1y, a0y) = self._a_nom
             nom_x = a1x * dex + a0x * ex
             nom_y = a1y * dey + a0y * ey
@@ -455,7 +487,9 @@ class AsmcPlusController(AsmcController):
         if self._gain_on:
             ux = self._rho_x * uax + (nom_x - k1[0] * dex - k2[0] * ex - ks[0] * sx - rob_x) * inv_b0[0]
             uy = self._rho_y * uay + (nom_y - k1[1] * dey - k2[1] * ey - ks[1] * sy - rob_y) * inv_b0[1]
-        elif self._desired:
+            g = self._g_rho
+            self._grad_rho = (g[0] * uax * sx, g[1] * uay * sy)
+        elif desired:
             ux = (uax + nom_x - k1[0] * dex - k2[0] * ex - ks[0] * sx - rob_x) * inv_b0[0]
             uy = (uay + nom_y - k1[1] * dey - k2[1] * ey - ks[1] * sy - rob_y) * inv_b0[1]
         else:  # ASMC's (15), the same operations in the same order
@@ -468,9 +502,8 @@ class AsmcPlusController(AsmcController):
         gm = self._gamma_y
         self._grad_y = (gm[0] * mvy * sy, gm[1] * mqy * sy, -gm[2] * svy * sy, -gm[3] * sy)
         if bw_v is not None:
-            self._grad_fs = (-self._g_fs[0] * bwx * sx, -self._g_fs[1] * bwy * sy)
-        if self._gain_on:
-            self._grad_rho = (self._g_rho[0] * uax * sx, self._g_rho[1] * uay * sy)
+            g = self._g_fs
+            self._grad_fs = (-g[0] * bwx * sx, -g[1] * bwy * sy)
 
         self._ie_x = iex
         self._ie_y = iey
