@@ -13,13 +13,8 @@ from typing import Any
 
 from pumhil.config import Experiment, StageConfig, load_experiment, load_stage
 from pumhil.config.schema import ConfigError
-from pumhil.ops.kernelcan import (
-    KERNEL_CAN_FIX,
-    SOCKETCAND_FIX,
-    BusUnavailable,
-    kernel_can_problem,
-    open_fix,
-)
+from pumhil.ops import kernelcan
+from pumhil.ops.kernelcan import KERNEL_CAN_FIX, SOCKETCAND_FIX, BusUnavailable, open_fix
 from pumhil.ops.run.signals import os_error_text
 from pumhil.protocol.timing import lockstep_latency_s  # re-exported: offline uses it too
 
@@ -235,7 +230,7 @@ def probe_bus(bus_kwargs: dict[str, Any], source: str) -> None:
     try:
         bus = open_bus(bus_kwargs)
     except Exception as exc:  # noqa: BLE001 - any backend's error: the bus is not there
-        problem = kernel_can_problem() if inner == "socketcan" else None
+        problem = kernelcan.kernel_can_problem() if inner == "socketcan" else None
         if problem:
             raise BusUnavailable(source, "bus", f"{what}: {problem}", KERNEL_CAN_FIX) from None
         raise BusUnavailable(source, "bus", f"{what}: {type(exc).__name__}: {exc}",
