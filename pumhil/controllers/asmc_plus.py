@@ -392,23 +392,22 @@ class AsmcPlusController(AsmcController):
             for i in range(4):
                 ty[i] -= dt_s * (gy[i] + leak * (ty[i] - t0y[i]))
         px = self._proj_x
-        if px is not None:
-            lo, hi = px
-            for i in (0, 1, 2, 3, 4):
-                t = tx[i]
-                if t < lo[i]:
-                    tx[i] = lo[i]
-                elif t > hi[i]:
-                    tx[i] = hi[i]
+        if px is not None:  # project(), unrolled
+            (l0, l1, l2, l3, l4), (h0, h1, h2, h3, h4) = px
+            t0, t1, t2, t3, t4 = tx
+            tx[0] = l0 if t0 < l0 else (h0 if t0 > h0 else t0)
+            tx[1] = l1 if t1 < l1 else (h1 if t1 > h1 else t1)
+            tx[2] = l2 if t2 < l2 else (h2 if t2 > h2 else t2)
+            tx[3] = l3 if t3 < l3 else (h3 if t3 > h3 else t3)
+            tx[4] = l4 if t4 < l4 else (h4 if t4 > h4 else t4)
         py = self._proj_y
         if py is not None:
-            lo_y, hi_y = py
-            for i in (0, 1, 2, 3):
-                t = ty[i]
-                if t < lo_y[i]:
-                    ty[i] = lo_y[i]
-                elif t > hi_y[i]:
-                    ty[i] = hi_y[i]
+            (m0, m1, m2, m3), (n0, n1, n2, n3) = py
+            t0, t1, t2, t3 = ty
+            ty[0] = m0 if t0 < m0 else (n0 if t0 > n0 else t0)
+            ty[1] = m1 if t1 < m1 else (n1 if t1 > n1 else t1)
+            ty[2] = m2 if t2 < m2 else (n2 if t2 > n2 else t2)
+            ty[3] = m3 if t3 < m3 else (n3 if t3 > n3 else t3)
         bw_v = self._bw_v
         if bw_v is not None:  # (P5)
             gfx, gfy = self._grad_fs
@@ -458,10 +457,10 @@ class AsmcPlusController(AsmcController):
         else:
             wx, wyx, wy = vx, vy, vy
         scale = self._scale
-        if scale is None:
-            svx = sign(wx)
-            svyx = sign(wyx)
-            svy = sign(wy)
+        if scale is None:  # sign(), inlined
+            svx = 1.0 if wx > 0.0 else (-1.0 if wx < 0.0 else 0.0)
+            svyx = 1.0 if wyx > 0.0 else (-1.0 if wyx < 0.0 else 0.0)
+            svy = 1.0 if wy > 0.0 else (-1.0 if wy < 0.0 else 0.0)
         else:
             svx = math.tanh(wx / scale)
             svyx = math.tanh(wyx / scale)
