@@ -1,7 +1,7 @@
 """ASMC+ against the paper's ASMC (issue 17): every figure the issue asks, both controllers in
 the same run, the stage config as shipped (configs/stage.yaml).
 
-    python benchmarks/bench_asmc_plus.py [-j 2] [--long-s 60] [--ablation]
+    python benchmarks/bench_asmc_plus.py [-j 2] [--long-s 60] [--ablation] [--set KEY=VALUE ...]
 
 The tracking figures come from the offline simulation through the loop's own control step:
 ``pumhil.offline.compare.simulate`` with compare's lockstep bus model
@@ -24,8 +24,10 @@ these are the lockstep-over-the-bus figures. The window is each experiment's eva
 4. One update (both axes), as benchmarks/bench_controllers.py times it: median <= 20 us.
 
 ``--ablation`` adds each change of ASMC+ switched off in turn, on the experiments of 2 (no
-target: the argument for each change in docs/controllers.md). Every verdict is computed from
-the figure printed next to it; the exit code is 1 if any target fails.
+target: the argument for each change in docs/controllers.md). ``--set`` overrides the stage
+config of every simulation, as ``pumhil compare --set`` does (a key of controllers.asmc_plus
+changes ASMC+ alone: e.g. its sensitivity to a rate). Every verdict is computed from the figure
+printed next to it; the exit code is 1 if any target fails.
 """
 
 from __future__ import annotations
@@ -106,10 +108,10 @@ def _noise_floor_um(truth) -> float:
     return math.sqrt(enc.noise_um ** 2 + enc.resolution_um ** 2 / 12.0)
 
 
-def update_times(v: Verdicts) -> None:
+def update_times(v: Verdicts, overrides: list[str]) -> None:
     import bench_controllers as bc
 
-    stage = load_stage(None)
+    stage = load_stage(None, overrides)
     data = bc.inputs(bc.N)
     print(f"\n4. One update, both axes ({bc.N} updates each, benchmarks/bench_controllers.py's inputs, "
           f"python {sys.version.split()[0]}), built from the stage config")
@@ -125,8 +127,7 @@ def update_times(v: Verdicts) -> None:
           f"{verdict}")
 
 
-def long_run(res: dict, long_s: float, v: Verdicts) -> None:
-    stage = load_stage(None)
+def long_run(res: dict, long_s: float, v: Verdicts, stage) -> None:
     a, p = res[("long", "asmc")], res[("long", "asmc_plus")]
     print(f"\n1. {LONG_EXP} for {long_s:g} s: the estimates (start, min, max, end); ASMC+'s box from "
           f"controllers.asmc_plus (ASMC has none)")
@@ -211,9 +212,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("-j", "--jobs", type=int, default=1, help="processes (default 1)")
     ap.add_argument("--long-s", type=float, default=60.0, help="length of the long circle, s (default 60)")
     ap.add_argument("--ablation", action="store_true", help="also each change off in turn")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                    help="override the stage config (repeatable)")
     args = ap.parse_args(argv)
 
-    stage = load_stage(None)
+    base = tuple(args.overrides)
+    stage = load_stage(None, list(base))
+    if base:
+        print(f"Stage config overridden: {', '.join(base)}")
     truth, mism = load_truth(stage.simulation.truth), load_truth(MISMATCHED)
     bus_us = BusLockstep.for_stage(stage).latency_us
     print("ASMC+ (asmc_plus) against the paper's ASMC (asmc), the stage config as shipped. Figures from "
@@ -231,28 +237,28 @@ def main(argv: list[str] | None = None) -> int:
           + "; ".join(factors))
 
     v = Verdicts()
-    update_times(v)  # first, while no simulation competes for the CPU
+    update_times(v, list(base))  # first, while no simulation competes for the CPU
 
     mism_set = [f"simulation.truth={MISMATCHED}"]
     work: list[tuple] = []
     for c in ("asmc", "asmc_plus"):
-        work.append((("long", c), LONG_EXP, c, (), args.long_s))
+        work.append((("long", c), LONG_EXP, c, base, args.long_s))
     for e, _ in PAPER:
         for c in ("asmc", "asmc_plus"):
-            work.append((("paper", e, c), e, c, (), None))
+            work.append((("paper", e, c), e, c, base, None))
     for e in MISMATCHED_EXPS:
         for c in ("asmc", "asmc_plus"):
-            work.append((("mismatched", e, c), e, c, tuple(mism_set), None))
+            work.append((("mismatched", e, c), e, c, base + tuple(mism_set), None))
     if args.ablation:
         for label, ov in ABLATION.items():
             for e, _ in PAPER:
-                work.append((("ablation", label, e), e, "asmc_plus", tuple(ov), None))
+                work.append((("ablation", label, e), e, "asmc_plus", base + tuple(ov), None))
     t0 = time.perf_counter()
     done = run_jobs(_job, work, args.jobs, None, lambda w: str(w[0]))
     res = {r["key"]: r for r in done}
     print(f"\n({len(work)} simulations in {time.perf_counter() - t0:.0f} s on {args.jobs} process(es))")
 
-    long_run(res, args.long_s, v)
+    long_run(res, args.long_s, v, stage)
     ratios_table(f"2. The paper's experiments: RMS target <= {RMS_PAPER:g} x ASMC's on X and Y, maximum never "
                  f"above ASMC's (um, over each experiment's evaluation window)",
                  res, PAPER, "paper", RMS_PAPER, v, _noise_floor_um(truth), check_max=True, check_stop=False)
