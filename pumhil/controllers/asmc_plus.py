@@ -16,8 +16,8 @@ Per axis, host order ``(x, y)``, the paper's symbols; ``b0`` the nominal gain (e
     phi     = [m_v, m_q, -s(w), (-s(w_y) on X), -1, -sign(w) exp(-(w/v_b)^2)]  (P4), (P5)
               m_v, m_q = qd_d+, q_d+ (desired regressor, P8) or qd_hat, q (the paper)
     u_a     = qdd_d+ + phi theta_hat                                           (17), (19)
-    u       = rho_hat u_a + (1/b0) [ a1 de + a0 e (P8 only) - k1 de - k2 e - ks sigma
-                                     - beta sign(sigma) ]                      (15), (P3)
+    u       = rho_hat u_a + (1/b0) [ a1 de + a0 e (P8 only, identified a1, a0) - k1 de - k2 e
+                                     - ks sigma - beta sign(sigma) ]           (15), (P3), (P8)
     d(theta_hat)/dt = Proj( -Gamma phi^T sigma - l (theta_hat - theta_hat(0)) ) (18), (20), (P1), (P2)
     d(rho_hat)/dt   = Proj( -gamma_rho u_a sigma - l (rho_hat - 1/b0) )        (P3)
 
@@ -71,8 +71,9 @@ reference acceleration (0 at the first sample). The feedback keeps the reference
 (P7) **Matched velocity error** (``matched_velocity_error``): the velocity estimate is the
 backward difference of the positions, the mean velocity over the last period, i.e. the velocity
 half a period ago; the paper compares it with ``qd_d(t_k)``, so that even perfect tracking gives
-``de = -qdd_d T/2`` (2 mm/s on the 10 Hz circle, about 1 V through ``k1 + ks``). (P7) takes the
-same backward difference of the reference, so that ``de`` is the difference of the errors.
+``de = -qdd_d T/2`` (2 mm/s on the 10 Hz circle: 0.5 V on X, 0.9 V on Y through ``k1 + ks``).
+(P7) takes the same backward difference of the reference, so that ``de`` is the difference of
+the errors.
 
 (P8) **Desired regressor** (``desired_regressor``): the ``a1, a0`` columns take the desired state
 at the time the command acts (``qd_d+, q_d+``) instead of the measured one (the "desired
