@@ -7,7 +7,7 @@ exited cleanly (code 0), left no child process behind and no longer listens on i
 from __future__ import annotations
 
 import pytest
-from fwsim_support import SimProcess, _pid_alive, port_listening
+from fwsim_support import SimProcess, _pid_alive, port_listening, use_virtual_clock
 
 
 @pytest.fixture
@@ -58,3 +58,9 @@ def sim_yaml(tmp_path):
         return str(p)
 
     return write
+
+
+@pytest.fixture
+def vclock(monkeypatch):
+    """The in-process simulator on a virtual clock (fwsim_support.use_virtual_clock)."""
+    return use_virtual_clock(monkeypatch)

@@ -1,11 +1,17 @@
 """Helpers of the firmware_sim tests: a ``python -m firmware_sim`` subprocess, python-can
-socketcand clients, and a small CANopen "host" that speaks the protocol decisions.
+socketcand clients, a small CANopen "host" that speaks the protocol decisions, a listener's
+view of the bus in its one order, and a virtual clock for the in-process simulator.
+
+A wait here is for a frame (the answer, or a marker the host put on the bus after what it
+asked), not for a time to pass; its timeout only ends a hang (:data:`HANG_S`). So a machine
+that is slow, loaded or stalled makes a test slower, never fail.
 
 (A module of its own, not conftest.py: other test folders have a conftest of their own.)
 """
 
 from __future__ import annotations
 
+import importlib
 import json
 import math
 import os
@@ -22,11 +28,18 @@ from pathlib import Path
 from typing import Any
 
 import can
+import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
 READY_PREFIX = "python-can:"
 START_TIMEOUT_S = 20.0
 STOP_TIMEOUT_S = 10.0
+#: How long a wait for a frame may take before the test calls it a hang (not a time limit of
+#: the simulator: it only ends a test that would otherwise wait for ever).
+HANG_S = 10.0
+#: The host's marker (:meth:`Host.mark`): an id in no CANopen function, which the drives
+#: count as unknown and otherwise ignore.
+MARK_ID = 0x123
 
 
 def _children_of(pid: int) -> list[int]:
@@ -128,7 +141,11 @@ class SimProcess:
                 return line
 
     def stderr_text(self) -> str:
-        time.sleep(0.05)
+        """What the process wrote to stderr: all of it once it has exited (its readers end at
+        the pipe's end, they are waited for), else what has come so far."""
+        if self.proc.poll() is not None:
+            for t in self._threads:
+                t.join(STOP_TIMEOUT_S)
         return "\n".join(self.stderr_lines)
 
     def client(self, **kw: Any) -> can.BusABC:
@@ -185,6 +202,7 @@ class Host:
         self.nx = nx
         self.ny = ny
         self.counter = 0
+        self.marks = 0
         self.log: list[can.Message] = []
 
     # sending
@@ -205,6 +223,16 @@ class Host:
         self.rpdo(self.nx, cw, mv[0])
         self.rpdo(self.ny, cw, mv[1])
 
+    def mark(self) -> bytes:
+        """Put a marker on the bus (:data:`MARK_ID`) and return its payload. On a listener's
+        view (:class:`BusView`) everything this host sent before it comes before it, and with
+        it what the drives put on the bus at once in answer (a SYNC's TPDOs, a reset's
+        boot-up: the bus delivers a frame's answers before it reads the next one)."""
+        self.marks += 1
+        data = self.marks.to_bytes(2, "little")
+        self.send(MARK_ID, data)
+        return data
+
     # receiving
     def recv(self, timeout: float) -> can.Message | None:
         m = self.bus.recv(timeout)
@@ -213,6 +241,8 @@ class Host:
         return m
 
     def drain(self, duration: float = 0.05) -> list[can.Message]:
+        """What comes in ``duration`` s (into :attr:`log` too): never evidence that a frame
+        did not come - for that, read up to a marker (:meth:`mark`)."""
         out = []
         end = time.monotonic() + duration
         while (left := end - time.monotonic()) > 0:
@@ -221,7 +251,7 @@ class Host:
                 out.append(m)
         return out
 
-    def wait_for(self, pred, timeout: float = 2.0, what: str = "frame") -> can.Message:
+    def wait_for(self, pred, timeout: float = HANG_S, what: str = "frame") -> can.Message:
         end = time.monotonic() + timeout
         while (left := end - time.monotonic()) > 0:
             m = self.recv(left)
@@ -231,7 +261,7 @@ class Host:
                              f"{[(hex(m.arbitration_id), m.data.hex()) for m in self.log[-8:]]}")
 
     def cycle(self, mv: tuple[int, int] | None = None, cw: int = 0x000F,
-              timeout: float = 1.0) -> dict[int, tuple[int, int, int]]:
+              timeout: float = HANG_S) -> dict[int, tuple[int, int, int]]:
         """SYNC, wait for both TPDOs, then (unless ``mv`` is None) both RPDOs.
         Returns ``{node: (position_counts, statusword, sample_time_us)}``."""
         self.sync()
@@ -258,6 +288,101 @@ class Host:
     def emcys(self, node: int | None = None) -> list[tuple[int, int, int, int]]:
         ids = {0x080 + n for n in ((node,) if node else (self.nx, self.ny))}
         return [EMCY.unpack(bytes(m.data)) for m in self.log if m.arbitration_id in ids]
+
+
+class BusView:
+    """A client that only listens, as a trace does: every frame on the bus since it joined,
+    the host's own too, in the bus's one order (:attr:`log`), each with the simulator's bus
+    timestamp. :meth:`find` reads for as long as a frame takes to come."""
+
+    def __init__(self, bus: can.BusABC):
+        self.bus = bus
+        self.log: list[can.Message] = []
+
+    def find(self, pred, start: int = 0, what: str = "frame") -> int:
+        """The index in :attr:`log` of the first frame from ``start`` on that ``pred``
+        accepts."""
+        i = start
+        end = time.monotonic() + HANG_S
+        while True:
+            while i < len(self.log):
+                if pred(self.log[i]):
+                    return i
+                i += 1
+            left = end - time.monotonic()
+            if left <= 0:
+                raise AssertionError(f"no {what} after {HANG_S} s; last frames: "
+                                     f"{[(hex(m.arbitration_id), m.data.hex()) for m in self.log[-8:]]}")
+            m = self.bus.recv(min(left, 0.5))
+            if m is not None:
+                self.log.append(m)
+
+    def frames(self, start: int, n: int) -> list[tuple[int, bytes]]:
+        """``(id, data)`` of the ``n`` frames from index ``start`` on, once they have come."""
+        self.find(lambda m: True, start + n - 1, f"{n} frames from {start}")
+        return [(m.arbitration_id, bytes(m.data)) for m in self.log[start:start + n]]
+
+    def find_mark(self, data: bytes, start: int = 0) -> int:
+        """The index of the host's marker with payload ``data`` (:meth:`Host.mark`)."""
+        return self.find(lambda m: m.arbitration_id == MARK_ID and bytes(m.data) == data, start,
+                         f"marker {data.hex()}")
+
+
+# ---------------------------------------------------------------------------- virtual time
+
+#: Every clock the simulator reads: its modules' own names for ``time.perf_counter`` (the
+#: reactor's timers and waits, frame times, plant time in real time, the drives' wall clock,
+#: the faults' clock, the ports' batching).
+SIM_CLOCKS = (("firmware_sim.reactor", "_now"), ("firmware_sim.hub", "_now"),
+              ("firmware_sim.stage", "_perf"), ("firmware_sim.faults", "_perf"),
+              ("firmware_sim.socketcand", "_now"), ("firmware_sim.unixcan", "_now"),
+              ("firmware_sim.kernel", "_now"))
+#: A loop pass that waits for nothing (a busy-poll, a timer already due) takes this much
+#: virtual time, so a spinning loop moves on.
+PASS_S = 1e-6
+
+
+class VirtualClock:
+    """The simulator's ``perf_counter`` in an in-process test (:func:`use_virtual_clock`): it
+    moves only when the test moves it or when the reactor waits, by exactly that much."""
+
+    def __init__(self, t0: float = 1000.0):
+        self.t = t0
+
+    def __call__(self) -> float:
+        return self.t
+
+    def advance(self, dt_s: float) -> None:
+        if not dt_s >= 0:
+            raise ValueError(f"a clock does not go back: {dt_s}")
+        self.t += dt_s
+
+    def advance_to(self, t: float) -> None:
+        self.advance(t - self.t)
+
+
+def use_virtual_clock(monkeypatch: pytest.MonkeyPatch) -> VirtualClock:
+    """Put the in-process simulator (made after this call) on a :class:`VirtualClock`.
+
+    The reactor's wait takes no real time: a wait of dt s moves the clock dt (a pass that
+    waits for nothing, :data:`PASS_S`), then polls the selector without blocking, so sockets
+    still work; a wait without end (no timer, no ``until``) is an error. So everything the
+    simulator does on its wall clock - heartbeats, watchdogs, timers, batching - happens at
+    exactly its time, however loaded the machine is."""
+    from firmware_sim.reactor import Reactor
+
+    clock = VirtualClock()
+    for module, name in SIM_CLOCKS:
+        monkeypatch.setattr(importlib.import_module(module), name, clock)
+
+    def select(reactor: Reactor, timeout: float | None) -> list:
+        if timeout is None:
+            raise AssertionError("virtual time: the loop would wait for ever (no timer, no until)")
+        clock.advance(timeout if timeout > 0 else PASS_S)
+        return reactor.sel.select(0)
+
+    monkeypatch.setattr(Reactor, "_select", select)
+    return clock
 
 
 # ---------------------------------------------------------------------------- faults

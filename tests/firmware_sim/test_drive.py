@@ -12,6 +12,7 @@ import io
 import time
 
 import pytest
+from fwsim_support import HANG_S, BusView
 
 from firmware_sim.bustime import BusTiming, sample_to_actuation_latency_s
 from firmware_sim.config import from_dict
@@ -592,52 +593,83 @@ def _hb(m, node):
 
 
 @pytest.mark.timeout(30)
-def test_process_boot_up_and_heartbeat_period(sim):
+def test_process_boot_up_and_heartbeat_period(sim_factory):
+    """NMT reset node: both nodes' boot-up messages at once, then pre-operational heartbeats
+    on the heartbeat period (100 ms) - before the first SYNC on the wall clock, never early;
+    from it on (lockstep) on the SYNCs' clock, exactly one per 100 SYNCs. Read off a
+    listener's view of the bus in its one order."""
+    sim = sim_factory("--lockstep")
     host = sim.host_helper()
-    host.nmt(0x81)                                       # reset node: boot-up again
-    boot = host.wait_for(lambda m: _hb(m, 1) and m.data == b"\x00", 2,
-                         "boot-up of node 1")
-    beats = [boot]
-    while len(beats) < 6:
-        beats.append(host.wait_for(lambda m: _hb(m, 1), 1, "heartbeat of node 1"))
-    assert all(m.data == b"\x7f" for m in beats[1:])    # pre-operational
-    periods = [b.timestamp - a.timestamp
-               for a, b in zip(beats, beats[1:], strict=False)]
-    assert all(0.08 <= p <= 0.12 for p in periods), periods
-    assert any(_hb(m, 2) and m.data == b"\x00" for m in host.log)
+    view = BusView(sim.client())
+    t_reset = time.perf_counter()
+    host.nmt(0x81)                                       # reset node, all: boot-up again
+    i = view.find(lambda m: m.arbitration_id == 0x000 and bytes(m.data) == b"\x81\x00")
+    assert view.frames(i + 1, 2) == [(0x701, b"\x00"), (0x702, b"\x00")]  # in answer, at once
+    # The wall clock: the period counts from the reset's handling, after t_reset; so the
+    # k-th heartbeat since is received k periods after t_reset at the earliest.
+    j = i + 2
+    for k in (1, 2, 3):
+        j = view.find(lambda m: _hb(m, 1), j + 1, "heartbeat of node 1")
+        assert time.perf_counter() - t_reset >= k * 0.1
+        assert view.log[j].data == b"\x7f"              # pre-operational
+    # The SYNCs' clock (lockstep: 1 ms of plant time a SYNC; in pre-operational the drives
+    # send no TPDO): from the first SYNC, a heartbeat when 100 ms of plant time have passed.
+    for _ in range(401):
+        host.sync()
+    end = view.find_mark(host.mark(), j + 1)
+    first = view.find(lambda m: m.arbitration_id == 0x080, j + 1)
+    syncs, beats = 0, {1: [], 2: []}
+    for m in view.log[first:end]:
+        if m.arbitration_id == 0x080:
+            syncs += 1
+        elif m.arbitration_id in (0x701, 0x702):
+            beats[m.arbitration_id - 0x700].append((syncs, bytes(m.data)))
+    assert syncs == 401
+    assert beats[1] == beats[2] == [(k, b"\x7f") for k in (101, 201, 301, 401)]
 
 
 @pytest.mark.timeout(30)
 def test_process_nmt_transitions_and_tpdo_only_when_operational(sim_factory, sim_yaml):
+    """NMT start, stop, pre-operational and reset communication, for one node or all: a node's
+    first heartbeat after the command carries its new state, and only an operational node
+    answers a SYNC with its TPDO. Read off a listener's view of the bus in its one order,
+    up to a marker the host sends after each command: no wait for a time."""
     sim = sim_factory("--config", sim_yaml({"drives": {"heartbeat_ms": 20}}))
     host = sim.host_helper()
+    view = BusView(sim.client())
 
-    def state(node):
-        return host.wait_for(lambda m: _hb(m, node), 1, f"heartbeat {node}").data[0]
+    def nmt(cmd: int, node: int = 0) -> int:
+        """Send an NMT command; the view's index of a marker after it."""
+        host.nmt(cmd, node)
+        return view.find_mark(host.mark())
 
-    def tpdos_after_sync():
-        host.drain(0.03)
-        n0 = len(host.log)
+    def state(node: int, since: int) -> int:
+        """The NMT state in ``node``'s first heartbeat after ``since`` (on the view)."""
+        return view.log[view.find(lambda m: _hb(m, node), since + 1, f"heartbeat {node}")].data[0]
+
+    def tpdos_after_sync() -> set[int]:
+        """The TPDOs the nodes put on the bus in answer to a SYNC (before the marker after
+        it: an answer comes at once)."""
         host.sync()
-        host.drain(0.1)
-        return {m.arbitration_id for m in host.log[n0:]} & {0x181, 0x182}
+        end = view.find_mark(host.mark())
+        sync = max(k for k in range(end) if view.log[k].arbitration_id == 0x080)
+        return {m.arbitration_id for m in view.log[sync + 1:end]} & {0x181, 0x182}
 
-    assert state(1) == 0x7F and tpdos_after_sync() == set()
-    host.nmt(0x01, 1)                                    # start node 1 only
-    host.drain(0.05)
-    assert state(1) == 0x05 and state(2) == 0x7F
+    here = view.find_mark(host.mark())
+    assert state(1, here) == state(2, here) == 0x7F and tpdos_after_sync() == set()
+    here = nmt(0x01, 1)                                  # start node 1 only
+    assert state(1, here) == 0x05 and state(2, here) == 0x7F
     assert tpdos_after_sync() == {0x181}
-    host.nmt(0x01)
-    assert tpdos_after_sync() == {0x181, 0x182}
-    host.nmt(0x02)
-    host.drain(0.05)
-    assert state(1) == 0x04 and tpdos_after_sync() == set()
-    host.nmt(0x80)
-    host.drain(0.05)
-    assert state(2) == 0x7F
-    host.nmt(0x82, 2)                                    # reset communication: boot-up
-    host.wait_for(lambda m: _hb(m, 2) and m.data == b"\x00", 1,
-                  "boot-up after reset comm")
+    here = nmt(0x01)
+    assert state(2, here) == 0x05 and tpdos_after_sync() == {0x181, 0x182}
+    here = nmt(0x02)
+    assert state(1, here) == state(2, here) == 0x04 and tpdos_after_sync() == set()
+    here = nmt(0x80)
+    assert state(1, here) == state(2, here) == 0x7F and tpdos_after_sync() == set()
+    here = nmt(0x82, 2)                                  # reset communication: boot-up at once
+    cmd = max(k for k in range(here) if view.log[k].arbitration_id == 0x000)
+    assert (view.log[cmd + 1].arbitration_id, bytes(view.log[cmd + 1].data)) == (0x702, b"\x00")
+    assert state(2, here) == 0x7F
 
 
 @pytest.mark.timeout(30)
@@ -675,73 +707,115 @@ def test_process_command_moves_the_stage(sim_factory):
     assert is_state(tp[1][1], OP_ENABLED) and is_state(tp[2][1], OP_ENABLED)
 
 
-@pytest.mark.timeout(30)
+@pytest.mark.timeout(60)
 def test_process_command_moves_the_stage_real_time(sim_factory, sim_yaml):
-    # A generous watchdog: this test is about motion, not about the test's own jitter.
-    sim = sim_factory("--config", sim_yaml({"drives": {"watchdog_periods": 200}}))
+    """Real time: the commands move the stage and each acts (the stage's latency statistics
+    count it), and the drives' sample clock is the wall clock: from one TPDO to the next the
+    sample time moved by the wall time between the two SYNCs' arrivals, which the test
+    brackets on its own clock (the simulator's: CLOCK_MONOTONIC)."""
+    # A watchdog of 10 s (1000 periods of 10 ms; the period sets nothing else here that
+    # this test looks at): it is about motion, not the watchdog, and no stall comes near it.
+    sim = sim_factory("--config", sim_yaml({"clock": {"period_s": 0.01},
+                                            "drives": {"watchdog_periods": 1000}}))
     host = sim.host_helper()
     host.enable()
     start = host.cycle((0, 0))
-    t_end = time.monotonic() + 0.3
-    while time.monotonic() < t_end:
-        tp = host.cycle((3000, 3000))
-        time.sleep(0.0005)
-    assert tp[1][0] - start[1][0] > 1000 and tp[2][0] - start[2][0] > 1000
-    # the drive's clock moves with the wall clock: 0.3 s is ~300 ms of sample times
+    n = 150
+    seen = []  # per SYNC: perf_counter before it was sent, x's sample time, after its TPDOs
+    for k in range(n):
+        t_sync = time.perf_counter()
+        # 1.5 V: the springs hold the stage far from the limit switches however long it runs
+        tp = host.cycle((1500, 1500))
+        seen.append((t_sync, tp[1][2], time.perf_counter()))
+        assert is_state(tp[1][1], OP_ENABLED) and is_state(tp[2][1], OP_ENABLED)
+        time.sleep(0.003 if k % 3 == 0 else 0.0005)     # cycles of different lengths
+    assert tp[1][0] - start[1][0] > 1000 and tp[2][0] - start[2][0] > 1000   # > 0.1 mm
+    for (a0, sa, a1), (b0, sb, b1) in zip(seen, seen[1:]):
+        # SYNC a arrived in [a0, a1], SYNC b in [b0, b1]: their distance in us, +-2 rounding
+        lo, hi = (b0 - a1) * 1e6 - 2, (b1 - a0) * 1e6 + 2
+        step = (sb - sa) & 0xFFFF                        # the u16 sample time's step
+        assert any(lo <= step + 65536 * w <= hi for w in range(int(hi) // 65536 + 1)), (step, lo, hi)
     sim.stop()
     assert sim.returncode == 0
-    assert sim.stats["stage"]["latency_us"]["x"]["n"] > 50
+    # every command acts before the next SYNC but one arrives: all but the last two of the
+    # n + 2 (enable, start, the n cycles) have acted, on any machine
+    assert sim.stats["stage"]["latency_us"]["x"]["n"] >= n
 
 
-# The process watchdog tests use 50 periods: the test process itself must not trip it
-# (or the SYNC-lost rule) on a loaded machine before the part under test; the exact
-# 5-period logic is tested on DriveNode above.
-WD = {"drives": {"watchdog_periods": 50}}
+# The process watchdog tests use 50 periods (of wall time without an RPDO, or 50 SYNCs).
+# They bound each time by what the test itself measured on its clock (the simulator's:
+# CLOCK_MONOTONIC): a slow machine may let the wall-clock arm trip first, but no load can
+# fail them. The exact logic is tested on DriveNode and the in-process stage above.
+WD_PERIODS = 50
+WD_S = WD_PERIODS * 0.001
+WD = {"drives": {"watchdog_periods": WD_PERIODS}}
+
+
+def _wait_emcys(host, nodes=(1, 2)) -> float:
+    """Read until every node in ``nodes`` has sent an EMCY; perf_counter then."""
+    end = time.monotonic() + HANG_S
+    while {e[2] for e in host.emcys()} < set(nodes):
+        assert time.monotonic() < end, f"EMCYs {host.emcys()} after {HANG_S} s"
+        host.recv(0.5)
+    return time.perf_counter()
 
 
 @pytest.mark.timeout(30)
 def test_process_watchdog_trips_when_commands_stop(sim_factory, sim_yaml):
-    sim = sim_factory("--config", sim_yaml(WD))
+    """Real time, SYNCs go on, RPDOs stop: each drive trips its watchdog (statusword bit 8,
+    EMCY 0x8250 with the time since the last RPDO) at the 50th SYNC at the latest, and not
+    before the 50th SYNC or 50 periods of wall time after that RPDO. The period is 100 ms
+    here, so that the SYNC count (the host sends them as fast as it can) is what trips."""
+    wd_s = WD_PERIODS * 0.1
+    sim = sim_factory("--config", sim_yaml({"clock": {"period_s": 0.1}, **WD}))
     host = sim.host_helper()
+    t_rpdo = time.perf_counter()       # before the RPDOs: the last, enabling, feeds the watchdog
     host.enable()
-    for _ in range(3):
-        host.cycle((500, 500))
-    assert host.emcys() == []
-    faulted = {}
-    # SYNCs continue at ~1 kHz, RPDOs stop
-    for k in range(80):
-        time.sleep(0.001)
+    spans, faulted = [], {}  # per SYNC: perf_counter before it, after its TPDOs; node: SYNC
+    for k in range(1, WD_PERIODS + 1):                 # SYNCs as fast as the host goes
+        t0 = time.perf_counter()
         tp = host.cycle(None)
-        # (the 50 ms wall-time arm may trip before the 50th SYNC: a slow loop)
-        if k < 10:
-            assert not is_state(tp[1][1], FAULT), f"faulted after {k + 1} SYNCs"
+        spans.append((t0, time.perf_counter()))
         for n in (1, 2):
-            if is_state(tp[n][1], FAULT):
-                faulted.setdefault(n, tp[n][1])
+            if is_state(tp[n][1], FAULT) and n not in faulted:
+                faulted[n] = k
+                assert tp[n][1] & 0x0100                 # bit 8: watchdog tripped
         if len(faulted) == 2:
             break
-    host.drain(0.05)
-    assert set(faulted) == {1, 2}
-    assert all(sw & 0x0100 for sw in faulted.values())  # bit 8: watchdog tripped
-    for n in (1, 2):
+    assert set(faulted) == {1, 2}                      # by the 50th SYNC
+    t_handled = spans[0][1]  # the RPDOs were handled before SYNC 1, so before its TPDOs
+    for n, k in faulted.items():
+        t0_k, t1_k = spans[k - 1]
+        # not before its time: the 50th SYNC, or the wall clock 50 ms after the RPDO came
+        assert k == WD_PERIODS or t1_k - t_rpdo >= wd_s, (n, k, t1_k - t_rpdo)
         (code, reg, src, detail), = host.emcys(n)
         assert (code, reg, src) == (EMCY_WATCHDOG, 0x11, n)
-        assert 10_000 <= detail <= 1_000_000             # us since the last RPDO
+        # the detail, from the RPDO's handling (in [t_rpdo, t_handled]) to the trip: on the
+        # wall clock 5 s after the RPDO came (>= t_rpdo), or at SYNC k's arrival (>= t0_k);
+        # either way before SYNC k's TPDOs (<= t1_k)
+        lo = min(wd_s - (t_handled - t_rpdo), t0_k - t_handled)
+        assert lo * 1e6 - 2 <= detail <= (t1_k - t_rpdo) * 1e6 + 2, (n, k, lo, detail)
 
 
 @pytest.mark.timeout(30)
 def test_process_watchdog_trips_on_wall_time_without_syncs(sim_factory, sim_yaml):
+    """Real time, the host's RPDOs (enabling the drives), one SYNC, then nothing: both trip their
+    watchdogs on the wall clock, 50 ms after the RPDOs came - never earlier -, and each
+    EMCY's detail is that time."""
     sim = sim_factory("--config", sim_yaml(WD))
     host = sim.host_helper()
+    t_rpdo = time.perf_counter()       # before the RPDOs: the last, enabling, feeds the watchdog
     host.enable()
-    host.cycle((500, 500))
-    t0 = time.monotonic()                              # then nothing: no SYNC, no RPDO
-    host.wait_for(lambda m: m.arbitration_id == 0x081, 1.0, "EMCY of node 1")
-    assert 0.03 < time.monotonic() - t0 < 0.5
-    host.drain(0.05)
-    (c1, _, _, d1), = host.emcys(1)
-    (c2, _, _, _), = host.emcys(2)
-    assert c1 == EMCY_WATCHDOG and c2 == EMCY_WATCHDOG and d1 >= 50_000
+    host.cycle(None)     # one SYNC (not 50): its TPDOs say the RPDOs have been handled
+    t_handled = time.perf_counter()
+    t_emcy = _wait_emcys(host)                         # then nothing: no SYNC, no RPDO
+    assert t_emcy - t_rpdo >= WD_S
+    for n in (1, 2):
+        (code, reg, src, detail), = host.emcys(n)
+        assert (code, reg, src) == (EMCY_WATCHDOG, 0x11, n)
+        # from the RPDO's handling (in [t_rpdo, t_handled]) to 50 ms after it came (>= t_rpdo),
+        # before the EMCY arrived
+        assert (WD_S - (t_handled - t_rpdo)) * 1e6 - 2 <= detail <= (t_emcy - t_rpdo) * 1e6 + 2
 
 
 @pytest.mark.timeout(40)
@@ -858,51 +932,86 @@ def test_process_malformed_and_unknown_frames_ignored(sim_factory):
     assert sim.stats["bus"]["errors"] == 0
 
 
-def test_stage_real_time_measures_host_time_and_late_rpdo_acts_late():
-    """Real-time clock: the command acts at sample + TPDOs + measured host time +
-    RPDOs."""
+def test_stage_real_time_measures_host_time_and_late_rpdo_acts_late(vclock):
+    """Real-time clock: the command acts at sample + TPDOs + host time + RPDOs (id order), the
+    host time measured on the wall clock from the flush of the cycle's TPDOs to the RPDO's
+    arrival; so an RPDO that comes late acts late. The wall clock is the simulator's virtual
+    one (moved by the test), so every time here is exact."""
     st, tester, got, r = make_stage(lockstep=False)
     enable_stage(tester)
-    tester.send(0x080, b"\x01")
-    st.hub.flush()                                 # the TPDOs are handed out now
-    t_put = max(f.t_out for f in got if f.can_id in (0x181, 0x182))
-    while time.perf_counter() < t_put + 0.0003:    # a host that takes 300 us
-        pass
-    tester.send(0x201, encode_rpdo(0x0F, 1000))
-    tester.send(0x202, encode_rpdo(0x0F, 1000))
-    host_us = st.host_stats.last
-    assert 290 <= host_us < 5000
-    st.advance_to(st.now_us() + 2000)              # let both commands act
-    lat_x, lat_y = st.lat_stats[0].last, st.lat_stats[1].last
-    tpdo_flush_us = st.wall_us(t_put) - st._cycle.t_sample_us
-    assert lat_x == pytest.approx(270 + host_us + 95, abs=2 + tpdo_flush_us)
-    assert lat_y - lat_x == pytest.approx(95, abs=1)
+
+    def sync(counter: int) -> tuple[int, float]:
+        vclock.advance(0.002)
+        tester.send(0x080, bytes([counter]))       # sampled on arrival
+        t_sample_us = st._cycle.t_sample_us
+        vclock.advance(40e-6)                      # the rest of the loop pass, then ...
+        st.hub.flush()                             # ... the TPDOs are handed out
+        tpdos = [f for f in got if f.can_id in (0x181, 0x182)][-2:]
+        assert [f.t_out for f in tpdos] == [vclock()] * 2
+        return t_sample_us, vclock()
+
+    def rpdo(node: int, t_out: float, host_s: float, mv: int) -> float:
+        vclock.advance_to(t_out + host_s)
+        tester.send(0x200 + node, encode_rpdo(0x0F, mv))
+        return st.host_stats.last                  # the host time the stage measured, us
+
+    # both RPDOs 300 us after the flush: x after the TPDOs (2 x 135 us), the host time and
+    # its own 95 us; y after x's (arbitration). From the sample (40 us before the flush) or
+    # with the configured host time (200 us) every number here would differ.
+    t1, out1 = sync(1)
+    assert rpdo(1, out1, 300e-6, 1000) == pytest.approx(300, abs=1e-6)
+    assert rpdo(2, out1, 300e-6, 1000) == pytest.approx(300, abs=1e-6)
+    st.advance_to(t1 + 1200)
+    assert (st.lat_stats[0].last, st.lat_stats[1].last) == (665, 760)
+    assert st.plant.command_v == (1.0, 1.0)
+    # y's RPDO 500 us after x's: it acts 500 us later than x, at 270 + 800 + 95 us
+    t2, out2 = sync(2)
+    rpdo(1, out2, 300e-6, 2000)
+    assert rpdo(2, out2, 800e-6, 3000) == pytest.approx(800, abs=1e-6)
+    st.advance_to(t2 + 1164)
+    assert st.plant.command_v == (2.0, 1.0)        # x has acted, y not yet
+    st.advance_to(t2 + 1165)
+    assert st.plant.command_v == (2.0, 3.0)
+    assert (st.lat_stats[0].last, st.lat_stats[1].last) == (665, 1165)
+    assert st.n_late_actions == 0
     st.stop()
 
 
-def test_stage_real_time_watchdog_acts_on_time_through_a_stalled_simulator():
+def test_stage_real_time_watchdog_acts_on_time_through_a_stalled_simulator(vclock):
     """A real drive's watchdog is a hardware timer. When this process stalls (the VM, a
-    debugger) and the plant catches up over the gap, the held command acts only until
-    the watchdog's deadline, not for the whole gap."""
-    st, tester, got, r = make_stage(lockstep=False)
-    enable_stage(tester)
-    tester.send(0x080, b"\x01")
-    tester.send(0x201, encode_rpdo(0x0F, 3000))        # 3 V on X, then nothing
-    tester.send(0x202, encode_rpdo(0x0F, 0))
-    st.advance_to(st.now_us() + 1000)                   # the command acts
-    x0 = st.plant.true_state()[0][0]
-    # the simulator stalls for 100 ms
-    time.sleep(0.1)
-    st.advance_to(st.now_us())                          # and catches up
-    x1 = st.plant.true_state()[0][0]
-    node_x = st.nodes[0]
-    assert node_x.watchdog_tripped and node_x.output_v == 0.0
-    # 3 V for 100 ms would move X by about 3 V * 2964 mm/s^2/V * ... several mm; for the
-    # watchdog's 5 ms it is a fraction of a millimetre.
-    wd_s = node_x._wd_timeout_s
-    assert wd_s <= 0.01
-    assert abs(x1 - x0) < 0.5, (x0, x1)
-    st.stop()
+    debugger) and the plant catches up over the gap, the held command acts only until the
+    watchdog's deadline, not for the whole gap: the stage ends where a simulator that never
+    stalled (its loop running its timers on time) ends, with the same EMCY."""
+
+    def run(stall: bool):
+        st, tester, got, r = make_stage(lockstep=False)
+        enable_stage(tester)
+        vclock.advance(0.001)
+        tester.send(0x080, b"\x01")
+        tester.send(0x201, encode_rpdo(0x0F, 3000))    # 3 V on X, then nothing
+        tester.send(0x202, encode_rpdo(0x0F, 0))
+        if stall:
+            vclock.advance(0.1)                         # the simulator stalls for 100 ms
+        else:
+            r.run(until=vclock() + 0.1)                 # its loop runs, on time
+        st.advance_to(st.now_us())                      # (and catches up)
+        emcys = [(decode_emcy(f.data), st.wall_us(f.t)) for f in got if f.can_id in (0x081, 0x082)]
+        out = (st.plant.true_state(), [(n.watchdog_tripped, n.output_v) for n in st.nodes], emcys)
+        st.stop()
+        return out
+
+    (q_stall, v_stall), nodes_stall, emcy_stall = run(stall=True)
+    (q_live, v_live), nodes_live, emcy_live = run(stall=False)
+    assert nodes_stall == nodes_live == [(True, 0.0), (True, 0.0)]
+    # both EMCYs 0x8250, each after the 5 ms watchdog (its detail); the live loop sends them
+    # at the deadline (6 ms), the stalled one when it catches up
+    assert sorted(e for e, _ in emcy_stall) == sorted(e for e, _ in emcy_live) == [
+        (EMCY_WATCHDOG, 0x11, 1, 5000), (EMCY_WATCHDOG, 0x11, 2, 5000)]
+    assert [t for _, t in emcy_live] == [6000, 6000]
+    assert q_stall == pytest.approx(q_live, abs=1e-9) and v_stall == pytest.approx(v_live, abs=1e-9)
+    # 3 V for 100 ms would move X by several mm; for the watchdog's 5 ms it is a fraction of
+    # a millimetre
+    assert 0.0 < q_stall[0] < 0.5
 
 
 # ================================================================== lockstep heartbeats
@@ -926,17 +1035,20 @@ def _beats(cycles, node_id: int) -> list[int]:
     return [k for k, ids in enumerate(cycles, 1) if 0x700 + node_id in ids]
 
 
-def test_stage_lockstep_heartbeats_count_syncs_not_wall_time():
+def test_stage_lockstep_heartbeats_count_syncs_not_wall_time(vclock):
+    """Before the first SYNC the heartbeats run on the wall clock (the simulator's, virtual
+    here: exact); from it on they count SYNCs, and wall time passing changes nothing."""
     st, tester, got, r = make_stage()
-    # before the first SYNC: wall clock
-    r.run(until=time.perf_counter() + 0.25)
-    assert [f.data for f in got if f.can_id == 0x701] == [b"\x00", b"\x7f", b"\x7f"]
+    r.run(until=vclock() + 0.25)
+    assert [(f.data, st.wall_us(f.t)) for f in got if f.can_id == 0x701] == [
+        (b"\x00", 0), (b"\x7f", 100_000), (b"\x7f", 200_000)]
     enable_stage(tester)
 
     def stall(k):
-        # wall time passes, plant time does not
+        # 1.5 s of wall time pass (the loop running), no plant time: short of the 2 s
+        # without a SYNC that would hand the heartbeat back to the wall clock
         if k == 150:
-            r.run(until=time.perf_counter() + 0.3)
+            r.run(until=vclock() + 1.5)
 
     n_before = len(got)
     cycles = _lockstep_heartbeats(st, tester, got, r, 450, stall)
@@ -981,17 +1093,20 @@ def test_stage_lockstep_heartbeat_stop_on_the_fault_clock():
     st.stop()
 
 
-def test_stage_lockstep_heartbeat_back_on_the_wall_clock_when_the_host_is_done():
+def test_stage_lockstep_heartbeat_back_on_the_wall_clock_when_the_host_is_done(vclock):
     """A host's run ends with NMT stop (or pre-operational): the next host, which waits for
-    heartbeats before its first SYNC, finds the nodes at once and then every period."""
+    heartbeats before its first SYNC, finds the nodes at once and then every period (of the
+    simulator's wall clock, virtual here: exact)."""
     st, tester, got, r = make_stage()
     enable_stage(tester)
     _lockstep_heartbeats(st, tester, got, r, 150)
     n0 = len(got)
-    r.run(until=time.perf_counter() + 0.25)  # SYNCs stopped, nodes still operational
+    r.run(until=vclock() + 0.25)  # SYNCs stopped, nodes still operational
     assert not [f for f in got[n0:] if f.can_id in (0x701, 0x702)]  # a stall changes nothing
     tester.send(0x000, bytes([0x02, 0]))  # NMT stop, all nodes
-    r.run(until=time.perf_counter() + 0.25)
-    beats = [f.data for f in got[n0:] if f.can_id == 0x701]
-    assert beats[:3] == [b"\x04", b"\x04", b"\x04"]  # at once, then at 100 ms and 200 ms
+    t_stop = vclock()
+    assert [f.data for f in got[n0:] if f.can_id == 0x701] == [b"\x04"]  # at once
+    r.run(until=t_stop + 0.25)
+    beats = [(f.data, round((f.t - t_stop) * 1e3, 6)) for f in got[n0:] if f.can_id == 0x701]
+    assert beats == [(b"\x04", 0.0), (b"\x04", 100.0), (b"\x04", 200.0)]  # ms after the stop
     st.stop()

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import math
 import struct
-import time
 from fractions import Fraction
 
 import pytest
@@ -282,24 +281,29 @@ def test_bus_off_refuses_every_frame_in_its_window():
         rig.close()
 
 
-def test_heartbeat_stop_and_delay_on_the_wall_clock():
+def test_heartbeat_stop_and_delay_on_the_wall_clock(vclock):
+    """Real time, on the simulator's wall clock (virtual here, so every time is exact): X's
+    heartbeat stopped from the first SYNC on, Y's TPDOs held back 20 ms each."""
     rig = Rig([{"kind": "heartbeat_stop", "axis": "x", "at": 0.0},
                {"kind": "delay", "frame": "tpdo", "axis": "y", "at": 0.0, "for": 10.0,
                 "ms": 20}],
               mode="realtime")
+    times: dict[int, list[float]] = {}
+    rig.hub.attach("rec", lambda f: times.setdefault(f.can_id, []).append(f.t))
     try:
+        t0 = vclock()                      # the stage started: boot-ups; the first SYNC
         rig.start_and_enable()
-        t0 = time.perf_counter()
         f = rig.cycle()
         assert not rig.tpdos(f, 2)         # delayed, not yet there
-        rig.reactor.run(until=time.perf_counter() + 0.35)
+        rig.reactor.run(until=t0 + 0.35)
+        # the four SYNCs' TPDOs of Y, 20 ms after them
+        assert [round(t - t0, 9) for t in times[0x182]] == [0.02] * 4
+        assert len(rig.tpdos(rig.rx, 2)) == 4 and len(rig.tpdos(rig.rx, 1)) == 4
+        # X: only its boot-up (before the first SYNC); Y: boot-up, then every 100 ms
         hb = [cid for cid, _ in rig.rx if cid in (0x701, 0x702)]
-        late = [i for i, (cid, _) in enumerate(rig.rx) if cid == 0x182]
-        assert late, "the delayed TPDO arrives"
-        # only X's boot-up before the stop
-        assert hb.count(0x702) >= 3 and hb.count(0x701) <= 1
-        assert time.perf_counter() - t0 >= 0.35
-        assert rig.inj.counts["heartbeats_suppressed"] >= 2
+        assert hb.count(0x701) == 1 and 0x701 not in times
+        assert hb.count(0x702) == 4 and [round(t - t0, 9) for t in times[0x702]] == [0.1, 0.2, 0.3]
+        assert rig.inj.counts["heartbeats_suppressed"] == 3
     finally:
         rig.close()
 
@@ -398,26 +402,27 @@ def test_flood_frames_go_through_the_other_faults():
         rig.close()
 
 
-def test_flood_on_the_wall_clock_in_real_time():
-    hz, dur = 2000, 0.3
+def test_flood_on_the_wall_clock_in_real_time(vclock):
+    """Real time: the flood's frames on the simulator's wall clock (virtual here, so exact):
+    never ahead of the rate, at most a tick (1 ms) behind it, a batch each tick. (0.25 s: a
+    duration binary floating point holds exactly, so its end on the clock is exact too.)"""
+    hz, dur = 2000, 0.25
     rig = Rig([{"kind": "flood", "at": 0.0, "for": dur, "id": 0x7FF, "hz": hz, "dlc": 2}],
               mode="realtime")
     times: list[float] = []
     rig.hub.attach("rec", lambda f: times.append(f.t) if f.can_id == 0x7FF else None)
     try:
         rig.start_and_enable()
-        rig.reactor.run(until=time.perf_counter() + dur + 0.2)
+        rig.reactor.run(until=vclock() + dur + 0.2)
         flood = [d for cid, d in rig.rx if cid == 0x7FF]
         assert len(flood) == len(times) == math.floor(hz * Fraction(str(dur)))
         assert flood == [k.to_bytes(8, "little")[:2] for k in range(len(flood))]
-        # on the wall clock: never ahead of the rate (frame k not before k / hz after the
-        # start), and in many small batches over the window, not one burst (a stalled
-        # machine may catch up in a larger one)
         t0 = rig.inj._floods[0].t0_wall
-        assert all(t - t0 >= k / hz - 1e-6 for k, t in enumerate(times))
+        late = [t - t0 - k / hz for k, t in enumerate(times)]
+        assert min(late) >= -1e-9 and max(late) <= 1e-3 + 1e-6, (min(late), max(late))
         assert times[-1] - t0 >= dur - 0.002
         batches = 1 + sum(1 for a, b in zip(times, times[1:]) if b - a > 2e-4)
-        assert batches >= 30, batches
+        assert batches >= dur / 1e-3 - 1, batches
         ev = [e for e in rig.inj.events if e["kind"] == "flood"]
         assert [e["event"] for e in ev] == ["start", "end"]
         assert ev[1]["t_s"] - ev[0]["t_s"] >= dur - 1e-3

@@ -19,7 +19,7 @@ from fractions import Fraction
 
 import can
 import pytest
-from fwsim_support import flood_expected
+from fwsim_support import HANG_S, flood_expected
 
 from firmware_sim.bustime import classic_frame_bits
 from firmware_sim.config import load_sim_config
@@ -40,7 +40,7 @@ class UnixHost:
         self.sock.connect(b"\0" + path[1:].encode())
         self.buf = b""
         self.frames: list[tuple[int, bytes]] = []
-        hello = self._read_until(lambda cid: cid & ERR, timeout=5)
+        hello = self._read_until(lambda cid: cid & ERR, timeout=HANG_S)
         assert hello, "no unixcan hello"
 
     def send(self, cid: int, data: bytes) -> None:
@@ -68,7 +68,7 @@ class UnixHost:
         """SYNC (counter ``k``), both TPDOs back, both RPDOs (operation enabled, 0 V)."""
         self.send(0x080, bytes((k % 240 + 1,)))
         want = {0x180 + n for n in NODES}
-        if not self._read_until(lambda cid: want.discard(cid) or not want, timeout=5):
+        if not self._read_until(lambda cid: want.discard(cid) or not want, timeout=HANG_S):
             raise AssertionError(f"TPDOs missing after SYNC {k}: {self.frames[-8:]}")
         self.rpdos(0x000F)
 
@@ -123,7 +123,6 @@ def test_a_lockstep_flood_is_exact_per_cycle_on_every_client(sim_factory, tmp_pa
     stop = threading.Event()
     t = threading.Thread(target=_listen, args=(listener, heard, stop), daemon=True)
     t.start()
-    time.sleep(0.1)  # the socketcand listener's handshake
     host = UnixHost(path)
     n = int(round((at + dur) / PERIOD)) + 20
     try:
@@ -133,8 +132,11 @@ def test_a_lockstep_flood_is_exact_per_cycle_on_every_client(sim_factory, tmp_pa
         host.drain(0.2)
         for k in range(n):
             host.cycle(k)
-        host.drain(0.3)
-        time.sleep(0.3)
+        # the listener has the whole run once it has the last cycle's TPDOs (the bus's order)
+        end = time.monotonic() + HANG_S
+        while sum(1 for cid, _ in heard if cid == 0x182) < n:
+            assert time.monotonic() < end, f"the listener has not heard all {n} cycles"
+            time.sleep(0.01)
     finally:
         stop.set()
         t.join(5)

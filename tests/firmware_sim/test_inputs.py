@@ -11,14 +11,13 @@ import os
 import pickle
 import subprocess
 import sys
-import time
 
 import pytest
 from fwsim_support import ROOT
 
 from firmware_sim.config import SimConfigError, load_sim_config
 from firmware_sim.faults import FaultSpecError, load_faults_file
-from firmware_sim.inputs import MAX_NODES, InputError, load_yaml, read_text
+from firmware_sim.inputs import MAX_NODES, InputError, StrictLoader, load_yaml, read_text
 from firmware_sim.truth import DEFAULT_TRUTH_PATH, TruthConfigError, load_truth
 
 SIM_YAML = (ROOT / "firmware_sim" / "sim.yaml").read_text()
@@ -69,10 +68,21 @@ def test_a_merge_may_be_overridden_without_a_duplicate():
 
 
 def test_an_alias_bomb_is_refused_before_it_is_expanded():
-    t = time.monotonic()
-    e = refused(f"a: {bomb()}\n")
-    assert time.monotonic() - t < 2.0
-    assert f"more than {MAX_NODES} values once aliases are expanded (the limit)" == e.message
+    """10**9 values once expanded: refused while the document is composed, counted alias by
+    alias - not one value is constructed (nor, so, expanded)."""
+    built = []
+
+    class Counting(StrictLoader):
+        def construct_object(self, node, deep=False):
+            built.append(node)
+            return super().construct_object(node, deep=deep)
+
+    with pytest.raises(InputError) as ei:
+        load_yaml(f"a: {bomb()}\n", Counting)
+    assert f"more than {MAX_NODES} values once aliases are expanded (the limit)" == ei.value.message
+    assert built == []
+    load_yaml("a: [1, 2]\n", Counting)
+    assert built                                       # (what it counts when a document is built)
     assert load_yaml(f"a: {bomb(4)}\n")["a"]["l3"][0][0][0][0] == "lol"  # 10**4: within the limit
 
 

@@ -52,7 +52,7 @@ def test_channel_and_port_flags(sim_factory):
     p = sim_factory("--port", str(port), "--channel", "can3")
     assert p.ready_line.endswith(f"port={port} channel=can3")
     host = p.host_helper()                       # opens channel can3 on that port
-    beat = host.wait_for(lambda m: m.arbitration_id == 0x701, 1, "heartbeat")
+    beat = host.wait_for(lambda m: m.arbitration_id == 0x701, what="heartbeat")
     assert beat.channel == "can3"
 
 

@@ -12,6 +12,7 @@ import time
 
 import can
 import pytest
+from fwsim_support import HANG_S
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -38,7 +39,7 @@ class Raw:
         self.buf = b""
         self.reads = 0
         if hello:
-            assert self.records(1, timeout=5) == [(ERR, 8, b"unixcan\x01")]
+            assert self.records(1, timeout=HANG_S) == [(ERR, 8, b"unixcan\x01")]
 
     def send(self, data: bytes) -> None:
         self.sock.sendall(data)
@@ -66,6 +67,15 @@ class Raw:
     def frames(self, timeout: float = 0.3) -> list[tuple[int, bytes]]:
         return [(raw, data[:dlc]) for raw, dlc, data in self.records(None, timeout)]
 
+    def frames_until(self, done) -> list[tuple[int, bytes]]:
+        """Every frame read until ``done(frames)`` (as long as that takes)."""
+        out: list[tuple[int, bytes]] = []
+        end = time.monotonic() + HANG_S
+        while not done(out):
+            assert time.monotonic() < end, f"not done after {HANG_S} s: {out[-8:]}"
+            out += [(raw, data[:dlc]) for raw, dlc, data in self.records(1, timeout=0.5)]
+        return out
+
     def eof(self, timeout: float = 2.0) -> bool:
         if not select.select([self.sock], [], [], timeout)[0]:
             return False
@@ -78,7 +88,7 @@ class Raw:
         self.sock.close()
 
 
-def recv_until(bus: can.BusABC, pred, timeout: float = 2.0) -> can.Message:
+def recv_until(bus: can.BusABC, pred, timeout: float = HANG_S) -> can.Message:
     end = time.monotonic() + timeout
     while (left := end - time.monotonic()) > 0:
         m = bus.recv(left)
@@ -104,21 +114,21 @@ def test_frames_cross_between_unixcan_and_socketcand_both_ways(sim_factory):
     sim = sim_factory("--unixcan", path)
     tcp = sim.client()
     uc = Raw(path)
-    time.sleep(0.05)  # the socketcand client's rawmode grace
     uc.send(rec(0x123, b"\x01\x02\x03"))
     m = recv_until(tcp, lambda m: m.arbitration_id == 0x123)
     assert bytes(m.data) == b"\x01\x02\x03" and not m.is_extended_id
     tcp.send(can.Message(arbitration_id=0x1ABCDE, data=b"xyz", is_extended_id=True))
     tcp.send(can.Message(arbitration_id=0x7FF, data=b"", is_extended_id=False))
-    got = uc.frames(0.5)
-    assert (EFF | 0x1ABCDE, b"xyz") in got and (0x7FF, b"") in got
-    assert all(raw & 0x7FF != 0x123 for raw, _ in got)  # never its own frame back
+    got = uc.frames_until(lambda fs: (0x7FF, b"") in fs)
+    assert (EFF | 0x1ABCDE, b"xyz") in got
+    # never its own frame back: it would have come before tcp's, which followed it on the bus
+    assert all(raw & 0x7FF != 0x123 for raw, _ in got)
     # a second unixcan client sees the first one's frames, and the other way round
     uc2 = Raw(path)
     uc.send(rec(0x100, b"a"))
     uc2.send(rec(0x101, b"b"))
-    assert (0x100, b"a") in uc2.frames(0.3)
-    assert (0x101, b"b") in uc.frames(0.3)
+    uc2.frames_until(lambda fs: (0x100, b"a") in fs)
+    uc.frames_until(lambda fs: (0x101, b"b") in fs)
     sim.stop()
     st = sim.stats["bus"]["unixcan"]
     assert st["clients_total"] == 2 and st["malformed"] == 0
@@ -155,13 +165,19 @@ def test_a_unixcan_host_drives_the_stage_and_gets_both_tpdos_in_one_read(sim_fac
     uc.send(rec(0x000, b"\x01\x00"))  # NMT start all
     for cw in (0x0006, 0x0007, 0x000F):
         uc.send(rec(0x201, struct.pack("<Hh", cw, 0)) + rec(0x202, struct.pack("<Hh", cw, 0)))
-    uc.frames(0.3)
     for k in range(1, 21):
         uc.send(rec(0x080, bytes([k])))
-        reads = uc.reads
-        got = {raw: data[:dlc] for raw, dlc, data in uc.records(2, timeout=2)}
+        got, read_of = {}, {}
+        while set(got) != {0x181, 0x182}:
+            records = uc.records(1, timeout=HANG_S)
+            assert records, f"TPDOs missing after SYNC {k}: {got}"
+            for raw, dlc, data in records:
+                if raw & 0x780 != 0x700:             # not a heartbeat (on the wall clock
+                    got[raw] = data[:dlc]            # before the first SYNC)
+                    read_of[raw] = uc.reads
         assert set(got) == {0x181, 0x182}, got
-        assert uc.reads - reads == 1   # one write per loop pass: both TPDOs together
+        # one write per loop pass: both TPDOs together, in one read
+        assert read_of[0x181] == read_of[0x182]
         _, sw, _ = struct.unpack("<iHH", got[0x181])
         if k > 1:
             assert sw & 0x6F == 0x27   # operation enabled
@@ -189,17 +205,26 @@ def test_clients_beyond_the_cap_are_refused(sim_factory, sim_yaml):
     sim = sim_factory("--config", sim_yaml({"bus": {"max_clients": 2}}), "--unixcan", path)
     a, b = Raw(path), Raw(path)
     extra = Raw(path, hello=False)
-    assert extra.records(1, timeout=2) == [RECORD.unpack(REFUSED)]
+    assert extra.records(1, timeout=HANG_S) == [RECORD.unpack(REFUSED)]
     assert extra.eof()
     a.send(rec(0x111, b"x"))
-    assert (0x111, b"x") in b.frames(0.3)  # the bus serves on
+    b.frames_until(lambda fs: (0x111, b"x") in fs)  # the bus serves on
     a.close()
-    time.sleep(0.1)
-    c = Raw(path)  # a place is free again
-    c.close()
+    # a place is free again, once the server has read a's end (in its own time)
+    refused, end = 0, time.monotonic() + HANG_S
+    while True:
+        c = Raw(path, hello=False)
+        first = c.records(1, timeout=HANG_S)
+        c.close()
+        if first != [RECORD.unpack(REFUSED)]:
+            break
+        refused += 1
+        assert time.monotonic() < end, f"no place on the bus after {HANG_S} s"
+        time.sleep(0.01)
+    assert first == [(ERR, 8, b"unixcan\x01")]
     sim.stop()
     assert "refused: this bus serves at most 2 unixcan clients" in sim.stderr_text()
-    assert sim.stats["bus"]["unixcan"]["clients_refused"] == 1
+    assert sim.stats["bus"]["unixcan"]["clients_refused"] == 1 + refused
 
 
 def test_a_listener_gets_every_frame_in_batches(sim_factory):
@@ -207,10 +232,10 @@ def test_a_listener_gets_every_frame_in_batches(sim_factory):
     sim = sim_factory("--unixcan", path)
     tcp = sim.client()
     listener = Raw(path)  # never sends: a listener
-    time.sleep(0.05)
     for i in range(200):
         tcp.send(can.Message(arbitration_id=0x300 + i % 16, data=bytes([i]), is_extended_id=False))
-    got = [d for raw, d in listener.frames(1.0) if 0x300 <= raw < 0x310]
+    got = [d for raw, d in listener.frames_until(lambda fs: (0x307, bytes([199])) in fs)
+           if 0x300 <= raw < 0x310]
     assert got == [bytes([i]) for i in range(200)]
     assert listener.reads < 200  # batched, not one write per frame
 
@@ -260,7 +285,7 @@ def test_disconnect_fault_closes_the_unixcan_host_and_keeps_the_listener(sim_fac
             break
     assert closed
     # the socketcand listener is still on the bus
-    assert recv_until(tcp, lambda m: m.arbitration_id == 0x080, timeout=2) is not None
+    assert recv_until(tcp, lambda m: m.arbitration_id == 0x080) is not None
     sim.stop()
     assert sim.stats["faults"]["events"][-1]["clients"] == 1
 
