@@ -14,12 +14,14 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import signal
 import time
 from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
 from pumhil.ops.recorder import Recorder, RunningMetrics
+from pumhil.rt.osrt import STOP_SIGNALS
 
 __all__ = ["RecordWriter", "WriterFailed"]
 
@@ -139,6 +141,8 @@ def _main(path: Path, columns: tuple[str, ...], ring_name: str, flush_interval_s
     from pumhil.ops.run.signals import os_error_text
     from pumhil.rt.ring import ShmRing
 
+    for sig in STOP_SIGNALS:  # (inherited blocked from StopSignals.spawning)
+        signal.signal(sig, signal.SIG_IGN)
     try:
         os.setsid()  # Ctrl-Z for the terminal's group does not stop the records
     except OSError:

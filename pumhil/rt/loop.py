@@ -474,7 +474,8 @@ def process_main(spec: LoopSpec, conn: Connection[dict[str, object], object]) ->
 
     for sig in _STOP_SIGNALS:
         signal.signal(sig, on_signal)
-    # pumhil run starts this process with them ignored and blocked (run.StopSignals.spawning)
+    # pumhil run starts this process with them blocked (run.StopSignals.spawning): one sent
+    # while it started is handled now
     signal.pthread_sigmask(signal.SIG_UNBLOCK, _STOP_SIGNALS)
     # Job control must never freeze a loop that commands the drives: a session of its own
     # takes it out of the terminal's process group (Ctrl-C, Ctrl-Z, a hang-up reach only

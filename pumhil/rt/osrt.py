@@ -115,10 +115,8 @@ def set_threads(cpus: set[int], nice: int, pid: int | None = None) -> None:
 
 def start_without_stop_signals(thread: threading.Thread) -> None:
     """Start a helper thread with :data:`STOP_SIGNALS` blocked in it (a thread inherits its
-    starter's mask). A signal sent to the process then always waits for the main thread,
-    where Python runs its handlers: while the main thread blocks them around a spawn, with
-    the handlers set to ignore (StopSignals.spawning), a helper thread that took the signal
-    would drop it."""
+    starter's mask): a signal sent to the process goes to the main thread, where Python runs
+    its handlers, and never interrupts a helper's system call."""
     old = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
     try:
         thread.start()

@@ -80,18 +80,16 @@ class StopSignals:
 
     @contextlib.contextmanager
     def spawning(self) -> Iterator[None]:
-        """Around the start of a child process: the child inherits the stop signals ignored
-        (until it installs its own handlers, a Ctrl-C to the terminal's group would kill its
-        interpreter start-up with a traceback), while here they are blocked, not lost: Linux
-        keeps a blocked signal pending even when ignored, and it is delivered to this run's
-        handler once the block ends."""
+        """Around the start of a child process: the stop signals blocked in this thread,
+        which the child inherits across exec, so that a Ctrl-C to the terminal's group
+        stays pending in it until it has installed its own handlers (rt/loop.py
+        process_main) instead of killing its interpreter's start-up with a traceback. Here
+        they are never ignored: a signal that another thread takes (numpy's OpenBLAS starts
+        some) still reaches this run's handler."""
         old_mask = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
-        saved = {sig: signal.signal(sig, signal.SIG_IGN) for sig in STOP_SIGNALS}
         try:
             yield
         finally:
-            for sig, handler in saved.items():
-                signal.signal(sig, handler)
             signal.pthread_sigmask(signal.SIG_SETMASK, old_mask)
 
     def attach(self, link: ParentLink) -> None:
