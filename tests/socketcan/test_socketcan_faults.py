@@ -173,7 +173,12 @@ class FullQueue:
                                     "-L", "8", "-i"], capture_output=True, text=True,
                                    timeout=30, check=True)
             self.flood_drops = _drops()
-            assert self.flood_drops == 12, f"4 frames fit, 12 refused: {flood.stdout}"
+            # 4 frames fit, the flood's other 12 are refused; a slow guest may have let the
+            # simulator's wall-clock heartbeats in too (more refused, the queue as full)
+            assert self.flood_drops >= 12, f"4 frames fit, 12 refused: {flood.stdout}"
+        except BaseException:
+            self.__exit__()  # never leave vcan0 plugged for the tests after this one
+            raise
         finally:
             os.kill(self.loop_pid, signal.SIGCONT)
         return self
