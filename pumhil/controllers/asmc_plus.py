@@ -329,12 +329,96 @@ class AsmcPlusController(AsmcController):
             raise ValueError(f"dt_s must be > 0 s, got {dt_s!r}")
         qx, qy = q_mm
         vx, vy = qd_mm_s
+        have_prev = self._have_prev
+
+        fpx, fvx, fax, fpy, fvy, fay, fvyx = self._ff_reference(ref, dt_s, have_prev)
+        qx, vx, qy, vy, rx, rvx, ry, rvy = self._feedback_state(qx, vx, qy, vy, ref, dt_s,
+                                                                have_prev)
+        self._have_prev = True
+        self._adapt(dt_s)
+        tx, ty, bw_v, desired = self._theta_x, self._theta_y, self._bw_v, self._desired
+
+        k1, k2, ks, beta = self._k1, self._k2, self._ks, self._beta
+        # (13), (14), (P7)
+        ex = qx - rx
+        ey = qy - ry
+        dex = vx - rvx
+        dey = vy - rvy
+        iex = self._ie_x + ex * dt_s
+        iey = self._ie_y + ey * dt_s
+        sx = dex + k1[0] * ex + k2[0] * iex
+        sy = dey + k1[1] * ey + k2[1] * iey
+        if self._inv_bl is None:
+            rob_x = beta[0] * sign(sx)
+            rob_y = beta[1] * sign(sy)
+        else:
+            rob_x = beta[0] * saturate(sx * self._inv_bl[0], 1.0)
+            rob_y = beta[1] * saturate(sy * self._inv_bl[1], 1.0)
+
+        mvx, mqx, mvy, mqy, wx, wyx, wy, svx, svyx, svy = self._regressor(
+            qx, vx, qy, vy, fpx, fvx, fpy, fvy, fvyx)
+        # (19), (17): u_a = qdd_d + phi theta
+        uax = fax + mvx * tx[0] + mqx * tx[1] - svx * tx[2] - svyx * tx[3] - tx[4]
+        uay = fay + mvy * ty[0] + mqy * ty[1] - svy * ty[2] - ty[3]
+        if bw_v is not None:  # (P5): the column -sign(w) exp(-(w/v_b)^2) (breakaway_shape)
+            zx = wx / bw_v
+            zy = wy / bw_v
+            bwx = (1.0 if wx > 0.0 else (-1.0 if wx < 0.0 else 0.0)) * math.exp(-zx * zx)
+            bwy = (1.0 if wy > 0.0 else (-1.0 if wy < 0.0 else 0.0)) * math.exp(-zy * zy)
+            uax -= bwx * self._fs_x
+            uay -= bwy * self._fs_y
+        # (15), (P3), (P8)
+        if desired:
+            (a1x, a0x), (a1y, a0y) = self._a_nom
+            nom_x = a1x * dex + a0x * ex
+            nom_y = a1y * dey + a0y * ey
+        else:
+            nom_x = nom_y = 0.0
+        inv_b0 = self._inv_b0
+        if self._gain_on:
+            ux = self._rho_x * uax + (nom_x - k1[0] * dex - k2[0] * ex - ks[0] * sx - rob_x) * inv_b0[0]
+            uy = self._rho_y * uay + (nom_y - k1[1] * dey - k2[1] * ey - ks[1] * sy - rob_y) * inv_b0[1]
+            g = self._g_rho
+            self._grad_rho = (g[0] * uax * sx, g[1] * uay * sy)
+        elif desired:
+            ux = (uax + nom_x - k1[0] * dex - k2[0] * ex - ks[0] * sx - rob_x) * inv_b0[0]
+            uy = (uay + nom_y - k1[1] * dey - k2[1] * ey - ks[1] * sy - rob_y) * inv_b0[1]
+        else:  # ASMC's (15), the same operations in the same order
+            ux = (uax - k1[0] * dex - k2[0] * ex - ks[0] * sx - rob_x) * inv_b0[0]
+            uy = (uay - k1[1] * dey - k2[1] * ey - ks[1] * sy - rob_y) * inv_b0[1]
+
+        gm = self._gamma_x
+        self._grad_x = (gm[0] * mvx * sx, gm[1] * mqx * sx, -gm[2] * svx * sx,
+                        -gm[3] * svyx * sx, -gm[4] * sx)
+        gm = self._gamma_y
+        self._grad_y = (gm[0] * mvy * sy, gm[1] * mqy * sy, -gm[2] * svy * sy, -gm[3] * sy)
+        if bw_v is not None:
+            g = self._g_fs
+            self._grad_fs = (-g[0] * bwx * sx, -g[1] * bwy * sy)
+
+        self._ie_x = iex
+        self._ie_y = iey
+        self._e_x = ex
+        self._e_y = ey
+        self._sigma_x = sx
+        self._sigma_y = sy
+        self._u_raw_x = ux
+        self._u_raw_y = uy
+        u_max = self._u_max
+        ux = saturate(ux, u_max)
+        uy = saturate(uy, u_max)
+        self._u_x = ux
+        self._u_y = uy
+        return (ux, uy)
+
+    def _ff_reference(self, ref: Reference, dt_s: float,
+                      have_prev: bool) -> tuple[float, float, float, float, float, float, float]:
+        """(P6) The feedforward's reference at the time the command acts
+        (extrapolate_reference): X's position, velocity, acceleration, Y's, and Y's velocity
+        at X's actuation time (the coupling column)."""
         rx, ry = ref.pos_mm
         rvx, rvy = ref.vel_mm_s
         rax, ray = ref.acc_mm_s2
-        have_prev = self._have_prev
-
-        # (P6): the feedforward's reference, at the time the command acts (extrapolate_reference).
         if self._ff_on:
             if have_prev:
                 apx, apy = self._acc_prev
@@ -354,6 +438,15 @@ class AsmcPlusController(AsmcController):
         else:
             fpx, fvx, fax, fpy, fvy, fay, fvyx = rx, rvx, rax, ry, rvy, ray, rvy
 
+        return fpx, fvx, fax, fpy, fvy, fay, fvyx
+
+    def _feedback_state(self, qx: float, vx: float, qy: float, vy: float, ref: Reference,
+                        dt_s: float, have_prev: bool) -> tuple[float, ...]:
+        """The state and reference the feedback acts on: ASMC's delay compensation, then
+        (P7) the reference velocity as the estimator sees the stage's."""
+        rx, ry = ref.pos_mm
+        rvx, rvy = ref.vel_mm_s
+        rax, ray = ref.acc_mm_s2
         lead = self._lead_s
         if lead > 0.0:  # the delay compensation of the feedback, as ASMC's
             (bx, a1x, a0x), (by, a1y, a0y) = self._model
@@ -368,9 +461,12 @@ class AsmcPlusController(AsmcController):
                 rvx = (rx - ppx) / dt_s
                 rvy = (ry - ppy) / dt_s
             self._pos_prev = (rx, ry)
-        self._have_prev = True
 
-        # (18), (20), (P1), (P2): explicit Euler over the period that just ended (adapt).
+        return qx, vx, qy, vy, rx, rvx, ry, rvy
+
+    def _adapt(self, dt_s: float) -> None:
+        """(18), (20), (P1)-(P3), (P5): explicit Euler over the period that just ended, then
+        the projections (adapt, project)."""
         tx = self._theta_x
         ty = self._theta_y
         gx = self._grad_x
@@ -430,24 +526,11 @@ class AsmcPlusController(AsmcController):
             self._rho_x = rlo if rhx < rlo else (rhi if rhx > rhi else rhx)
             self._rho_y = slo if rhy < slo else (shi if rhy > shi else rhy)
 
-        k1, k2, ks, beta = self._k1, self._k2, self._ks, self._beta
-        # (13), (14), (P7)
-        ex = qx - rx
-        ey = qy - ry
-        dex = vx - rvx
-        dey = vy - rvy
-        iex = self._ie_x + ex * dt_s
-        iey = self._ie_y + ey * dt_s
-        sx = dex + k1[0] * ex + k2[0] * iex
-        sy = dey + k1[1] * ey + k2[1] * iey
-        if self._inv_bl is None:
-            rob_x = beta[0] * sign(sx)
-            rob_y = beta[1] * sign(sy)
-        else:
-            rob_x = beta[0] * saturate(sx * self._inv_bl[0], 1.0)
-            rob_y = beta[1] * saturate(sy * self._inv_bl[1], 1.0)
 
-        # the regressor: (P8) model columns, (P4) friction and coupling columns (friction_shape)
+    def _regressor(self, qx: float, vx: float, qy: float, vy: float, fpx: float, fvx: float,
+                   fpy: float, fvy: float, fvyx: float) -> tuple[float, ...]:
+        """(P8) the model columns, (P4) the friction and coupling columns (friction_shape):
+        the columns' states, the friction velocities and their signs (or tanh)."""
         desired = self._desired
         if desired:
             mvx, mqx, mvy, mqy = fvx, fpx, fvy, fpy
@@ -466,59 +549,7 @@ class AsmcPlusController(AsmcController):
             svx = math.tanh(wx / scale)
             svyx = math.tanh(wyx / scale)
             svy = math.tanh(wy / scale)
-        # (19), (17): u_a = qdd_d + phi theta
-        uax = fax + mvx * tx[0] + mqx * tx[1] - svx * tx[2] - svyx * tx[3] - tx[4]
-        uay = fay + mvy * ty[0] + mqy * ty[1] - svy * ty[2] - ty[3]
-        if bw_v is not None:  # (P5): the column -sign(w) exp(-(w/v_b)^2) (breakaway_shape)
-            zx = wx / bw_v
-            zy = wy / bw_v
-            bwx = (1.0 if wx > 0.0 else (-1.0 if wx < 0.0 else 0.0)) * math.exp(-zx * zx)
-            bwy = (1.0 if wy > 0.0 else (-1.0 if wy < 0.0 else 0.0)) * math.exp(-zy * zy)
-            uax -= bwx * self._fs_x
-            uay -= bwy * self._fs_y
-        # (15), (P3), (P8)
-        if desired:
-            (a1x, a0x), (a1y, a0y) = self._a_nom
-            nom_x = a1x * dex + a0x * ex
-            nom_y = a1y * dey + a0y * ey
-        else:
-            nom_x = nom_y = 0.0
-        inv_b0 = self._inv_b0
-        if self._gain_on:
-            ux = self._rho_x * uax + (nom_x - k1[0] * dex - k2[0] * ex - ks[0] * sx - rob_x) * inv_b0[0]
-            uy = self._rho_y * uay + (nom_y - k1[1] * dey - k2[1] * ey - ks[1] * sy - rob_y) * inv_b0[1]
-            g = self._g_rho
-            self._grad_rho = (g[0] * uax * sx, g[1] * uay * sy)
-        elif desired:
-            ux = (uax + nom_x - k1[0] * dex - k2[0] * ex - ks[0] * sx - rob_x) * inv_b0[0]
-            uy = (uay + nom_y - k1[1] * dey - k2[1] * ey - ks[1] * sy - rob_y) * inv_b0[1]
-        else:  # ASMC's (15), the same operations in the same order
-            ux = (uax - k1[0] * dex - k2[0] * ex - ks[0] * sx - rob_x) * inv_b0[0]
-            uy = (uay - k1[1] * dey - k2[1] * ey - ks[1] * sy - rob_y) * inv_b0[1]
-
-        gm = self._gamma_x
-        self._grad_x = (gm[0] * mvx * sx, gm[1] * mqx * sx, -gm[2] * svx * sx,
-                        -gm[3] * svyx * sx, -gm[4] * sx)
-        gm = self._gamma_y
-        self._grad_y = (gm[0] * mvy * sy, gm[1] * mqy * sy, -gm[2] * svy * sy, -gm[3] * sy)
-        if bw_v is not None:
-            g = self._g_fs
-            self._grad_fs = (-g[0] * bwx * sx, -g[1] * bwy * sy)
-
-        self._ie_x = iex
-        self._ie_y = iey
-        self._e_x = ex
-        self._e_y = ey
-        self._sigma_x = sx
-        self._sigma_y = sy
-        self._u_raw_x = ux
-        self._u_raw_y = uy
-        u_max = self._u_max
-        ux = saturate(ux, u_max)
-        uy = saturate(uy, u_max)
-        self._u_x = ux
-        self._u_y = uy
-        return (ux, uy)
+        return mvx, mqx, mvy, mqy, wx, wyx, wy, svx, svyx, svy
 
     @property
     def fs_mm_s2(self) -> tuple[float, float]:
