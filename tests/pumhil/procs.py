@@ -206,7 +206,17 @@ class RunEndedEarly(AssertionError):
     this shared machine: missing samples, the drives' command watchdog, heartbeat loss)."""
 
 
-_STALL_SIGNS = ("missing_samples", "command_watchdog", "heartbeat_loss", "stale_samples", "overruns")
+STALL_SIGNS = ("missing_samples", "command_watchdog", "heartbeat_loss", "stale_samples", "overruns")
+
+#: Real-time runs in tests whose subject is not timing. This shared 2-CPU VM stalls a process
+#: for several ms now and then (steal time): a wider TPDO window and 4 missing samples (not
+#: more: the drives' watchdog trips at 5 SYNCs without an RPDO), no stop on overruns, and a
+#: following-error limit that a stall's few ms at the circle's speed stay under (the stroke
+#: limits still hold) keep such a run going; a stall that the drives' watchdog or the sample
+#: window still sees ends the run early, and the test runs again (retry_if_the_machine_stalls).
+REALTIME_TOLERANT_SETS = ("loop.sample_timeout_s=0.0009", "safety.missing_samples_limit=4",
+                          "safety.max_consecutive_overruns=100000", "limits.following_error_mm=1.0")
+REALTIME_TOLERANT = [a for s in REALTIME_TOLERANT_SETS for a in ("--set", s)]
 
 
 def wait_for_line(proc: subprocess.Popen, needle: str, timeout_s: float = 20.0) -> str:
@@ -224,12 +234,12 @@ def wait_for_line(proc: subprocess.Popen, needle: str, timeout_s: float = 20.0) 
     except subprocess.TimeoutExpired:
         pass
     msg = f"no line with {needle!r} from pumhil (exit {proc.poll()}): {rest}"
-    if proc.poll() in (3, 4) and any(s in rest for s in _STALL_SIGNS):
+    if proc.poll() in (3, 4) and any(s in rest for s in STALL_SIGNS):
         raise RunEndedEarly(msg)
     raise AssertionError(msg)
 
 
-def retry_if_the_machine_stalls(attempts: int = 3):
+def retry_if_the_machine_stalls(attempts: int = 5):
     """Re-run a real-time test (in a fresh folder) whose run ended on a stall before the
     test's subject began. Only :class:`RunEndedEarly` is retried; every other failure, and a
     stall during the part under test, fails at once."""

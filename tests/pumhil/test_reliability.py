@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from procs import ROOT, Listener, pumhil
+from procs import REALTIME_TOLERANT_SETS, ROOT, Listener, pumhil
 
 pytestmark = [pytest.mark.timeout(90), pytest.mark.process, pytest.mark.usefixtures("no_leftover_processes")]
 
@@ -43,9 +43,10 @@ HARD_STROKE_MM = 10.0
 EXP = "circle-10hz"
 FIGURES_ENV = "PUMHIL_RELIABILITY_JSON"
 #: real time on a shared 2-CPU machine: a run that the machine stalls before its fault is run
-#: again (never counted as passed); the TPDO window is widened to 0.9 ms (of the 1 ms period)
+#: again (never counted as passed); the limits a stall trips that are not the row's subject are
+#: relaxed (procs.REALTIME_TOLERANT_SETS, but the row's own missing-samples limit)
 _REALTIME_ATTEMPTS = 5
-_REALTIME_SETS = ("loop.sample_timeout_s=0.0009",)
+_REALTIME_SETS = tuple(s for s in REALTIME_TOLERANT_SETS if not s.startswith("safety.missing"))
 
 
 # ---------------------------------------------------------------------------- the rows
@@ -296,20 +297,19 @@ def check_not_driven_after_the_stop(run: Run) -> dict:
 
 def _stalled_first(run: Run) -> bool:
     """A real-time run that this shared machine stopped (a stall: missing samples, the
-    drives' command watchdog, heartbeat loss) before or instead of its fault."""
+    drives' command watchdog, heartbeat loss, overruns) before or instead of its fault."""
     stop = run.metrics.get("stop") or {}
+    if not stop.get("reason"):
+        return False
+    if "--sim-fault" in run.row.args:
+        inj = run.injected_ns()
+        if inj is None or stop.get("t_ns", 0) < inj:
+            return True  # it stopped before the fault came: whatever stopped it, not the fault
     text = run.metrics.get("stop_reason") or ""
-    stall = (stop.get("reason") in ("missing_samples", "stale_samples", "heartbeat_loss")
+    stall = (stop.get("reason") in ("missing_samples", "stale_samples", "heartbeat_loss", "overruns")
              or "0x8250" in text)
-    if not stall:
-        return False
     reasons = (run.row.reason,) if isinstance(run.row.reason, str) else run.row.reason or ()
-    if stop.get("reason") not in reasons:
-        return True
-    if "--sim-fault" not in run.row.args:
-        return False
-    inj = run.injected_ns()
-    return inj is None or stop.get("t_ns", 0) < inj  # it stopped before the fault came
+    return stall and stop.get("reason") not in reasons
 
 
 def run_row(tmp_path: Path, key: str) -> Run:

@@ -11,18 +11,22 @@ import sys
 import time
 
 import pytest
-from procs import Listener, RunEndedEarly, SimServer, pumhil, retry_if_the_machine_stalls, wait_for_line
+from procs import (
+    REALTIME_TOLERANT,
+    STALL_SIGNS,
+    Listener,
+    RunEndedEarly,
+    SimServer,
+    pumhil,
+    retry_if_the_machine_stalls,
+    wait_for_line,
+)
 
 pytestmark = [pytest.mark.timeout(90), pytest.mark.process, pytest.mark.usefixtures("no_leftover_processes")]
 
 RUN_FILES = {"records.csv", "metrics.json", "trace.log", "config.yaml", "summary.txt"}
 HOST_IDS = {0x000, 0x080, 0x201, 0x202}  # NMT, SYNC, RPDO1 x/y: what the host sends
-# Real-time runs in tests that are not about timing: a shared 2-CPU machine (other test runs,
-# other simulators) may delay a Python simulator's TPDO past 0.6 ms a few times in a row. A
-# wider window and 4 missing samples (not more: the drives' watchdog trips at 5 SYNCs without
-# an RPDO, and a simulator that freezes for long integrates the held command when it resumes)
-# keep such a run from stopping before the test interrupts it.
-TOLERANT = ["--set", "loop.sample_timeout_s=0.0009", "--set", "safety.missing_samples_limit=4"]
+TOLERANT = REALTIME_TOLERANT  # real-time runs in tests that are not about timing
 
 
 def run(*args, timeout=60):
@@ -144,7 +148,7 @@ def test_operator_stop_disables_the_drives_and_exits_130(tmp_path, how):
     lis = Listener(port)
     try:
         wait_for_line(p, "experiment t=")
-        snap = _read_snapshot(out, min_cycle=400)  # well into the experiment
+        snap = _read_snapshot(out, min_cycle=400, proc=p)  # well into the experiment
         t_sig = time.monotonic_ns()
         if how == "ctrl-c":
             os.killpg(p.pid, signal.SIGINT)
@@ -186,8 +190,9 @@ def test_operator_stop_disables_the_drives_and_exits_130(tmp_path, how):
     assert len(lines) - 1 == m["records"]["written"] == m["timing"]["cycles"]
 
 
-def _read_snapshot(folder, min_cycle: int = 0):
-    """The latest snapshot, once the loop has run ``min_cycle`` cycles."""
+def _read_snapshot(folder, min_cycle: int = 0, proc: subprocess.Popen | None = None):
+    """The latest snapshot, once the loop has run ``min_cycle`` cycles. A run that ``proc``
+    ended before that on a stall of the machine is :class:`RunEndedEarly`."""
     from pumhil.rt.snapshot import SnapshotReader
 
     name = json.loads((folder / "snapshot.json").read_text())["shm"]
@@ -198,6 +203,12 @@ def _read_snapshot(folder, min_cycle: int = 0):
             s = reader.latest()
             if s is not None and s["cycle"] >= min_cycle:
                 return s
+            if proc is not None and proc.poll() is not None:
+                _, err = proc.communicate(timeout=30)
+                if proc.returncode in (3, 4) and any(x in err for x in STALL_SIGNS):
+                    raise RunEndedEarly(f"the run ended at cycle {s and s['cycle']}: {err}")
+                raise AssertionError(f"the run ended (exit {proc.returncode}) before cycle "
+                                     f"{min_cycle}: {err}")
             time.sleep(0.02)
     finally:
         reader.close()

@@ -19,10 +19,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from procs import ROOT, Listener, SimServer, env
+from procs import REALTIME_TOLERANT, ROOT, Listener, SimServer, env
 
 # as tests/pumhil/test_run_cli.py: real-time runs that are not about timing
-TOLERANT = ["--set", "loop.sample_timeout_s=0.0009", "--set", "safety.missing_samples_limit=4"]
+TOLERANT = REALTIME_TOLERANT
 
 pytestmark = [pytest.mark.timeout(120), pytest.mark.process,
               pytest.mark.usefixtures("no_leftover_processes")]
