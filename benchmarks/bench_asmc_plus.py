@@ -7,7 +7,7 @@ The tracking figures come from the offline simulation through the loop's own con
 ``pumhil.offline.compare.simulate`` with compare's lockstep bus model
 (``BusLockstep.for_stage``: pumhil/rt/step.py's ControlStep against the simulator's plant, the
 CiA 402 enable sequence, the lead-in, the supervisor, 1 mV commands, each axis' command acting
-at its bus latency). tests/pumhil/test_loop.py::test_lockstep_bus_run_gives_the_metrics_of_compare
+at its bus latency). tests/pumhil/rt/test_loop.py::test_lockstep_bus_run_gives_the_metrics_of_compare
 holds that model equal to ``pumhil run --sim --lockstep`` over the simulated bus (to 1e-9), so
 these are the lockstep-over-the-bus figures. The window is each experiment's evaluation window
 (eq (33)).
@@ -225,7 +225,7 @@ def main(argv: list[str] | None = None) -> int:
     print("ASMC+ (asmc_plus) against the paper's ASMC (asmc), the stage config as shipped. Figures from "
           "pumhil.offline.compare.simulate with its lockstep bus model (the loop's ControlStep; bus latency "
           f"x {bus_us[0]} us, y {bus_us[1]} us), which "
-          "tests/pumhil/test_loop.py::test_lockstep_bus_run_gives_the_metrics_of_compare holds equal to "
+          "tests/pumhil/rt/test_loop.py::test_lockstep_bus_run_gives_the_metrics_of_compare holds equal to "
           "`pumhil run --sim --lockstep` over the simulated bus: these are the lockstep-over-the-bus figures.")
     factors = []
     for ax in ("x", "y"):

@@ -1,6 +1,6 @@
 """Regenerate the fault table of docs/reliability.md from measured figures.
 
-Runs tests/pumhil/test_reliability.py (every row is a test across real processes) with
+Runs tests/pumhil/ops/run/test_reliability.py (every row is a test across real processes) with
 ``PUMHIL_RELIABILITY_JSON`` set, so each test writes what it measured (detection time, exit
 code, how the drives were seen to stop), then renders the table between the markers of
 docs/reliability.md. Nothing in the table is typed by hand.
@@ -36,7 +36,7 @@ def run_tests(json_path: Path) -> int:
     env = dict(os.environ)
     env["PUMHIL_RELIABILITY_JSON"] = str(json_path)
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
-    cmd = [sys.executable, "-m", "pytest", "tests/pumhil/test_reliability.py", "-q",
+    cmd = [sys.executable, "-m", "pytest", "tests/pumhil/ops/run/test_reliability.py", "-q",
            "-p", "no:cacheprovider", "-k", "not every_row"]
     print("+", " ".join(cmd), flush=True)
     return subprocess.call(cmd, cwd=ROOT, env=env)

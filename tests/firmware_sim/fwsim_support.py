@@ -336,7 +336,7 @@ class BusView:
 SIM_CLOCKS = (("firmware_sim.reactor", "_now"), ("firmware_sim.hub", "_now"),
               ("firmware_sim.stage", "_perf"), ("firmware_sim.faults", "_perf"),
               ("firmware_sim.socketcand", "_now"), ("firmware_sim.unixcan", "_now"),
-              ("firmware_sim.kernel", "_now"))
+              ("firmware_sim.streamserver", "_now"), ("firmware_sim.kernel", "_now"))
 #: A loop pass that waits for nothing (a busy-poll, a timer already due) takes this much
 #: virtual time, so a spinning loop moves on.
 PASS_S = 1e-6

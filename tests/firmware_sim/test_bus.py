@@ -616,9 +616,9 @@ def test_a_listener_that_reads_late_is_kept_and_gets_every_frame(vclock):
 
 @pytest.mark.timeout(30)
 def test_a_listener_over_its_limit_is_dropped_with_a_log_line(monkeypatch, caplog):
-    from firmware_sim import socketcand
+    from firmware_sim import streamserver
 
-    monkeypatch.setattr(socketcand, "MAX_LISTENER_BACKLOG_BYTES", 1 << 20)
+    monkeypatch.setattr(streamserver, "MAX_LISTENER_BACKLOG_BYTES", 1 << 20)
     reactor = Reactor()
     hub, server = _served_hub(reactor)
     node = hub.attach("node", lambda f: None)

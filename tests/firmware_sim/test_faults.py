@@ -3,7 +3,7 @@ stage.
 
 The stage runs on the lockstep clock with an in-process "host" attached to the hub, so
 every fault lands on an exact SYNC; the process-level behaviour (pumhil's reaction) is
-tested in tests/pumhil/test_reliability.py.
+tested in tests/pumhil/ops/run/test_reliability.py.
 """
 
 from __future__ import annotations

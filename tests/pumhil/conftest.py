@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Iterator
 
 import pytest
-from procs import no_leftovers
+from procs import no_leftovers, small_tmpfs
 
 
 @pytest.fixture
@@ -14,3 +14,10 @@ def no_leftover_processes() -> Iterator[None]:
     (and kills exactly those): :func:`procs.no_leftovers`."""
     with no_leftovers():
         yield
+
+
+@pytest.fixture
+def small_disk(tmp_path) -> Iterator[object]:
+    """A folder on a 200 kB tmpfs (:func:`procs.small_tmpfs`)."""
+    with small_tmpfs(tmp_path, "200k") as d:
+        yield d

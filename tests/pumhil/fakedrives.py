@@ -4,7 +4,7 @@ of docs/protocol.md, minimal, answered synchronously inside ``send`` - no thread
 NMT start; the CiA 402 steps on each RPDO; on every SYNC a TPDO per drive (position 0, sample
 clock + 1000 us); heartbeats every 100 ms of wall time. Knobs (per channel, :func:`configure`)
 make them misbehave at a given SYNC count, and every RPDO is logged with the SYNC count it
-followed. Used by tests/pumhil/test_loop.py to check the loop's policies frame by frame.
+followed. Used by tests/pumhil/rt/test_loop.py to check the loop's policies frame by frame.
 """
 
 from __future__ import annotations

@@ -23,6 +23,8 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -257,3 +259,19 @@ def retry_if_the_machine_stalls(attempts: int = 5):
                     print(f"retry {i + 1}: the machine stalled before the test began: {exc}")
         return wrapper
     return deco
+
+
+@contextlib.contextmanager
+def small_tmpfs(folder: Path, size: str) -> Iterator[Path]:
+    """``folder``/small, a tmpfs of ``size`` (mount's spelling, "64k"): a disk that fills up.
+    Skips the test where mounting is not permitted."""
+    d = folder / "small"
+    d.mkdir()
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(d)],
+                       capture_output=True, text=True)
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {r.stderr.strip()}")
+    try:
+        yield d
+    finally:
+        subprocess.run(["umount", "-l", str(d)], check=False)

@@ -33,7 +33,8 @@ def test_every_row_around_the_loop_names_a_test_that_exists():
     assert len(rows) >= 15
     for row in rows:
         for ref in re.findall(r"`(test_\w+\.py)(?:::(\w+))?`", row):
-            path = root / "tests/pumhil" / ref[0]
-            assert path.exists(), ref
+            found = sorted((root / "tests/pumhil").rglob(ref[0]))
+            assert len(found) == 1, ref
+            path = found[0]
             if ref[1]:
                 assert re.search(rf"^def {ref[1]}\(", path.read_text(), re.M), ref

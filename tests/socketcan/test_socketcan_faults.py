@@ -225,7 +225,7 @@ def test_enobufs_for_good_is_a_lost_bus(tmp_path):
     assert code == 4, err
     assert m["stop"]["reason"] in ("bus_lost", "missing_samples"), m["stop_reason"]
     # safety.missing_samples_limit (3) refused frames are dropped and counted; the next is a
-    # lost bus, unless 3 cycles without SYNC came first (tests/pumhil/test_reliability.py)
+    # lost bus, unless 3 cycles without SYNC came first (tests/pumhil/ops/run/test_reliability.py)
     assert m["bus"]["frames_dropped"] == 3, m["bus"]
     assert "No buffer space available" in m["bus"]["last_error"], m["bus"]
     stopped_in_records(run.out, trip_recorded=m["stop"]["reason"] != "bus_lost")

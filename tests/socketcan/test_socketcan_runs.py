@@ -14,7 +14,7 @@ pytestmark = [pytest.mark.socketcan, pytest.mark.timeout(400),
               pytest.mark.usefixtures("no_leftover_processes")]
 
 TRACKING = (("x", "rms_um"), ("x", "max_um"), ("y", "rms_um"), ("y", "max_um"), ("ae_um",))
-#: records.csv columns of the wall clock (as tests/pumhil/test_lockstep_determinism.py)
+#: records.csv columns of the wall clock (as tests/pumhil/ops/run/test_lockstep_determinism.py)
 WALL_COLUMNS = {"t_deadline_ns", "t_sync_ns", "t_tpdo_x_ns", "t_tpdo_y_ns", "t_ctrl_ns",
                 "t_rpdo_ns", "lateness_us", "host_us", "overrun"}
 

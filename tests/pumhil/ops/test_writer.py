@@ -4,10 +4,10 @@ and an orphaned writer that still finishes the records. A real process over a re
 from __future__ import annotations
 
 import math
-import subprocess
 
 import numpy as np
 import pytest
+from procs import small_tmpfs
 
 from pumhil.ops.recorder import load_records
 from pumhil.ops.writer import RecordWriter, WriterFailed
@@ -53,25 +53,19 @@ def test_every_row_reaches_the_csv_with_its_exact_floats(tmp_path):
 
 
 def test_a_full_disk_is_an_error_that_names_the_file(tmp_path):
-    d = tmp_path / "small"
-    d.mkdir()
-    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(d)],
-                       capture_output=True, text=True)
-    if r.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here: {r.stderr.strip()}")
     cols = record_columns(())
-    ring = ShmRing.create(len(cols), 4096, "test")
-    try:
-        w = RecordWriter(d / "records.csv", cols, ring, 0.1, 0.0, None).start()
-        w.wait_ready()
-        for row in _rows(cols, 2000):  # ~1.4 MB of text into 64 kB
-            ring.push(tuple(row))
-        with pytest.raises(WriterFailed, match=r"records\.csv: No space left on device"):
-            w.close()
-        assert w.check() is not None and 0 <= w.written < 2000
-    finally:
-        ring.close()
-        subprocess.run(["umount", "-l", str(d)], check=False)
+    with small_tmpfs(tmp_path, "64k") as d:
+        ring = ShmRing.create(len(cols), 4096, "test")
+        try:
+            w = RecordWriter(d / "records.csv", cols, ring, 0.1, 0.0, None).start()
+            w.wait_ready()
+            for row in _rows(cols, 2000):  # ~1.4 MB of text into 64 kB
+                ring.push(tuple(row))
+            with pytest.raises(WriterFailed, match=r"records\.csv: No space left on device"):
+                w.close()
+            assert w.check() is not None and 0 <= w.written < 2000
+        finally:
+            ring.close()
 
 
 def test_a_folder_that_cannot_be_written_fails_before_the_first_row(tmp_path):

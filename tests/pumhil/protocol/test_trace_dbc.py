@@ -16,7 +16,7 @@ import pytest
 
 from pumhil.protocol import codec
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]
 
 
 @pytest.fixture(scope="module")

@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 from procs import REALTIME_TOLERANT, ROOT, Listener, SimServer, env
 
-# as tests/pumhil/test_run_cli.py: real-time runs that are not about timing
+# as tests/pumhil/ops/run/test_run_cli.py: real-time runs that are not about timing
 TOLERANT = REALTIME_TOLERANT
 
 pytestmark = [pytest.mark.timeout(120), pytest.mark.process,
@@ -302,21 +302,9 @@ def test_dev_full_as_stdout_stops_before_anything_moves(tmp_path):
     assert "Traceback" not in err and "No space left" in err
 
 
-@pytest.fixture
-def small_tmpfs(tmp_path):
-    d = tmp_path / "small"
-    d.mkdir()
-    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=200k", "tmpfs", str(d)],
-                       capture_output=True, text=True)
-    if r.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here: {r.stderr.strip()}")
-    yield d
-    subprocess.run(["umount", "-l", str(d)], check=False)
-
-
-def test_a_full_disk_is_a_safe_stop_with_one_clear_line(small_tmpfs):
+def test_a_full_disk_is_a_safe_stop_with_one_clear_line(small_disk):
     """In lockstep: what is tested is the writer's failure, not this machine's real time."""
-    run = Proc(small_tmpfs / "run", *LONG)
+    run = Proc(small_disk / "run", *LONG)
     run.read_until("loop pid")
     code, err = run.wait()
     assert code == 5, err

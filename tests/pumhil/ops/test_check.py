@@ -16,7 +16,7 @@ pytestmark = [pytest.mark.timeout(60), pytest.mark.usefixtures("no_leftover_proc
 # These depend on the machine (kernel modules, privileges, cores), not on pumhil or the bus.
 MACHINE = {"kernel CAN", "vcan", "SCHED_FIFO", "memory lock", "CPUs", "kernel", "real time"}
 #: measured on the wall clock, so on this shared machine too (the decision is tested in
-#: tests/pumhil/test_probe.py on given timestamps)
+#: tests/pumhil/ops/test_probe.py on given timestamps)
 WALL_CLOCK = {"heartbeat period node 1 (axis x)", "heartbeat period node 2 (axis y)"}
 # The classic-CAN latency is beyond the paper's gains on the nominal model (pumhil budget):
 # with delay compensation at the latency the check calls it compensated.
