@@ -61,7 +61,7 @@ class SimRun:
 @dataclass(frozen=True)
 class BusLockstep:
     """Model a ``pumhil run --sim --lockstep`` cycle for cycle, to show that the bus path
-    changes nothing but the transport (tests/pumhil/test_loop.py, benchmarks/
+    changes nothing but the transport (tests/pumhil/rt/test_loop.py, benchmarks/
     bench_lockstep_vs_compare.py). With it, :func:`simulate` runs the loop's own control step
     (pumhil/rt/step.py: the CiA 402 enable sequence against the drives' state machine, the
     lead-in, the supervisor, 1 mV commands) against the plant, and
