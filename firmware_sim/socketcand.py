@@ -24,13 +24,14 @@ equality, so those three go out alone, and frames for a client are held for
 one client are batched per loop pass into one TCP write (both TPDOs of a SYNC arrive in
 one segment). A client that has never sent a frame only listens (a trace logger,
 candump): its frames are formatted and written in batches at most
-:data:`LISTENER_BATCH_S` apart, after the pass's other work, each line with its own bus
-timestamp - so a trace costs the 1 kHz cycle nothing but a write every 5 ms. The server
-never waits for a client: what its socket does not take is kept in memory, up to
-:data:`MAX_BACKLOG_BYTES` for a client that sends and :data:`MAX_LISTENER_BACKLOG_BYTES`
-for a listener (a trace that reads slower than a lockstep bus runs catches up at the
-end); beyond that the client is dropped with a log line. ``< echo >`` is answered after
-every frame queued for the client: a trace reads up to the echo to know it has all
+:data:`~.streamserver.LISTENER_BATCH_S` apart, after the pass's other work, each line
+with its own bus timestamp - so a trace costs the 1 kHz cycle nothing but a write every
+5 ms. The server never waits for a client: what its socket does not take is kept in
+memory, up to :data:`~.streamserver.MAX_BACKLOG_BYTES` for a client that sends and
+:data:`~.streamserver.MAX_LISTENER_BACKLOG_BYTES` for a listener (a trace that reads
+slower than a lockstep bus runs catches up at the end); beyond that the client is
+dropped with a log line. ``< echo >`` is answered after every frame queued for the
+client: a trace reads up to the echo to know it has all
 (pumhil.ops.recorder.TraceLogger). At exit the backlogs go out (for up to
 :data:`~.hub.EXIT_DRAIN_S`), then each connection is closed gracefully: the client reads
 to the end, then EOF.
@@ -38,21 +39,28 @@ to the end, then EOF.
 Non-blocking sockets on the simulator's :class:`~.reactor.Reactor`, TCP_NODELAY. At most
 ``max_clients`` TCP clients (64): one more gets a socketcand error line instead of
 ``< hi >`` and is closed. A client that disconnects is dropped, a malformed line is
-counted and ignored, and the others keep running.
+counted and ignored, and the others keep running. The client machinery it shares with
+the unixcan server (accepting, refusing, backlogs, batches, dropping) is
+:mod:`.streamserver`'s.
 """
 
 from __future__ import annotations
 
 import errno
 import logging
-import selectors
 import socket
 import time
-from collections import deque
 from typing import Any
 
 from .hub import EXIT_DRAIN_S, BusError, Frame, Hub
-from .reactor import Timer
+from .streamserver import ACCEPT_PAUSE_S as ACCEPT_PAUSE_S
+from .streamserver import DEFAULT_MAX_CLIENTS as DEFAULT_MAX_CLIENTS
+from .streamserver import LISTENER_BATCH_S as LISTENER_BATCH_S
+from .streamserver import MAX_BACKLOG_BYTES as MAX_BACKLOG_BYTES
+from .streamserver import MAX_CLIENT_LOG as MAX_CLIENT_LOG
+from .streamserver import MAX_LISTENER_BACKLOG_BYTES as MAX_LISTENER_BACKLOG_BYTES
+from .streamserver import MAX_REFUSALS_LOGGED as MAX_REFUSALS_LOGGED
+from .streamserver import StreamClient, StreamServer
 
 __all__ = ["DEFAULT_PORT", "Client", "PortInUseError", "SocketcandServer"]
 
@@ -61,28 +69,6 @@ log = logging.getLogger("firmware_sim.socketcand")
 DEFAULT_PORT = 29536
 #: How long frames for a client are held after its rawmode ``< ok >`` (see module doc).
 RAWMODE_GRACE_S = 0.02
-#: A client that has never sent a frame only listens (a trace, candump): its frames go
-#: out in batches at most this far apart, so a listener costs one write per batch
-#: instead of one per loop pass - a syscall on the simulator's critical path, and a
-#: wake-up of the listening process competing for the CPU with the loop. Frame lines
-#: carry their own timestamps.
-LISTENER_BATCH_S = 0.005
-#: A client that sends frames (the host) and leaves more than this unread is too slow
-#: for the bus: it is dropped.
-MAX_BACKLOG_BYTES = 4 << 20
-#: A listener may fall much further behind: a trace logger reads slower than a lockstep
-#: bus runs, and catches up when the run ends. Its backlog is kept in memory up to this,
-#: never waited for; beyond it the listener is dropped, with a log line.
-MAX_LISTENER_BACKLOG_BYTES = 64 << 20
-#: TCP clients served at once unless the server is told otherwise (``bus.max_clients``).
-DEFAULT_MAX_CLIENTS = 64
-#: Refused clients logged one by one; later ones are only counted (a connection flood
-#: must not flood the log too).
-MAX_REFUSALS_LOGGED = 10
-#: How long accepting pauses when the process is out of file descriptors.
-ACCEPT_PAUSE_S = 0.1
-#: Clients whose end is kept for :meth:`SocketcandServer.stats`.
-MAX_CLIENT_LOG = 100
 #: A line longer than this without ``>`` is garbage.
 MAX_LINE = 512
 
@@ -94,33 +80,21 @@ class PortInUseError(BusError):
     pass
 
 
-def _noop() -> None:
-    pass
+def _addr_name(addr: Any) -> str:
+    return f"{addr[0]}:{addr[1]}" if isinstance(addr, tuple) else str(addr)
 
 
-class Client:
+class Client(StreamClient):
     """One TCP connection: its protocol state, what it sent, what waits for it."""
 
-    __slots__ = ("sock", "addr", "state", "rbuf", "wbuf", "out", "out_bytes",
-                 "hold_until", "name", "frames_in", "frames_out", "errors",
-                 "write_registered", "lazy")
+    __slots__ = ("addr", "wbuf", "lazy")
 
     def __init__(self, sock: socket.socket, addr: Any):
-        self.sock = sock
+        super().__init__(sock, _addr_name(addr), "hello")  # hello -> open (bcm mode) -> raw
         self.addr = addr
-        self.state = "hello"  # hello -> open (bcm mode) -> raw
-        self.rbuf = b""
-        #: Frames queued since the last write (lines, or a listener's Frame objects)...
+        #: Frames queued since the last write (lines, or a listener's Frame objects),
+        #: formatted onto ``out`` when written.
         self.wbuf: list[bytes | Frame] = []
-        #: ... and formatted bytes the socket has not taken yet, oldest first.
-        self.out: deque[bytes | memoryview] = deque()
-        self.out_bytes = 0
-        self.hold_until = 0.0
-        self.name = f"{addr[0]}:{addr[1]}" if isinstance(addr, tuple) else str(addr)
-        self.frames_in = 0
-        self.frames_out = 0
-        self.errors = 0
-        self.write_registered = False
         #: wbuf holds Frame objects too (a listener's, formatted when its batch goes
         #: out)
         self.lazy = False
@@ -137,64 +111,30 @@ def _materialise(wbuf: list) -> bytes:
     return b"".join(x if x.__class__ is bytes else _format_frame(x) for x in wbuf)
 
 
-def _end_gracefully(sock: socket.socket) -> None:
-    """Read away what the peer sent and half-close: a socket closed with unread input
-    sends a reset, and the frames still in its send queue would be lost."""
-    try:
-        sock.setblocking(False)
-        for _ in range(64):
-            if not sock.recv(65536):
-                break
-    except OSError:  # nothing more to read (EAGAIN), or the peer is gone
-        pass
-    try:
-        sock.shutdown(socket.SHUT_WR)
-    except OSError:
-        pass
-
-
-
-class SocketcandServer:
+class SocketcandServer(StreamServer[Client]):
     """A :class:`~.hub.Port` of ``hub``: socketcand on ``host:port`` (``port=0``: any
     free port, see :attr:`port`).
 
     Statistics (:meth:`stats`): errors (malformed lines, protocol violations, failed
     accepts), the clients served, dropped and refused, and how each one ended."""
 
+    _log = log
+    _ACCEPT_FAILED_LOG = "firmware_sim: accept failed: %s"
+    _REFUSED_LOG = ("firmware_sim: client %s refused: this bus serves at most %d "
+                    "clients (bus.max_clients)%s")
+    _HOLD_SENDERS = True
+
     def __init__(self, hub: Hub, *, host: str = "127.0.0.1", port: int = DEFAULT_PORT,
                  rawmode_grace_s: float = RAWMODE_GRACE_S,
                  max_clients: int = DEFAULT_MAX_CLIENTS):
-        self.hub = hub
-        self.reactor = hub.reactor
+        super().__init__(hub, max_clients)
         self.host = host
         self.rawmode_grace_s = rawmode_grace_s
-        self._clients: dict[int, Client] = {}
-        self._raw: list[Client] = []
-        self._dirty: set[Client] = set()
-        self.n_errors = 0
-        self.n_malformed = 0
-        self.n_clients_total = 0
-        self.n_clients_dropped = 0
-        #: TCP clients served at once; one more is refused (socketcand error line, log
-        #: line).
-        self.max_clients = max_clients
-        self.n_clients_refused = 0
-        #: How each TCP client ended (the first MAX_CLIENT_LOG): frames in and out, why.
-        self.client_log: list[dict[str, Any]] = []
-        self._listener: socket.socket | None = None
-        self._accept_paused = False
         self.port: int | None = None
-        self._hold_timer: Timer | None = None
-        # Until then a stage flushes the listeners itself (flush_listeners).
-        self._managed_until = 0.0
-        self._managed_timer: Timer | None = None
-        self._listen(host, port)
-        hub.add_port(self)
-        # After the hub's flush (registered when the hub was made): senders first.
-        self.reactor.after_events(self._flush_listeners_hook)
+        self._serve(self._listen(host, port))
 
     # ------------------------------------------------------------------ server socket
-    def _listen(self, host: str, port: int) -> None:
+    def _listen(self, host: str, port: int) -> socket.socket:
         family = socket.AF_INET6 if ":" in host else socket.AF_INET
         s = socket.socket(family, socket.SOCK_STREAM)
         try:
@@ -210,88 +150,24 @@ class SocketcandServer:
                     f"free port") from None
             raise BusError(
                 f"cannot listen on {host}:{port}: {exc.strerror or exc}") from None
-        s.setblocking(False)
-        self._listener = s
         self.port = s.getsockname()[1]
-        self.reactor.sel.register(s, selectors.EVENT_READ, self._on_accept)
+        return s
 
-    def _on_accept(self, mask: int) -> None:
-        assert self._listener is not None
-        while True:
-            try:
-                sock, addr = self._listener.accept()
-            except (BlockingIOError, InterruptedError):
-                return
-            except OSError as exc:
-                self.n_errors += 1
-                log.warning("firmware_sim: accept failed: %s", exc)
-                if exc.errno in (errno.EMFILE, errno.ENFILE):
-                    # else the pending connection spins the loop
-                    self._pause_accepting()
-                return
-            if len(self._clients) >= self.max_clients:
-                self._refuse(sock, addr)
-                continue
-            sock.setblocking(False)
-            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            c = Client(sock, addr)
-            self._clients[sock.fileno()] = c
-            self.n_clients_total += 1
-            self.reactor.sel.register(sock, selectors.EVENT_READ,
-                                      lambda m, c=c: self._on_client(c, m))
-            self._send_now(c, b"< hi >")
+    def _peer_name(self, sock: socket.socket, addr: Any) -> str:
+        return _addr_name(addr)
 
-    def _refuse(self, sock: socket.socket, addr: Any) -> None:
-        """One client too many: a socketcand error line instead of ``< hi >``, then
-        close."""
-        self.n_clients_refused += 1
-        name = f"{addr[0]}:{addr[1]}" if isinstance(addr, tuple) else str(addr)
-        if self.n_clients_refused <= MAX_REFUSALS_LOGGED:
-            more = ("; further refusals are only counted"
-                    if self.n_clients_refused == MAX_REFUSALS_LOGGED else "")
-            log.warning("firmware_sim: client %s refused: this bus serves at most %d "
-                        "clients (bus.max_clients)%s", name, self.max_clients, more)
-        try:
-            sock.setblocking(False)
-            sock.send(b"< error too many clients: this bus serves at most %d >"
-                      % self.max_clients)
-        except OSError:
-            pass
-        sock.close()
+    def _new_client(self, sock: socket.socket, addr: Any) -> Client:
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        return Client(sock, addr)
 
-    def _pause_accepting(self) -> None:
-        """Out of file descriptors: stop accepting for a while (the backlog waits)."""
-        if self._accept_paused or self._listener is None:
-            return
-        self._accept_paused = True
-        self.reactor.sel.unregister(self._listener)
-        self.reactor.call_later(ACCEPT_PAUSE_S, self._resume_accepting)
+    def _greet(self, c: Client) -> None:
+        self._send_now(c, b"< hi >")
 
-    def _resume_accepting(self) -> None:
-        self._accept_paused = False
-        if self._listener is not None:
-            self.reactor.sel.register(self._listener, selectors.EVENT_READ,
-                                      self._on_accept)
+    def _refusal(self) -> bytes:
+        """A socketcand error line instead of ``< hi >``."""
+        return b"< error too many clients: this bus serves at most %d >" % self.max_clients
 
     # ---------------------------------------------------- protocol: what a client sends
-    def _on_client(self, c: Client, mask: int) -> None:
-        if mask & selectors.EVENT_WRITE:
-            self._write(c)
-            if c.sock.fileno() < 0:
-                return
-        if mask & selectors.EVENT_READ:
-            try:
-                data = c.sock.recv(65536)
-            except (BlockingIOError, InterruptedError):
-                return
-            except OSError:
-                self._drop(c, "connection reset")
-                return
-            if not data:
-                self._drop(c, None)
-                return
-            self._parse(c, c.rbuf + data if c.rbuf else data)
-
     def _parse(self, c: Client, buf: bytes) -> None:
         pos = 0
         n = len(buf)
@@ -356,11 +232,11 @@ class SocketcandServer:
                 self._send_now(c, b"< ok >")
                 c.state = "raw"
                 c.hold_until = _now() + self.rawmode_grace_s
-                self._raw.append(c)
+                self._members.append(c)
                 self._arm_hold_timer(c.hold_until)
         elif cmd == b"bcmmode":
             if c.state == "raw":
-                self._raw.remove(c)
+                self._members.remove(c)
                 c.state = "open"
             self._send_now(c, b"< ok >")
         elif cmd == b"echo":
@@ -428,31 +304,8 @@ class SocketcandServer:
             c.out_bytes += len(data) - n
             self._want_write(c, True)
 
-    def _try_send(self, c: Client, data: bytes | memoryview) -> int | None:
-        """The bytes the socket took (0: its buffer is full); None: the client was
-        dropped."""
-        try:
-            return c.sock.send(data)
-        except (BlockingIOError, InterruptedError):
-            return 0
-        except OSError:
-            self._drop(c, "send failed")
-            return None
-
-    def _want_write(self, c: Client, on: bool) -> None:
-        if on == c.write_registered:
-            return
-        c.write_registered = on
-        ev = selectors.EVENT_READ | (selectors.EVENT_WRITE if on else 0)
-        try:
-            self.reactor.sel.modify(c.sock, ev, lambda m, c=c: self._on_client(c, m))
-        except (KeyError, ValueError, OSError):
-            pass
-
     def _write(self, c: Client) -> None:
-        """Format what was queued, then hand the socket as much of the backlog as it
-        takes; the rest waits (for the socket to be writable), up to the client's
-        limit."""
+        """Format what was queued onto the backlog and hand the socket what it takes."""
         if c.wbuf:
             if c.lazy:
                 data = _materialise(c.wbuf)
@@ -463,85 +316,19 @@ class SocketcandServer:
             c.lazy = False
             c.out.append(data)
             c.out_bytes += len(data)
-        out = c.out
-        while out:
-            chunk = out[0]
-            n = self._try_send(c, chunk)
-            if n is None:
-                return
-            c.out_bytes -= n
-            if n < len(chunk):  # the socket is full: the rest stays, without a copy
-                out[0] = memoryview(chunk)[n:]
-                break
-            out.popleft()
-        if not out:
-            self._want_write(c, False)
-        elif not self._over_limit(c):
-            self._want_write(c, True)
+        self._send_out(c)
 
-    def _over_limit(self, c: Client) -> bool:
-        """Drop ``c`` (and say so) if its backlog is over its limit."""
-        limit = MAX_BACKLOG_BYTES if c.frames_in else MAX_LISTENER_BACKLOG_BYTES
-        if c.out_bytes <= limit:
-            return False
-        who = "a client that sends" if c.frames_in else "a listener"
-        self._drop(c, f"too slow: {c.out_bytes >> 20} MiB of frames not read ({who}; "
-                      f"the limit is {limit >> 20} MiB)", warn=True)
-        return True
-
-    def _drop(self, c: Client, why: str | None, warn: bool = False) -> None:
-        """Close ``c``; ``why`` (None: it left) is counted and logged, on stderr if
-        ``warn``."""
-        if c.state == "closed":
-            return
-        if why is not None:
-            self.n_clients_dropped += 1
-            (log.warning if warn else log.info)("firmware_sim: client %s dropped: %s",
-                                                c.name, why)
-        self._note_closed(c, why)
-        c.state = "closed"
-        fd = c.sock.fileno()
-        if fd >= 0:
-            try:
-                self.reactor.sel.unregister(c.sock)
-            except (KeyError, ValueError):
-                pass
-            self._clients.pop(fd, None)
-        try:
-            c.sock.close()
-        except OSError:
-            pass
-        if c in self._raw:
-            self._raw.remove(c)
-        self._dirty.discard(c)
-
-    def _note_closed(self, c: Client, why: str | None) -> None:
-        if len(self.client_log) < MAX_CLIENT_LOG:
-            self.client_log.append({"client": c.name, "frames_in": c.frames_in,
-                                    "frames_out": c.frames_out, "end": why or "closed"})
-
-    def _arm_hold_timer(self, t: float) -> None:
-        if self._hold_timer is not None and not self._hold_timer.cancelled \
-                and self._hold_timer.t <= t:
-            return
-        self._hold_timer = self.reactor.call_at(t, self._release_held)
-
-    def _release_held(self) -> None:
-        self._hold_timer = None
-        now = _now()
-        later = [c.hold_until for c in self._raw if c.hold_until > now]
-        if later:
-            self._arm_hold_timer(min(later))
-        # flush() runs at the end of this loop pass
+    def _keeps_batching(self, c: Client) -> bool:
+        return c.state == "raw"
 
     # ------------------------------------------------------------------ the Port
     def deliver(self, f: Frame, src: object) -> None:
         """Queue ``f`` for every raw-mode client but its sender (written at the
         flush)."""
-        if not self._raw:
+        if not self._members:
             return
         line = None
-        for c in self._raw:
+        for c in self._members:
             if c is src:
                 continue
             if c.frames_in:
@@ -556,47 +343,6 @@ class SocketcandServer:
             c.frames_out += 1
             self._dirty.add(c)
 
-    def flush(self) -> None:
-        """Hand queued frames to the TCP clients: one write per client (end of a loop
-        pass). Listeners (clients that never sent a frame) are left to
-        :meth:`flush_listeners`."""
-        if self._dirty:
-            now = _now()
-            dirty = self._dirty
-            self._dirty = set()
-            for c in dirty:  # a write can drop its client: iterate over the old set
-                if c.hold_until > now or not c.frames_in:
-                    self._dirty.add(c)
-                    continue
-                self._write(c)
-
-    def flush_listeners(self, managed: bool = False) -> None:
-        """The listeners' batches, one write each at most :data:`LISTENER_BATCH_S`
-        apart. The reactor's hook after :meth:`flush` calls it; a lockstep stage calls
-        it itself with ``managed`` once per cycle, when the host is busy computing, and
-        the hook then holds off while the stage keeps calling (SYNCs keep coming)."""
-        now = _now()
-        if managed:
-            self._managed_until = now + 2 * LISTENER_BATCH_S
-        if not self._dirty:
-            return
-        for c in [c for c in self._dirty if not c.frames_in and c.hold_until <= now]:
-            self._dirty.discard(c)
-            self._write(c)
-            if c.state == "raw":
-                c.hold_until = now + LISTENER_BATCH_S
-                self._arm_hold_timer(c.hold_until)
-
-    def _flush_listeners_hook(self) -> None:
-        if not self._dirty:
-            return
-        until = self._managed_until
-        if _now() >= until:
-            self.flush_listeners()
-        elif self._managed_timer is None or self._managed_timer.t < until:
-            # SYNCs may stop: a pass then, whose hook writes what the stage did not.
-            self._managed_timer = self.reactor.call_at(until, _noop)
-
     def flush_all(self, drain_s: float = EXIT_DRAIN_S) -> None:
         """At exit: every client's queued frames now, held (rawmode grace, a listener's
         batch) or not, and the backlog of a listener that reads slowly, waiting up to
@@ -605,64 +351,4 @@ class SocketcandServer:
             c.hold_until = 0.0
         self.flush()
         self.flush_listeners()
-        deadline = _now() + drain_s
-        for c in [c for c in self._clients.values() if c.out]:
-            self._drain(c, deadline)
-
-    def _drain(self, c: Client, deadline: float) -> None:
-        """Block until ``c``'s backlog is in its socket, or ``deadline`` (then say
-        so)."""
-        try:
-            while c.out:
-                left = deadline - _now()
-                if left <= 0:
-                    raise TimeoutError
-                c.sock.settimeout(left)
-                chunk = c.out.popleft()
-                c.sock.sendall(chunk)
-                c.out_bytes -= len(chunk)
-        except OSError:  # a timeout, or the client is gone
-            log.warning("firmware_sim: client %s: %d kB of frames not read before exit",
-                        c.name, (c.out_bytes + 1023) >> 10)
-        finally:
-            if c.sock.fileno() >= 0:
-                c.sock.setblocking(False)
-
-    # ------------------------------------------------------------------ fault injection
-    def disconnect_clients(self, why: str, only: Any = None) -> int:
-        """Fault injection: close every TCP client's connection (the server going away,
-        as the clients see it; the server keeps listening), or only the client ``only``.
-        Returns how many were closed."""
-        clients = [c for c in self._clients.values() if only is None or c is only]
-        for c in clients:
-            self._drop(c, why)
-        return len(clients)
-
-    # ------------------------------------------------------------------ info / teardown
-    @property
-    def clients(self) -> int:
-        return len(self._clients)
-
-    def stats(self) -> dict[str, Any]:
-        return {
-            "errors": self.n_errors,
-            "malformed": self.n_malformed,
-            "clients": len(self._clients),
-            "clients_total": self.n_clients_total,
-            "clients_dropped": self.n_clients_dropped,
-            "clients_refused": self.n_clients_refused,
-            "client_log": self.client_log,
-        }
-
-    def close(self) -> None:
-        """Close every connection gracefully (what was sent still arrives, then EOF)."""
-        for c in list(self._clients.values()):
-            _end_gracefully(c.sock)
-            self._drop(c, None)
-        if self._listener is not None:
-            try:
-                self.reactor.sel.unregister(self._listener)
-            except (KeyError, ValueError):
-                pass
-            self._listener.close()
-            self._listener = None
+        self._drain_backlogs(drain_s)
