@@ -43,7 +43,7 @@ from pumhil.protocol.codec import next_sync_counter
 from pumhil.protocol.definitions import Controlword, NmtCommand
 from pumhil.rt.drives import BusLost, BusStats, Drives, first_line, open_bus
 from pumhil.rt.osrt import set_parent_death_signal, set_timer_slack_ns, setup_realtime
-from pumhil.rt.parentlink import ParentLink, StopWatch
+from pumhil.rt.parentlink import ParentLink, StopWatch, await_go
 from pumhil.rt.records import BASE_COLUMNS
 from pumhil.rt.ring import ShmRing
 from pumhil.rt.safety import Reason, Supervisor
@@ -133,6 +133,10 @@ def run_loop(spec: LoopSpec, stop_flag: list[str | None]) -> LoopResult:
     parent_timeout_s = sc.parent_timeout_s if not spec.lockstep else max(sc.parent_timeout_s, 2.0)
     watch = StopWatch(stop_flag, spec.parent, parent_timeout_s)
     rec, snap = _attach_rings(spec, len(ctrl.telemetry_names()))
+    early = await_go(watch)  # nothing on the bus before the recording is ready
+    if early is not None:
+        sup.stop(Reason(early[0]), f"{early[1]}, before the bus was opened", _mono())
+        return _finish(res, sup)
     drives = _connect(spec, res, sup)
     if drives is None:
         return _finish(res, sup)

@@ -5,9 +5,11 @@ has installed its handlers is lost, and a parent that fails or is stopped (Ctrl-
 blocked write) sends nothing at all. So the parent also writes two words the loop reads every
 cycle: a stop request (a :class:`pumhil.rt.safety.Reason` code, latched) and its own heartbeat
 (monotonic ns). The loop stops the drives on a request, on a parent whose heartbeat is older
-than ``safety.parent_timeout_s``, and on a parent that is gone (``getppid`` changed).
+than ``safety.parent_timeout_s``, and on a parent that is gone (``getppid`` changed). A third
+word is the go: the loop process starts while the parent still readies the recording, and
+opens the bus only once the parent says go (:func:`await_go`).
 
-Aligned 8-byte stores and loads are single instructions on x86-64: no lock is needed for two
+Aligned 8-byte stores and loads are single instructions on x86-64: no lock is needed for
 words with one writer each.
 """
 
@@ -21,9 +23,9 @@ from typing import Any
 from pumhil.rt.osrt import start_without_stop_signals
 from pumhil.rt.safety import Reason
 
-__all__ = ["ParentLink", "StopWatch", "Beater", "encode_request"]
+__all__ = ["ParentLink", "StopWatch", "Beater", "await_go", "encode_request"]
 
-_STOP, _BEAT = 0, 1
+_STOP, _BEAT, _GO = 0, 1, 2
 
 
 class ParentLink:
@@ -35,7 +37,7 @@ class ParentLink:
 
     @classmethod
     def create(cls, ctx: Any) -> ParentLink:
-        words = ctx.RawArray("q", 2) if ctx is not None else RawArray("q", 2)
+        words = ctx.RawArray("q", 3) if ctx is not None else RawArray("q", 3)
         link = cls(words, os.getpid())
         link.beat()
         return link
@@ -44,12 +46,20 @@ class ParentLink:
     def beat(self) -> None:
         self._w[_BEAT] = time.monotonic_ns()
 
+    def go(self) -> None:
+        """The recording is ready: the loop may open the bus."""
+        self._w[_GO] = 1
+
     def request_stop(self, reason_code: int) -> None:
         """Latch the first request (a later one does not change the recorded reason)."""
         if self._w[_STOP] == 0:
             self._w[_STOP] = int(reason_code)
 
     # ---------------------------------------------------------------- the loop's side
+    @property
+    def go_given(self) -> bool:
+        return bool(self._w[_GO])
+
     @property
     def stop_requested(self) -> int:
         return int(self._w[_STOP])
@@ -114,6 +124,16 @@ class StopWatch:
         link = self.link
         return link is None or (link.parent_alive()
                                 and link.beat_age_ns(now_ns) <= self.timeout_ns)
+
+
+def await_go(watch: StopWatch, poll_s: float = 0.002) -> tuple[int, str] | None:
+    """In the loop process, before the bus is opened: wait for the parent's go. Returns the
+    cause if a stop (a signal, the parent's request, a parent gone or silent) came first."""
+    while True:
+        cause = watch.cause(time.monotonic_ns())
+        if cause is not None or watch.link is None or watch.link.go_given:
+            return cause
+        time.sleep(poll_s)
 
 
 def _requested(word: int) -> tuple[int, str]:

@@ -174,7 +174,9 @@ class _Run:
             raise _Abort
         assert bus_kwargs is not None
         self._start_recording(bus_kwargs)
+        # the loop's interpreter starts while the writer's does; it waits for the go
         self._start_loop(bus_kwargs)
+        self._recording_ready()
 
     def _start_simulator(self) -> dict:
         from pumhil.ops.simproc import LOCKSTEP_POLL_S, Simulator, SimulatorError
@@ -217,7 +219,7 @@ class _Run:
 
     def _start_recording(self, bus_kwargs: dict) -> None:
         from pumhil.ops.recorder import TraceLogger
-        from pumhil.ops.writer import RecordWriter, WriterFailed
+        from pumhil.ops.writer import RecordWriter
         from pumhil.rt.records import record_columns
         from pumhil.rt.ring import ShmRing
         from pumhil.rt.snapshot import FIELDS, SNAPSHOT_ROWS
@@ -237,13 +239,21 @@ class _Run:
             self.trace = TraceLogger(bus_kwargs, plan.out_dir / "trace.log")
         except Exception as exc:  # noqa: BLE001 - the trace is a diagnostic, not the run
             self.out.warn(f"warning: no trace.log ({first_line(exc)})")
+
+    def _recording_ready(self) -> None:
+        """Wait for the CSV writer, then give the loop its go; a writer that fails stops the
+        loop before it opened the bus."""
+        from pumhil.ops.writer import WriterFailed
+
         try:
-            writer.wait_ready()
+            self.recorder.wait_ready()
         except WriterFailed as exc:
             self.recorder_ok = False
             self.host_failure(str(exc))
             self.out.warn(f"error: {exc}")
             raise _Abort from None
+        assert self.link is not None
+        self.link.go()
 
     def _start_loop(self, bus_kwargs: dict) -> None:
 

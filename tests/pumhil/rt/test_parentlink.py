@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import os
 import signal
+import threading
 import time
 
-from pumhil.rt.parentlink import Beater, ParentLink, StopWatch, encode_request
+from pumhil.rt.parentlink import Beater, ParentLink, StopWatch, await_go, encode_request
 from pumhil.rt.safety import Reason
 
 
@@ -77,3 +78,39 @@ def test_the_beater_passes_a_signal_on_from_the_wakeup_fd():
         b.stop()
         os.close(r)
         os.close(w)
+
+
+def test_the_loop_waits_for_the_go_and_then_goes_on():
+    link = ParentLink.create(None)
+    watch = StopWatch([None], link, timeout_s=60.0)
+    waited = threading.Event()
+
+    def parent() -> None:
+        waited.wait(60)
+        link.go()
+
+    t = threading.Thread(target=parent)
+    t.start()
+    assert not link.go_given
+    waited.set()
+    assert await_go(watch) is None and link.go_given
+    t.join()
+
+
+def test_a_stop_before_the_go_ends_the_wait_with_its_cause():
+    link = ParentLink.create(None)
+    link.request_stop(encode_request(Reason.HOST_FAILURE))  # the CSV writer failed to start
+    code, _ = await_go(StopWatch([None], link, timeout_s=60.0))
+    assert code == Reason.HOST_FAILURE
+    assert await_go(StopWatch(["SIGINT"], ParentLink.create(None), 60.0))[0] == Reason.OPERATOR
+
+
+def test_a_stop_after_the_go_is_still_seen_before_the_bus_opens():
+    link = ParentLink.create(None)
+    link.go()
+    link.request_stop(encode_request(Reason.OPERATOR, signal.SIGINT))
+    assert await_go(StopWatch([None], link, timeout_s=60.0))[0] == Reason.OPERATOR
+
+
+def test_without_a_parent_link_nothing_is_awaited():
+    assert await_go(StopWatch([None], None, timeout_s=0.25)) is None
