@@ -18,7 +18,8 @@ others (seeded by the simulator's seed).
 ``drop``              matching frames never reach the bus: one (``count=1``, the
                       default), a burst (``count=N``), all in a window (``for=S``) or
                       each with probability ``p``
-``delay``             matching frames reach the bus ``ms=`` later (same selection)
+``delay``             matching frames reach the bus ``ms=`` later (same selection; in
+                      lockstep just before the SYNC ``ms=`` later)
 ``reorder``           a matching frame is held back until the next other frame has
                       passed (e.g. TPDO X after TPDO Y)
 ``stuck_encoder``     the axis' encoder repeats its last count (``for=S``, default: to
@@ -468,6 +469,8 @@ class FaultInjector:
         self._flood_att: Any = None
         # The frame being put back on the bus (not filtered again).
         self._skip: Any = None
+        #: Lockstep: frames a delay took, with the SYNC number they go out before.
+        self._delayed: list[tuple[int, Any, Any]] = []
 
     # ------------------------------------------------------------------ set-up
     def _ids(self, s: FaultSpec) -> frozenset[int] | None:
@@ -540,6 +543,8 @@ class FaultInjector:
         is_sync = cid == 0x080 and not f.extended and len(f.data) == 1
         if is_sync:
             self.n_sync += 1
+            if self._delayed:
+                self._release_delayed()
             if self.t0 is None:
                 self.t0 = _perf()
                 if self._floods and self._flood_att is None:
@@ -624,8 +629,14 @@ class FaultInjector:
         if s.kind == "delay":
             self.counts["delayed"] += 1
             self._event(st, "delayed", id=f"0x{cid:03X}", ms=s.ms)
-            self.hub.reactor.call_at(_perf() + s.ms * 1e-3,
-                                     lambda f=f, src=src: self._reinject(f, src))
+            if self.lockstep:
+                # on the fault clock, as every lockstep time: it reaches the bus just before
+                # the SYNC ms later, however slow the wall clock runs
+                due = self.n_sync + max(1, round(s.ms * 1e-3 / self.period_s))
+                self._delayed.append((due, f, src))
+            else:
+                self.hub.reactor.call_at(_perf() + s.ms * 1e-3,
+                                         lambda f=f, src=src: self._reinject(f, src))
             return True
         if s.kind == "reorder":
             self.counts["reordered"] += 1
@@ -663,6 +674,12 @@ class FaultInjector:
             st.burst = s.count - 1
             return True
         return False
+
+    def _release_delayed(self) -> None:
+        due = [d for d in self._delayed if d[0] <= self.n_sync]
+        self._delayed = [d for d in self._delayed if d[0] > self.n_sync]
+        for _, f, src in due:
+            self._reinject(f, src)
 
     def _reinject(self, f: Any, src: Any) -> None:
         self._skip = f

@@ -213,6 +213,23 @@ def test_drop_burst_of_tpdos_at_an_exact_sync():
         rig.close()
 
 
+def test_a_delay_in_lockstep_counts_syncs_not_the_wall_clock():
+    """An 8 ms delay of X's TPDO at the 6th SYNC: it goes out just before the SYNC 8 periods
+    later, whatever the wall clock did meanwhile (here: nothing - no reactor pass)."""
+    rig = Rig([{"kind": "delay", "frame": "tpdo", "axis": "x", "at": 0.005, "ms": 8}])
+    try:
+        rig.start_and_enable()           # SYNCs 1..3
+        cycles = [rig.cycle() for _ in range(16)]
+        x = [len(rig.tpdos(f, 1)) for f in cycles]
+        # SYNC 6 (t = 5 ms) is cycle index 2 here; its TPDO comes with SYNC 14 (index 10)
+        assert x == [1, 1, 0] + [1] * 7 + [2] + [1] * 5
+        late, own = rig.tpdos(cycles[10], 1)
+        assert late != own                 # the delayed sample, then this cycle's
+        assert rig.inj.counts["delayed"] == 1
+    finally:
+        rig.close()
+
+
 def test_reorder_puts_tpdo_x_after_tpdo_y():
     rig = Rig([{"kind": "reorder", "frame": "tpdo", "axis": "x", "at": 0.005}])
     try:

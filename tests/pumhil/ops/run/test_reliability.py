@@ -81,8 +81,7 @@ ROWS: dict[str, Row] = {
     "tpdo-delayed": Row(
         "a TPDO of X delayed past its cycle (8 ms)",
         ("--sim-fault", "delay:frame=tpdo,axis=x,at=1.0,ms=8"),
-        "counts it missing in its cycle and late when it arrives; not used", 0, None, "continue",
-        sets=("loop.lockstep_sample_timeout_s=0.005",)),
+        "counts it missing in its cycle and late when it arrives; not used", 0, None, "continue"),
     "tpdo-reordered": Row(
         "TPDO of X after TPDO of Y (every cycle for 0.5 s)",
         ("--sim-fault", "reorder:frame=tpdo,axis=x,at=0.8,for=0.5"),
@@ -386,8 +385,10 @@ def test_tpdo_lost_burst_stops_within_3_cycles(tmp_path):
 
 def test_tpdo_delayed_counts_late_and_continues(tmp_path):
     run = run_row(tmp_path, "tpdo-delayed")
-    assert run.metrics["timing"]["missing_sample_cycles"] >= 1
-    assert run.metrics["bus"]["late_tpdos"] >= 1
+    # lockstep: the simulator holds it 8 SYNCs (its fault clock), the loop waits its whole
+    # lockstep window for it once: exactly one cycle without it, one late TPDO
+    assert run.metrics["timing"]["missing_sample_cycles"] == 1
+    assert run.metrics["bus"]["late_tpdos"] == 1
     # the late sample was never used: the samples the controller saw only move forward
     ok = run.col("missing") == 0
     st = run.col("sample_time_x_us")[ok].astype(int)
