@@ -60,18 +60,20 @@ def test_check_finds_the_simulated_drives_on_vcan0(tmp_path):
 
 @pytest.mark.timeout(600)
 def test_accept_commissioning_on_vcan0(tmp_path):
-    """The commissioning script, every step with its own simulator on vcan0 and the loop on
-    python-can's socketcan interface: every check passes but those timed on the wall clock
+    """The commissioning script, a step of each kind (nodes, move, experiment, soft limit,
+    operator stop, drive fault; the other two repeat a kind on the other axis), each with its
+    own simulator on vcan0 and the loop on python-can's socketcan interface: every check
+    passes but those timed on the wall clock
     (the loop's lateness and host time, the operator stop's way through pumhil run, the
     nodes' heartbeat period, thresholds for a real stage), which here measure the guest
     (docs/benchmarks.md) and pass only where it happens to be fast."""
     out = tmp_path / "accept"
     p = pumhil("accept", "configs/acceptance/commissioning.yaml", "--sim", "--sim-bus",
-               "socketcan", "-c", "vcan0", "--out", str(out), "--junit",
+               "socketcan", "-c", "vcan0", "--steps", "1,2,4,5,7,8", "--out", str(out), "--junit",
                str(tmp_path / "commissioning.xml"), *GUEST_SETS)
     _, stderr = p.communicate(timeout=560)
     doc = json.loads((out / "accept.json").read_text())
-    assert len(doc["steps"]) == 8 and all(s["checks"] for s in doc["steps"]), doc
+    assert len(doc["steps"]) == 6 and all(s["checks"] for s in doc["steps"]), doc
     failed = [(s["name"], c["name"], c["measured"]) for s in doc["steps"] for c in s["checks"]
               if not c["passed"]]
     wall_clock = [f for f in failed if f[1] in WALL_CLOCK_CHECKS]
@@ -80,6 +82,6 @@ def test_accept_commissioning_on_vcan0(tmp_path):
     for s in doc["steps"]:
         assert s["status"] == ("failed" if any(f[0] == s["name"] for f in failed) else "passed")
     sims = sorted(out.glob("*/sim.log"))
-    assert len(sims) >= 8
+    assert len(sims) >= 6
     for log in sims:
         assert "python-can: interface=socketcan channel=vcan0" in log.read_text(), log

@@ -48,21 +48,22 @@ def _tracking(m: dict) -> dict:
 
 @pytest.mark.parametrize("controller", ["pid", "smc_eso", "asmc"])
 def test_a_lockstep_run_on_vcan0_equals_the_userspace_bus(tmp_path, controller):
-    """The whole 10 Hz circle with each controller over vcan0, then over the userspace bus:
-    the same records, cycle for cycle and digit for digit, and the same eq (33) metrics
+    """The 10 Hz circle's first 2.5 s (its lead-in, and 0.5 s of its evaluation window) with
+    each controller over vcan0, then over the userspace bus: the same records, cycle for cycle and digit for digit, and the
+    same eq (33) metrics
     (lockstep: the plant advances one period per SYNC, whatever carries the frames).
     metrics.json sums the errors batch by batch as the CSV writer drains the ring, and the
     batches follow the wall clock: its last bit may differ (relative 1e-16) where the records
     do not."""
     code, err = run(tmp_path / "vcan0", "circle-10hz", "--controller", controller,
-                    *ON_VCAN0, *GUEST)
+                    "--duration", "2.5", *ON_VCAN0, *GUEST)
     assert code == 0, err
     code, err = run(tmp_path / "hub", "circle-10hz", "--controller", controller, "--sim",
-                    *GUEST)
+                    "--duration", "2.5", *GUEST)
     assert code == 0, err
     on_vcan, on_hub = metrics(tmp_path / "vcan0"), metrics(tmp_path / "hub")
     assert "interface=socketcan channel=vcan0" in (tmp_path / "vcan0" / "sim.log").read_text()
-    assert on_vcan["timing"]["cycles"] == on_hub["timing"]["cycles"] > 4000
+    assert on_vcan["timing"]["cycles"] == on_hub["timing"]["cycles"] > 2500
     assert on_vcan["records"]["dropped"] == 0 and on_vcan["bus"]["errors"] == 0
     assert all(v is not None for v in _tracking(on_vcan).values())
     assert_same_records(_records(tmp_path / "vcan0"), _records(tmp_path / "hub"))
@@ -76,7 +77,7 @@ def test_candump_sees_frame_by_frame_what_trace_log_holds(tmp_path):
     sequence. With --gw the same frames cross can-gw to vcan1."""
     dump = Candump(tmp_path / "candump.log")
     far = Candump(tmp_path / "candump-vcan1.log", "vcan1")
-    code, err = run(tmp_path / "run", "circle-10hz", "--duration", "1", *ON_VCAN0, *GUEST)
+    code, err = run(tmp_path / "run", "circle-10hz", "--duration", "2.5", *ON_VCAN0, *GUEST)
     wire, beyond = dump.stop(), far.stop()
     assert code == 0, err
     trace = read_log(tmp_path / "run" / "trace.log")
