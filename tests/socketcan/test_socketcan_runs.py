@@ -49,8 +49,8 @@ def _tracking(m: dict) -> dict:
 @pytest.mark.parametrize("controller", ["pid", "smc_eso", "asmc"])
 def test_a_lockstep_run_on_vcan0_equals_the_userspace_bus(tmp_path, controller):
     """The 10 Hz circle's first 2.5 s (its lead-in, and 0.5 s of its evaluation window) with
-    each controller over vcan0, then over the userspace bus: the same records, cycle for cycle and digit for digit, and the
-    same eq (33) metrics
+    each controller over vcan0, then over the userspace bus: the same records, cycle for cycle
+    and digit for digit, and the same eq (33) metrics
     (lockstep: the plant advances one period per SYNC, whatever carries the frames).
     metrics.json sums the errors batch by batch as the CSV writer drains the ring, and the
     batches follow the wall clock: its last bit may differ (relative 1e-16) where the records
