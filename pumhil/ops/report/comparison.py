@@ -9,6 +9,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
+
 from pumhil.controllers import registry
 from pumhil.ops.report.figures import (
     FIGURE_TITLES,
@@ -26,7 +28,7 @@ if TYPE_CHECKING:
     from pumhil.config import Experiment
     from pumhil.offline.compare import Progress, SimRun
 
-__all__ = ["compare_figures", "compare_summary_md"]
+__all__ = ["compare_figures", "compare_summary_md", "experiment_figures"]
 
 #: One simulation to re-run: (experiment file, controller, stage file, --set overrides, latency s).
 Job = tuple[str, str, str | None, list[str] | None, float | None]
@@ -63,20 +65,60 @@ def _plain_traj(exp: Experiment) -> dict[str, Any]:
     return {"frequency_hz": getattr(s, "frequency_hz", None), "kind": type(s).__name__}
 
 
-def _experiment_figures(series: list[Series], exp: Experiment, note: str, out: Path) -> dict[str, Path]:
-    """One experiment's figures, every controller overlaid; ``{kind: path}``."""
+def _subjects(series: list[Series], exp: Experiment) -> tuple[list[Series], tuple[Series, Series] | None]:
+    """The series an experiment's figures show, and the pair whose difference they show.
+
+    An experiment with variants is about a variant against what it varies (coupling: ASMC with
+    and without coupling adaptation, 2 % apart): drawn beside PID's 30 times larger error, or
+    SMC-ESO's, that difference is invisible. The others stay in summary.md's table."""
+    if not exp.variants:
+        return series, None
+    base = {v: registry.info(v).variant_of for v in exp.variants}
+    keys = set(base) | {b for b in base.values() if b}
+    shown = [s for s in series if s.key in keys]
+    if not shown:
+        return series, None
+    by = {s.key: s for s in shown}
+    pairs = [(by[b], by[v]) for v, b in base.items() if b in by and v in by]
+    return shown, (pairs[0] if len(pairs) == 1 else None)
+
+
+def _disturbance(exp: Experiment, series: list[Series]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """The experiment's input disturbance per axis, ``{axis: (t_s, volts)}``, over the run."""
+    t = max((s.t_s for s in series), key=len)
+    out = {}
+    for axis in "xy":
+        d = getattr(exp.disturbance, axis)
+        if d is not None:
+            out[axis] = (t, np.array([d.at(float(ti)) for ti in t]))
+    return out
+
+
+def experiment_figures(series: list[Series], exp: Experiment, note: str) -> dict[str, Any]:
+    """One experiment's figures, ``{kind: Figure}``: the controllers it is about overlaid
+    (:func:`_subjects`), its input disturbance under the errors."""
     name = exp.name
     window = (exp.evaluation.start_s, exp.evaluation.end_s)
-    f: dict[str, Path] = {}
-    f["position"] = save(figure_position(series, name, window, _plain_traj(exp), note),
-                         out / f"{name}-position.png")
-    f["error"] = save(figure_error(series, name, window, note), out / f"{name}-error.png")
-    if moves_both_axes(series):
-        f["xy"] = save(figure_xy(series, name, window, note), out / f"{name}-xy.png")
-    fe = figure_estimates(series, name, note)
+    shown, pair = _subjects(series, exp)
+    if len(shown) < len(series):
+        left = ", ".join(s.label for s in series if s not in shown)
+        note = f"{note}; not drawn: {left} (see the table)"
+    f: dict[str, Any] = {}
+    f["position"] = figure_position(shown, name, window, _plain_traj(exp), note)
+    f["error"] = figure_error(shown, name, window, note, difference=pair,
+                              disturbance=_disturbance(exp, shown))
+    if moves_both_axes(shown):
+        f["xy"] = figure_xy(shown, name, window, note)
+    fe = figure_estimates(shown, name, note)
     if fe is not None:
-        f["estimates"] = save(fe, out / f"{name}-estimates.png")
+        f["estimates"] = fe
     return f
+
+
+def _experiment_figures(series: list[Series], exp: Experiment, note: str, out: Path) -> dict[str, Path]:
+    """One experiment's figures saved; ``{kind: path}``."""
+    return {kind: save(fig, out / f"{exp.name}-{kind}.png")
+            for kind, fig in experiment_figures(series, exp, note).items()}
 
 
 def compare_figures(doc: dict[str, Any], out_dir: str | Path, stage_path: str | None = None,

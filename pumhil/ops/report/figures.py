@@ -8,6 +8,7 @@ state); matplotlib is imported inside the functions, as the figures are drawn.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -29,6 +30,12 @@ FIGURE_TITLES = {"position": "Reference and position", "error": "Tracking error"
 _ESTIMATE_EQ = {"x": "θ_x, eq (20)", "y": "θ_y, eq (18)"}
 
 Window = tuple[float, float | None]
+
+#: A line whose peak is this many times the next smaller peak runs off the y range (and an XY
+#: path's error gets its own magnification): the range follows the best controllers.
+OFF_RANGE_FACTOR = 3.0
+#: Errors (µm) equal within this are one line, "identical" (positions: this in mm / 1000).
+IDENTICAL_UM = 1e-3
 
 
 def _figure(w: float, h: float) -> Any:
@@ -68,6 +75,60 @@ def _window_or_all(t_s: np.ndarray, window: Window) -> np.ndarray:
     return m if m.any() else np.ones(len(t_s), bool)
 
 
+def _peak(v: np.ndarray) -> float:
+    """The largest finite |v| (0 for none)."""
+    v = np.asarray(v, dtype=float)
+    v = v[np.isfinite(v)]
+    return float(np.max(np.abs(v))) if v.size else 0.0
+
+
+def _fitted(peaks: list[float]) -> list[bool]:
+    """Which of ``peaks`` a range is fitted to: all but those above a gap of
+    :data:`OFF_RANGE_FACTOR` between one peak and the next smaller one."""
+    order = sorted(range(len(peaks)), key=lambda i: peaks[i])
+    fitted = [True] * len(peaks)
+    for lo, hi in zip(order, order[1:]):
+        if peaks[lo] > 0 and peaks[hi] > OFF_RANGE_FACTOR * peaks[lo]:
+            for i in order[order.index(hi):]:
+                fitted[i] = False
+            break
+    return fitted
+
+
+def _same(a: Series, va: np.ndarray, b: Series, vb: np.ndarray, tol: float) -> bool:
+    """Equal within ``tol`` at the same times (NaN where the other is NaN)."""
+    if va.shape != vb.shape or a.t_s.shape != b.t_s.shape or not np.allclose(a.t_s, b.t_s):
+        return False
+    if not np.array_equal(np.isnan(va), np.isnan(vb)):
+        return False
+    d = np.abs(va - vb)
+    return bool(np.all(d[np.isfinite(d)] <= tol))
+
+
+def _groups(series: list[Series], values: Callable[[Series], np.ndarray],
+            tol: float = IDENTICAL_UM) -> list[list[Series]]:
+    """``series`` grouped where ``values`` are identical within ``tol``, in their order: three
+    equal lines drawn as one, said to be identical, rather than one hiding the others."""
+    groups: list[list[Series]] = []
+    for s in series:
+        v = values(s)
+        for g in groups:
+            if _same(g[0], values(g[0]), s, v, tol):
+                g.append(s)
+                break
+        else:
+            groups.append([s])
+    return groups
+
+
+def _group_label(group: list[Series]) -> str:
+    return group[0].label if len(group) == 1 else " = ".join(s.label for s in group) + " (identical)"
+
+
+def _group_colour(group: list[Series]) -> str | None:
+    return group[0].colour if len(group) == 1 else "0.25"
+
+
 # --------------------------------------------------------------------------- position
 
 
@@ -96,9 +157,11 @@ def _plot_positions(ax: Any, series: list[Series], ref_s: Series | None, row: in
     def shown(t: np.ndarray) -> Any:
         return slice(None) if view is None else (t >= view[0]) & (t <= view[1])
 
-    for s in series:
+    for g in _groups(series, lambda s: s.pos_mm[:, row], IDENTICAL_UM / 1000.0):
+        s = g[0]
         m = shown(s.t_s)
-        ax.plot(s.t_s[m], k * s.pos_mm[m, row], color=s.colour, lw=1.0, label=f"{s.label} measured")
+        ax.plot(s.t_s[m], k * s.pos_mm[m, row], color=_group_colour(g), lw=1.0,
+                label=f"{_group_label(g)} measured")
     if ref_s is not None:
         m = shown(ref_s.t_s)
         ax.plot(ref_s.t_s[m], k * ref_s.ref_mm[m, row], color="0.55", lw=2.6, label="reference",
@@ -133,53 +196,130 @@ def figure_position(series: list[Series], experiment: str, window: Window, traj:
                              else f"last two periods, {view[0]:.2f}–{view[1]:.2f} s", fontsize=10)
     h, lab = axes[0][0].get_legend_handles_labels()
     fig.legend(h, lab, loc="outside lower center", ncols=len(lab), fontsize=9, frameon=False)
+    if axes[1][0].get_legend_handles_labels()[1] != lab:  # lines identical on Y only
+        axes[1][0].legend(loc="upper right", fontsize=8)
     return fig
 
 
 # --------------------------------------------------------------------------- error
 
 
-def _error_label(s: Series, e: np.ndarray, window: Window) -> str:
-    """A series' legend entry: its eq (33) figures over the evaluation window."""
+def _error_label(group: list[Series], e: np.ndarray, window: Window) -> str:
+    """A line's legend entry: its eq (33) figures over the evaluation window."""
+    s = group[0]
     m = window_mask(s.t_s, window[0], window[1]) & np.isfinite(e)
     if not m.any():
-        return f"{s.label} (no samples in the window)"
+        return f"{_group_label(group)} (no samples in the window)"
     rms, mx = float(np.sqrt(np.mean(e[m] ** 2))), float(np.max(np.abs(e[m])))
-    return f"{s.label}: µe {rms:.2f} µm, Me {mx:.2f} µm"
+    return f"{_group_label(group)}: µe {rms:.2f} µm, Me {mx:.2f} µm"
 
 
-def _fit_to_window(ax: Any, series: list[Series], window: Window, row: int) -> None:
-    """The y range from the errors in the evaluation window: the fade-in transient can dwarf
-    the steady error."""
-    vals = [s.err_um[window_mask(s.t_s, window[0], window[1]), row] for s in series]
-    vals = [v[np.isfinite(v)] for v in vals if len(v)]
-    vals = [v for v in vals if len(v)]
-    if vals:
-        lim = max(float(np.max(np.abs(v))) for v in vals)
-        if math.isfinite(lim) and lim > 0:
-            ax.set_ylim(-1.6 * lim, 1.6 * lim)
+def _y_range(ax: Any, peak: float) -> None:
+    """±1.6 × ``peak``: room for the legend above the lines."""
+    if math.isfinite(peak) and peak > 0:
+        ax.set_ylim(-1.6 * peak, 1.6 * peak)
 
 
-def figure_error(series: list[Series], experiment: str, window: Window, note: str = "") -> Any:
-    """Tracking error per axis vs time (µm), with each series' eq (33) figures in the legend."""
-    fig = _figure(10, 6.5)
-    axes = fig.subplots(2, 1, sharex=True)
+def _range_note(names: list[str], peaks: list[float], fitted: list[bool], unit: str = "µm") -> str:
+    """What set the y range, and which lines run off it with their own peak."""
+    if all(fitted):
+        return ""
+    kept = ", ".join(n for n, f in zip(names, fitted) if f)
+    off = ", ".join(f"{n} (max {p:.1f} {unit})" for n, p, f in zip(names, peaks, fitted) if not f)
+    return f"y range fitted to {kept}; off it: {off}"
+
+
+def _error_axis(ax: Any, series: list[Series], window: Window, row: int) -> str:
+    """One axis' error lines; returns the note on its y range ("" if every line fits).
+
+    The y range comes from the evaluation window (the fade-in transient can dwarf the steady
+    error) and from the lines within :data:`OFF_RANGE_FACTOR` of each other: one controller
+    far worse than the rest would flatten the others' lines, whose difference is the point.
+    The largest lines go beneath and wider, the smallest on top and narrower, all a little
+    transparent: where two lines coincide, the one beneath still shows at both edges; a line
+    off the range is faint, as it only crosses the range."""
+    groups = _groups(series, lambda s: s.err_um[:, row])
+    peaks = [_peak(g[0].err_um[window_mask(g[0].t_s, window[0], window[1]), row]) for g in groups]
+    fitted = _fitted(peaks)
+    n = len(groups)
+    lines: list[Any] = [None] * n
+    for z, i in enumerate(sorted(range(n), key=lambda j: -peaks[j])):
+        g = groups[i]
+        e = g[0].err_um[:, row]
+        label = _error_label(g, e, window) + ("" if fitted[i] else " — off the y range")
+        lw = 0.8 if n == 1 else 1.3 - 0.6 * z / (n - 1)
+        (lines[i],) = ax.plot(g[0].t_s, e, color=_group_colour(g), lw=lw if fitted[i] else 0.6,
+                              alpha=0.85 if fitted[i] else 0.4, zorder=2 + z, label=label)
+    ax.legend(lines, [ln.get_label() for ln in lines], loc="upper right", fontsize=8)
+    _y_range(ax, max((p for p, f in zip(peaks, fitted) if f), default=0.0))
+    return _range_note([_group_label(g) for g in groups], peaks, fitted)
+
+
+def _difference_axis(ax: Any, pair: tuple[Series, Series], window: Window) -> None:
+    """Error of ``pair[0]`` minus that of ``pair[1]``, per axis: an effect of a few per cent
+    of the error, invisible between two nearly equal lines, is the whole line here."""
+    a, b = pair
+    n = min(len(a.t_s), len(b.t_s))
+    t = a.t_s[:n]
+    m = window_mask(t, window[0], window[1])
+    peaks = []
+    for row, (axis, colour) in enumerate((("x", "tab:red"), ("y", "tab:orange"))):
+        d = a.err_um[:n, row] - b.err_um[:n, row]
+        dm = d[m & np.isfinite(d)]
+        peaks.append(_peak(dm))
+        what = ("identical" if peaks[-1] <= IDENTICAL_UM
+                else f"RMS {float(np.sqrt(np.mean(dm ** 2))):.2f} µm, max {peaks[-1]:.2f} µm" if len(dm)
+                else "no samples in the window")
+        ax.plot(t, d, color=colour, lw=0.8, ls="-" if row == 0 else "--", label=f"{axis.upper()}: {what}")
+    ax.axhline(0.0, color="black", lw=0.6)
+    ax.set_ylabel(f"{a.label} − {b.label}\nerror difference (µm)", fontsize=9)
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="upper right", fontsize=8)
+    _y_range(ax, max(peaks, default=0.0))
+
+
+def _disturbance_axis(ax: Any, disturbance: dict[str, tuple[np.ndarray, np.ndarray]]) -> None:
+    """The input disturbance added to each command, in volts (the unit of u)."""
+    for axis, (t, v) in sorted(disturbance.items()):
+        ax.plot(t, v, color="tab:brown" if axis == "x" else "tab:olive", lw=1.0,
+                label=f"added to the {axis.upper()} command: {float(np.min(v)):.3f} … {float(np.max(v)):.3f} V")
+    ax.set_ylabel("input disturbance (V)", fontsize=9)
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="upper right", fontsize=8)
+
+
+def figure_error(series: list[Series], experiment: str, window: Window, note: str = "", *,
+                 difference: tuple[Series, Series] | None = None,
+                 disturbance: dict[str, tuple[np.ndarray, np.ndarray]] | None = None) -> Any:
+    """Tracking error per axis vs time (µm), with each series' eq (33) figures in the legend.
+
+    ``difference``: a row with the error of one series minus another's; ``disturbance``: a row
+    with the input disturbance per axis, ``{axis: (t_s, volts)}``."""
+    rows = 2 + (difference is not None) + bool(disturbance)
+    fig = _figure(10, 6.5 + 2.2 * (rows - 2))
+    axes = fig.subplots(rows, 1, sharex=True)
     fig.suptitle(_heading(experiment, "tracking error", _names(series), note))
     t_max = max((float(np.nanmax(s.t_s)) for s in series if len(s.t_s)), default=0.0)
+    notes = []
     for row, axis in enumerate("xy"):
         ax = axes[row]
         _shade(ax, window, t_max)
-        for s in series:
-            e = s.err_um[:, row]
-            ax.plot(s.t_s, e, color=s.colour, lw=0.8, label=_error_label(s, e, window))
+        notes.append(_error_axis(ax, series, window, row))
         ax.axhline(0.0, color="black", lw=0.6)
         ax.set_ylabel(f"{axis.upper()} error ${axis}-{axis}_d$ (µm)")
         ax.grid(True, alpha=0.3)
-        ax.legend(loc="upper right", fontsize=8)
-        _fit_to_window(ax, series, window, row)
-    axes[0].set_title(f"grey: evaluation window of eq (33), t ≥ {window[0]:g} s; y range fitted to it",
-                      fontsize=10)
-    axes[1].set_xlabel("time t (s)")
+    axes[0].set_title(f"grey: evaluation window of eq (33), t ≥ {window[0]:g} s; y range fitted to it"
+                      + (f"\nX: {notes[0]}" if notes[0] else ""), fontsize=10)
+    if notes[1]:
+        axes[1].set_title(f"Y: {notes[1]}", fontsize=10)
+    extra = list(axes[2:])
+    if difference is not None:
+        ax = extra.pop(0)
+        _shade(ax, window, t_max)
+        _difference_axis(ax, difference, window)
+    if disturbance:
+        _disturbance_axis(extra.pop(0), disturbance)
+    axes[-1].set_xlabel("time t (s)")
     return fig
 
 
@@ -194,15 +334,11 @@ def moves_both_axes(series: list[Series]) -> bool:
     return False
 
 
-def _largest_error(series: list[Series], window: Window) -> float:
-    """The largest composite error (mm) of any series in the evaluation window."""
-    emax = 0.0
-    for s in series:
-        m = _window_or_all(s.t_s, window)
-        e = s.pos_mm[m] - s.ref_mm[m]
-        if len(e) and np.isfinite(e).any():
-            emax = max(emax, float(np.nanmax(np.hypot(e[:, 0], e[:, 1]))))
-    return emax
+def _composite_peak(s: Series, window: Window) -> float:
+    """A series' largest composite error (mm) in the evaluation window."""
+    m = _window_or_all(s.t_s, window)
+    e = s.pos_mm[m] - s.ref_mm[m]
+    return _peak(np.hypot(e[:, 0], e[:, 1])) if len(e) else 0.0
 
 
 def _magnification(span_mm: float, err_mm: float) -> float:
@@ -219,27 +355,46 @@ def _magnification(span_mm: float, err_mm: float) -> float:
     return float(p)
 
 
+def _magnifications(series: list[Series], span: float, window: Window) -> tuple[list[float], list[float], list[bool]]:
+    """Per series: (error magnification, largest error mm, whether it is one of the series the
+    magnification is fitted to); one far worse than the rest (:func:`_fitted`) gets its own."""
+    peaks = [_composite_peak(s, window) for s in series]
+    fitted = _fitted(peaks)
+    k_fit = _magnification(span, max((p for p, f in zip(peaks, fitted) if f), default=0.0))
+    return [k_fit if f else _magnification(span, p) for p, f in zip(peaks, fitted)], peaks, fitted
+
+
+def _magnified_title(series: list[Series], ks: list[float], peaks: list[float]) -> str:
+    """Which series are magnified by how much, each factor with its largest error."""
+    parts = []
+    for k in sorted(set(ks), reverse=True):
+        idx = [i for i, ki in enumerate(ks) if ki == k]
+        parts.append(f"×{k:g}: {', '.join(series[i].label for i in idx)} "
+                     f"(largest error {max(peaks[i] for i in idx) * 1000:.1f} µm)")
+    return "error magnified " + ";\n".join(parts)
+
+
 def figure_xy(series: list[Series], experiment: str, window: Window, note: str = "") -> Any:
     """XY path over the evaluation window: reference vs measured (equal aspect), and the
-    measured path with its error magnified so that it is visible at the path's scale."""
+    measured path with its error magnified so that it is visible at the path's scale; the
+    magnification follows the best controllers, one far worse gets its own (dotted)."""
     fig = _figure(12, 6)
     a1, a2 = fig.subplots(1, 2)
     fig.suptitle(_heading(experiment, "XY path", _names(series), note))
     ref = series[0]
     mr = _window_or_all(ref.t_s, window)
     span = float(np.max(np.ptp(ref.ref_mm[mr], axis=0))) if mr.any() else 1.0
-    emax = _largest_error(series, window)
-    k = _magnification(span, emax)
+    ks, peaks, fitted = _magnifications(series, span, window)
     for ax in (a1, a2):
         ax.plot(ref.ref_mm[mr, 0], ref.ref_mm[mr, 1], color="black", ls="--", lw=1.0,
                 label="reference", zorder=5)
-    for s in series:
+    for s, k, f in zip(series, ks, fitted):
         m = _window_or_all(s.t_s, window)
         a1.plot(s.pos_mm[m, 0], s.pos_mm[m, 1], color=s.colour, lw=0.9, label=f"{s.label} measured")
         mag = s.ref_mm[m] + k * (s.pos_mm[m] - s.ref_mm[m])
-        a2.plot(mag[:, 0], mag[:, 1], color=s.colour, lw=0.8, label=f"{s.label}, error ×{k:g}")
-    for ax, title in ((a1, "reference vs measured"),
-                      (a2, f"error magnified ×{k:g} (largest error {emax * 1000:.1f} µm)")):
+        a2.plot(mag[:, 0], mag[:, 1], color=s.colour, lw=0.8, ls="-" if f else ":",
+                label=f"{s.label}, error ×{k:g}" + ("" if f else " (its own)"))
+    for ax, title in ((a1, "reference vs measured"), (a2, _magnified_title(series, ks, peaks))):
         ax.set_aspect("equal", adjustable="datalim")
         ax.set_xlabel("X position (mm)")
         ax.set_ylabel("Y position (mm)")

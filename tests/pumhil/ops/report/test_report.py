@@ -15,22 +15,6 @@ from procs import ROOT, env
 pytestmark = pytest.mark.timeout(90)
 
 
-@pytest.fixture
-def mpl_closed():
-    """Every figure closed after the test; the report code itself must leave none open
-    (it uses matplotlib's object API, never pyplot's global figures)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    before = set(plt.get_fignums())
-    yield
-    leaked = set(plt.get_fignums()) - before
-    plt.close("all")
-    assert not leaked, f"figures left open: {leaked}"
-
-
 def _synthetic_run_folder(out: Path, controller: str = "asmc", duration_s: float = 2.5) -> dict:
     """A well-formed run folder written with the recorder's own writer (ring -> Recorder ->
     records.csv, compute_metrics -> metrics.json) from an offline simulation."""
