@@ -109,7 +109,7 @@ def experiment_figures(series: list[Series], exp: Experiment, note: str) -> dict
                               disturbance=_disturbance(exp, shown))
     if moves_both_axes(shown):
         f["xy"] = figure_xy(shown, name, window, note)
-    fe = figure_estimates(shown, name, note)
+    fe = figure_estimates(shown, name, note, window)
     if fe is not None:
         f["estimates"] = fe
     return f

@@ -8,6 +8,7 @@ state); matplotlib is imported inside the functions, as the figures are drawn.
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -36,6 +37,11 @@ Window = tuple[float, float | None]
 OFF_RANGE_FACTOR = 3.0
 #: Errors (µm) equal within this are one line, "identical" (positions: this in mm / 1000).
 IDENTICAL_UM = 1e-3
+#: An estimate has settled when its fitted drift across the evaluation window is at most this
+#: fraction of its size in the run ...
+SETTLED_FRACTION = 0.01
+#: ... or at most this many times its scatter about the fitted line.
+SETTLED_SCATTER = 2.0
 
 
 def _figure(w: float, h: float) -> Any:
@@ -462,48 +468,114 @@ def _estimate_names(series: list[Series]) -> list[str]:
     return names
 
 
-def _plot_estimate(ax: Any, with_est: list[Series], n: str) -> None:
-    """Estimate ``n`` of each series, its initial value dashed (once, if all share it)."""
+def _drift(t: np.ndarray, v: np.ndarray, window: Window) -> tuple[float, float, bool] | None:
+    """A least-squares line through ``v`` over ``window``: (slope per s, its drift across the
+    window, settled); None with fewer than 2 samples. Settled: the drift is at most
+    :data:`SETTLED_FRACTION` of the estimate's largest size in the run, or at most
+    :data:`SETTLED_SCATTER` times the scatter about the line (an oscillation, not a trend)."""
+    m = window_mask(t, window[0], window[1]) & np.isfinite(v)
+    if m.sum() < 2 or np.ptp(t[m]) <= 0:
+        return None
+    tm, vm = t[m] - t[m][0], v[m]
+    slope, offset = (float(c) for c in np.polyfit(tm, vm, 1))
+    drift = slope * float(tm[-1])
+    scatter = float(np.std(vm - (offset + slope * tm)))
+    size = float(np.nanmax(np.abs(v)))
+    settled = abs(drift) <= SETTLED_FRACTION * size or abs(drift) <= SETTLED_SCATTER * scatter
+    return slope, drift, settled
+
+
+def _unit(n: str) -> str:
+    m = re.search(r"\(([^()]*)\)$", estimate_label(n))
+    return m.group(1) if m else ""
+
+
+def _plot_estimate(ax: Any, with_est: list[Series], n: str, window: Window) -> list[tuple[Series, bool]]:
+    """Estimate ``n`` of each series, its initial value dashed (once, if all share it), and a
+    note of its drift over ``window``; returns (series, settled) of each with a drift."""
     inits = {s.initial[n] for s in with_est if n in s.estimates and n in s.initial}
+    settled: list[tuple[Series, bool]] = []
+    notes = []
     for s in with_est:
         if n in s.estimates:
             ax.plot(s.t_s, s.estimates[n], color=s.colour, lw=1.0, label=s.label)
             if n in s.initial and len(inits) > 1:
                 ax.axhline(s.initial[n], color=s.colour, ls="--", lw=0.8,
                            label=f"{s.label} initial {s.initial[n]:g}")
+            d = _drift(s.t_s, np.asarray(s.estimates[n], dtype=float), window)
+            if d is not None:
+                slope, drift, ok = d
+                settled.append((s, ok))
+                notes.append(f"{s.label}: {slope:+.3g} {_unit(n)}/s, {drift:+.3g} across the window: "
+                             + ("settled" if ok else "drifting"))
     if len(inits) == 1:
         v = inits.pop()
         ax.axhline(v, color="black", ls="--", lw=0.8, label=f"initial {v:g}")
+    if notes:
+        ax.text(0.01, 0.03, "\n".join(notes), transform=ax.transAxes, fontsize=7, va="bottom",
+                bbox={"facecolor": "white", "alpha": 0.75, "lw": 0})
     ax.set_ylabel(estimate_label(n), fontsize=8)
     ax.grid(True, alpha=0.3)
     ax.legend(loc="best", fontsize=7)
+    return settled
 
 
-def figure_estimates(series: list[Series], experiment: str, note: str = "") -> Any | None:
+def _is_asmc(key: str) -> bool:
+    try:
+        i = registry.info(key)
+    except registry.UnknownControllerError:
+        return False
+    return "asmc" in (i.name, i.variant_of)
+
+
+def _drift_note(settled: list[tuple[Series, bool]], window: Window) -> str:
+    """How many estimates still drift over the window, and why ASMC's may."""
+    if not settled:
+        return ""
+    over = f"over t ≥ {window[0]:.3g} s" + (f" to {window[1]:.3g} s" if window[1] is not None else "")
+    drifting = [s for s, ok in settled if not ok]
+    if not drifting:
+        return f"all {len(settled)} estimates settled {over}"
+    why = ("\nthe paper's ASMC adaptation law has no projection to bound them"
+           if any(_is_asmc(s.key) for s in drifting) else "")
+    return (f"{len(drifting)} of {len(settled)} estimates still drift {over}: not converged "
+            f"(a fitted line moving more than {SETTLED_FRACTION:.0%} of the estimate and "
+            f"{SETTLED_SCATTER:g}× its scatter across the window){why}")
+
+
+def figure_estimates(series: list[Series], experiment: str, note: str = "",
+                     window: Window | None = None) -> Any | None:
     """Each adaptive estimate over time, one panel each (a column per axis), initial value
-    dashed; None when no series has estimates."""
+    dashed, its drift over ``window`` noted (default: the second half of the run); None when
+    no series has estimates."""
     names = _estimate_names(series)
     if not names:
         return None
+    with_est = [s for s in series if s.estimates]
+    if window is None:
+        t = np.concatenate([s.t_s for s in with_est])
+        window = (float(np.nanmin(t) + np.nanmax(t)) / 2 if len(t) else 0.0, None)
     cols = sorted({_estimate_axis(n) for n in names})
     per = {a: [n for n in names if _estimate_axis(n) == a] for a in cols}
     nrows = max(len(v) for v in per.values())
     ncols = len(cols)
-    fig = _figure(6 * ncols if ncols > 1 else 9, 1.9 * nrows + 1.2)
+    fig = _figure(6 * ncols if ncols > 1 else 9, 1.9 * nrows + 1.4)
     axes = fig.subplots(nrows, ncols, squeeze=False, sharex=True)
-    with_est = [s for s in series if s.estimates]
-    fig.suptitle(_heading(experiment, "adaptive estimates", _names(with_est), note))
+    settled: list[tuple[Series, bool]] = []
     for j, a in enumerate(cols):
         for i in range(nrows):
             ax = axes[i][j]
             if i >= len(per[a]):
                 ax.set_visible(False)
                 continue
-            _plot_estimate(ax, with_est, per[a][i])
+            settled += _plot_estimate(ax, with_est, per[a][i], window)
             if i == 0:
                 eq = _ESTIMATE_EQ.get(a) if per[a][0].startswith("theta_") else None
                 ax.set_title(f"{a.upper()} axis" + (f" ({eq})" if eq else ""), fontsize=10)
             if i == len(per[a]) - 1:
                 ax.set_xlabel("time t (s)")
                 ax.tick_params(labelbottom=True)
+    drift = _drift_note(settled, window)
+    fig.suptitle(_heading(experiment, "adaptive estimates", _names(with_est), note)
+                 + (f"\n{drift}" if drift else ""), fontsize=11)
     return fig

@@ -154,3 +154,34 @@ def test_robustness_error_figure_plots_the_disturbance_on_its_own_axis(mpl_close
     # an experiment without a disturbance has no such row
     plain = experiment_figures(series, load_experiment("circle-1hz", load_stage().limits), "simulated")
     assert len(plain["error"].axes) == 2
+
+
+# --------------------------------------------------------------------------- estimates (item 4)
+
+
+def _texts(fig) -> list[str]:
+    return [t.get_text() for ax in fig.axes for t in ax.texts]
+
+
+def test_estimates_say_which_drift_over_the_window_from_the_data(mpl_closed):
+    from pumhil.ops.report import figure_estimates
+
+    ref = _circle()
+    wobble = 0.5 * np.sin(2 * np.pi * 10 * T)
+    est = {"theta_x_a0_per_s2": 248.4 - 25.0 * T + wobble,                      # the paper's drift
+           "theta_x_a1_per_s": 300.0 - 98.0 * np.exp(-T / 0.2) + wobble}        # converged by 2 s
+    s = Series("asmc", T, ref, ref, est, {"theta_x_a0_per_s2": 248.4, "theta_x_a1_per_s": 202.0})
+    fig = figure_estimates([s], "circle-10hz", window=WINDOW)
+    texts = _texts(fig)
+    (a0,) = [t for t in texts if "1/s²/s" in t]
+    (a1,) = [t for t in texts if "1/s/s" in t]
+    assert a0.startswith("ASMC: -25 1/s²/s, -50 across the window") and a0.endswith("drifting")
+    assert a1.endswith("settled")
+    title = fig.get_suptitle()
+    assert "1 of 2 estimates still drift over t ≥ 2 s: not converged" in title
+    assert "no projection" in title
+
+    # all settled: said so, and no word about projection; the default window is the run's second half
+    s.estimates["theta_x_a0_per_s2"] = 230.0 + wobble
+    title = figure_estimates([s], "circle-10hz").get_suptitle()
+    assert "all 2 estimates settled over t ≥ 2 s" in title and "projection" not in title
