@@ -85,33 +85,79 @@ def markdown(rows, exp_name: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def plot(rows, exp_name: str, path: str | Path) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+def _bus_latencies_us(stage) -> list[tuple[str, str, str, tuple[float, ...]]]:
+    """(short name, label, line style, latency per axis in µs) of classic CAN and CAN FD for this stage's
+    bus bit rate and host time (pumhil.protocol.timing, the model of check and budget)."""
+    from pumhil.protocol import definitions as d
+    from pumhil.protocol.timing import cycle_budget
+
+    br = float(stage.bus.bitrate or d.BITRATE_BPS)
+    host, period = stage.loop.host_time_s, stage.loop.period_s
+    fd_br = d.FD_DATA_BITRATE_BPS
+    classic = cycle_budget(br, 2, host, period_s=period)
+    fd = cycle_budget(br, 2, host, fd=True, data_bitrate_bps=fd_br, period_s=period)
+    return [("classic", f"classic CAN {br / 1e6:g} Mbit/s", "-", tuple(L * 1e6 for L in classic.latency_s)),
+            ("CAN FD", f"CAN FD {br / 1e6:g}/{fd_br / 1e6:g} Mbit/s", "--", tuple(L * 1e6 for L in fd.latency_s))]
+
+
+def plot(rows, exp_name: str, path: str | Path | None, stage=None):
+    """The X and Y RMS errors against the latency, a panel per axis, as a PNG at ``path``;
+    returns the Figure. Uncompensated solid with filled circles, delay-compensated dashed with
+    open squares; each variant's first unstable latency a vertical line in its style; the
+    latencies of classic CAN and CAN FD on ``stage`` (default: the stage file) in grey."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
 
     from pumhil.controllers import registry
 
-    fig, ax = plt.subplots(figsize=(8, 4.5))
-    colours = {c: registry.colour(c) for c in CONTROLLER_NAMES}
-    for c, comp in sorted({(r[0], r[1]) for r in rows}):
-        pts = sorted((r[2], r[3], r[5]) for r in rows if r[0] == c and r[1] == comp)
-        L = np.array([p[0] for p in pts]) * 1e6
-        x = np.array([np.nan if p[2] else p[1] for p in pts])
-        style = "--" if comp else "-"
-        ax.plot(L, x, style, color=colours.get(c), marker="o", ms=3, label=f"{c}{' + delay comp.' if comp else ''}")
-        unstable = [p[0] * 1e6 for p in pts if p[2]]
-        if unstable:
-            ax.axvline(min(unstable), color=colours.get(c), ls=":", lw=1)
-    ax.set_yscale("log")
-    ax.set_xlabel("sample-to-actuation latency L (µs)")
-    ax.set_ylabel("X RMS tracking error (µm)")
-    ax.set_title(f"Latency sweep, {exp_name} (dotted: first unstable latency)")
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    if stage is None:
+        stage = load_stage()
+    buses = _bus_latencies_us(stage)
+    fig = Figure(figsize=(11, 6.6), layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, 2, sharex=True)
+    fig.suptitle(f"Latency sweep, {exp_name}: RMS tracking error against the sample-to-actuation latency")
+    variants = sorted({(r[0], r[1]) for r in rows}, key=lambda v: (v[1], CONTROLLER_NAMES.index(v[0])))
+    plain = FuncFormatter(lambda v, _pos: f"{v:g}")
+    for i, (ax, axis) in enumerate(zip(axes, "XY")):
+        for c, comp in variants:
+            pts = sorted((r[2], r[3 + i], r[5]) for r in rows if r[0] == c and r[1] == comp)
+            L = np.array([p[0] for p in pts]) * 1e6
+            e = np.array([np.nan if p[2] else p[1] for p in pts])
+            name = registry.label(c) + (" + delay comp." if comp else "")
+            colour = registry.colour(c)
+            ax.plot(L, e, "--" if comp else "-", color=colour, marker="s" if comp else "o", ms=4,
+                    mfc="none" if comp else colour, label=name)
+            unstable = [p[0] * 1e6 for p in pts if p[2]]
+            if unstable:
+                at = min(unstable)
+                ax.axvline(at, color=colour, ls="-." if comp else ":", lw=1.2,
+                           label=f"{name}: unstable from {at:g} µs")
+        for short, bus, ls, lat in buses:
+            ax.axvline(lat[i], color="0.35", ls=ls, lw=2.0, alpha=0.6, zorder=0,
+                       label=f"{bus}: latency X {lat[0]:.0f} µs, Y {lat[1]:.0f} µs")
+            ax.annotate(f"{short} {lat[i]:.0f} µs", (lat[i], 1.0),
+                        xycoords=("data", "axes fraction"), xytext=(-2, -4), textcoords="offset points",
+                        rotation=90, rotation_mode="anchor", ha="right", va="bottom", fontsize=7,
+                        color="0.3")
+        ax.set_yscale("log")
+        # plain numbers: the log axis' default "6×10¹" labels say 60 µm less plainly
+        ax.yaxis.set_major_locator(LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
+        ax.yaxis.set_major_formatter(plain)
+        ax.yaxis.set_minor_formatter(NullFormatter())
+        ax.xaxis.set_major_formatter(plain)
+        ax.set_xlabel("sample-to-actuation latency L (µs)")
+        ax.set_ylabel(f"{axis} RMS tracking error (µm)")
+        ax.set_title(f"{axis} axis", fontsize=10)
+        ax.grid(True, which="both", alpha=0.3)
+    pairs = list(zip(*axes[0].get_legend_handles_labels()))
+    pairs.sort(key=lambda p: ("unstable from" in p[1]) + 2 * (" latency X " in p[1]))  # curves, limits, buses
+    fig.legend([p[0] for p in pairs], [p[1] for p in pairs], loc="outside lower center", ncols=3,
+               fontsize=8, frameon=False)
+    if path is not None:
+        fig.savefig(path, dpi=120)
+    return fig
 
 
 def main(args) -> int:
