@@ -394,11 +394,16 @@ def figure_xy(series: list[Series], experiment: str, window: Window, note: str =
     for ax in (a1, a2):
         ax.plot(ref.ref_mm[mr, 0], ref.ref_mm[mr, 1], color="black", ls="--", lw=1.0,
                 label="reference", zorder=5)
-    for s, k, f in zip(series, ks, fitted):
+    # as in the error plots: the larger error beneath and wider, so the smaller one on top
+    # leaves it showing at both edges
+    depth = {i: z for z, i in enumerate(sorted(range(len(series)), key=lambda j: -peaks[j] * ks[j]))}
+    n = len(series)
+    for i, (s, k, f) in enumerate(zip(series, ks, fitted)):
         m = _window_or_all(s.t_s, window)
         a1.plot(s.pos_mm[m, 0], s.pos_mm[m, 1], color=s.colour, lw=0.9, label=f"{s.label} measured")
         mag = s.ref_mm[m] + k * (s.pos_mm[m] - s.ref_mm[m])
-        a2.plot(mag[:, 0], mag[:, 1], color=s.colour, lw=0.8, ls="-" if f else ":",
+        a2.plot(mag[:, 0], mag[:, 1], color=s.colour, ls="-" if f else ":", alpha=0.85,
+                lw=0.8 if n == 1 else 1.4 - 0.7 * depth[i] / (n - 1), zorder=2 + depth[i],
                 label=f"{s.label}, error ×{k:g}" + ("" if f else " (its own)"))
     for ax, title in ((a1, "reference vs measured"), (a2, _magnified_title(series, ks, peaks))):
         ax.set_aspect("equal", adjustable="datalim")

@@ -83,6 +83,8 @@ def test_xy_magnification_follows_the_best_and_the_worst_gets_its_own(mpl_closed
     # 0.1 × 2 mm path / 18 µm -> ×10 for the two; PID's 66 µm: ×2 of its own, dotted
     assert {"SMC-ESO, error ×10", "ASMC, error ×10", "PID, error ×2 (its own)"} <= labels
     assert _lines(a2)["PID, error ×2 (its own)"].get_linestyle() == ":"
+    smc, asmc = _lines(a2)["SMC-ESO, error ×10"], _lines(a2)["ASMC, error ×10"]
+    assert smc.get_zorder() < asmc.get_zorder() and smc.get_linewidth() > asmc.get_linewidth()
     title = a2.get_title()
     assert "×10: SMC-ESO, ASMC (largest error 18.0 µm)" in title
     assert "×2: PID (largest error 66.0 µm)" in title
