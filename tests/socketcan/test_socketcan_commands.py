@@ -73,7 +73,9 @@ def test_accept_commissioning_on_vcan0(tmp_path):
                str(tmp_path / "commissioning.xml"), *GUEST_SETS)
     _, stderr = p.communicate(timeout=560)
     doc = json.loads((out / "accept.json").read_text())
-    assert len(doc["steps"]) == 6 and all(s["checks"] for s in doc["steps"]), doc
+    ran = [s for s in doc["steps"] if s["status"] != "deselected"]
+    assert [s["index"] for s in ran] == [1, 2, 4, 5, 7, 8] and all(s["checks"] for s in ran), doc
+    doc["steps"] = ran
     failed = [(s["name"], c["name"], c["measured"]) for s in doc["steps"] for c in s["checks"]
               if not c["passed"]]
     wall_clock = [f for f in failed if f[1] in WALL_CLOCK_CHECKS]
