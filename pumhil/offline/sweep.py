@@ -193,6 +193,6 @@ def main(args) -> int:
     print(text)
     if args.markdown:
         Path(args.markdown).write_text(text)
-    if args.plot:
-        plot(rows, args.experiment, args.plot)
+    if args.plot:  # the bus markers from the stage that was swept, --set included
+        plot(rows, args.experiment, args.plot, load_stage(args.stage, args.overrides))
     return 0

@@ -38,7 +38,7 @@ def report_run(run_dir: str | Path, out_dir: str | Path | None = None) -> dict[s
     if len(run.data) and "lateness_us" in run.columns:
         figs["timing"] = save(_timing_figure(run, note), out / "timing.png")
     if s.estimates:
-        fe = figure_estimates([s], run.experiment, note)
+        fe = figure_estimates([s], run.experiment, note, window=run.evaluation)
         if fe is not None:
             figs["estimates"] = save(fe, out / "estimates.png")
     md = run_summary_md(run, {FIGURE_TITLES[k]: p for k, p in figs.items()})
