@@ -382,7 +382,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bitrate", type=float, default=1_000_000, help="(arbitration) bit rate, bit/s")
     p.add_argument("--fd", action="store_true", help="CAN FD with bit-rate switch")
     p.add_argument("--data-bitrate", type=float, default=5_000_000, help="CAN FD data bit rate, bit/s")
-    p.add_argument("--host-time-us", type=float, default=100.0, help="host time, last sample in to commands out")
+    p.add_argument("--host-time-us", type=float, default=None,
+                   help="host time, last sample in to commands out (default: the stage's loop.host_time_s)")
     p.add_argument("--strict", action="store_true", help="exit 1 if any axis is unstable")
     _add_stage_args(p)
     p.set_defaults(func=cmd_budget)

@@ -84,7 +84,65 @@ def verdict(stage: StageConfig, controller: str, *, bitrate_bps: float = 1_000_0
     return out
 
 
-def describe(stage: StageConfig, controller: str, verdicts: list[AxisVerdict], bus_label: str) -> list[str]:
+def _max_stable_bandwidth_hz(axis_cfg, latency_s, family, period_s, hi_hz) -> float | None:
+    """The largest feedback bandwidth (Hz, up to ``hi_hz``) whose sampled loop is stable at
+    ``latency_s`` on the nominal model; None if none from 1 Hz is."""
+    def stable(hz: float) -> bool:
+        return _rho(axis_cfg, 2 * math.pi * hz, latency_s, family, period_s) < 1.0
+
+    lo, hi = 1.0, hi_hz
+    if not stable(lo):
+        return None
+    for _ in range(30):
+        mid = 0.5 * (lo + hi)
+        if stable(mid):
+            lo = mid
+        else:
+            hi = mid
+    return lo
+
+
+def fixes(stage: StageConfig, controller: str, verdicts: list[AxisVerdict], *,
+          bitrate_bps: float, fd: bool, host_time_s: float, period_s: float) -> list[str]:
+    """What makes unstable gains survive the bus, best first, each computed by the same exact
+    check (pumhil check and pumhil budget print these): CAN FD, the largest stable bandwidths,
+    then delay compensation, which the check does not model and which the simulated sweep
+    shows to be worse up to ~800 µs on the calibrated stage (docs/latency-sweep.md)."""
+    if all(v.stable for v in verdicts):
+        return []
+    fam = family(controller)
+    proven, not_enough = [], []
+    if not fd:
+        fvs = verdict(stage, controller, bitrate_bps=bitrate_bps, fd=True,
+                      data_bitrate_bps=5_000_000, host_time_s=host_time_s, period_s=period_s)
+        lat = ", ".join(f"{v.axis.upper()} {v.latency_s * 1e6:.0f} µs" for v in fvs)
+        if all(v.stable for v in fvs):
+            proven.append(f"CAN FD 1/5 Mbit/s (latency {lat}): stable")
+        else:
+            not_enough.append(f"CAN FD 1/5 Mbit/s (latency {lat}) is not enough")
+    bw = stage.controllers.feedback.bandwidth_hz
+    now = {"x": bw.x, "y": bw.y}
+    sets, parts = [], []
+    for v, axis_cfg in zip(verdicts, (stage.axes.x, stage.axes.y), strict=True):
+        if v.stable:
+            continue
+        hz = _max_stable_bandwidth_hz(axis_cfg, v.latency_s, fam, period_s, now[v.axis])
+        if hz is not None:
+            # 5 % below the edge: the nominal model is a model
+            sets.append(f"controllers.feedback.bandwidth_hz.{v.axis}={math.floor(0.95 * hz)}")
+            parts.append(f"{v.axis.upper()} stable up to {hz:.0f} Hz, now {now[v.axis]:g} Hz")
+    if sets:
+        proven.append("lower gains: " + " ".join(f"--set {x}" for x in sets) + f" ({'; '.join(parts)})")
+    worst = max(v.latency_s for v in verdicts if not v.stable)
+    rest = [f"--set controllers.delay_compensation_s={worst:.5f} (the latency; not modelled by this "
+            f"check, and worse than none up to ~800 µs on the calibrated simulated stage: "
+            f"docs/latency-sweep.md)"]
+    return proven + rest + not_enough
+
+
+def describe(stage: StageConfig, controller: str, verdicts: list[AxisVerdict], bus_label: str, *,
+             bitrate_bps: float = 1_000_000, fd: bool = False, host_time_s: float = 100e-6,
+             period_s: float = 1e-3) -> list[str]:
     lines = []
     fb = stage.controllers.feedback
     if fb.k1 is not None or fb.k2 is not None or fb.ks is not None:
@@ -94,10 +152,9 @@ def describe(stage: StageConfig, controller: str, verdicts: list[AxisVerdict], b
         state = "ok" if v.stable else "UNSTABLE"
         lines.append(f"{state}: {controller} axis {v.axis.upper()} on {bus_label}: latency {v.latency_s * 1e6:.0f} µs, "
                      f"spectral radius {v.spectral_radius:.3f} (nominal model; {m})")
-    if not all(v.stable for v in verdicts):
-        lines.append("  fix: a faster bus (--fd: CAN FD 1/5 Mbit/s), lower gains (controllers.feedback.bandwidth_hz), "
-                     "or controllers.delay_compensation_s set to the latency (not modelled by this check; "
-                     "see docs/latency-sweep.md)")
+    for i, fix in enumerate(fixes(stage, controller, verdicts, bitrate_bps=bitrate_bps, fd=fd,
+                                  host_time_s=host_time_s, period_s=period_s)):
+        lines.append(f"  {'fix:' if i == 0 else 'or: '} {fix}")
     if stage.controllers.delay_compensation_s > 0:
         lines.append(f"  note: delay compensation of {stage.controllers.delay_compensation_s * 1e6:.0f} µs is on; "
                      "this check does not model it")
@@ -108,7 +165,9 @@ def main(args) -> int:
     from pumhil.config import load_stage
 
     stage = load_stage(args.stage, args.overrides)
-    b = timing.cycle_budget(args.bitrate, n_axes=2, host_time_s=args.host_time_us * 1e-6, fd=args.fd,
+    # the stage's host time by default: check and budget then judge the same loop
+    host_time_s = stage.loop.host_time_s if args.host_time_us is None else args.host_time_us * 1e-6
+    b = timing.cycle_budget(args.bitrate, n_axes=2, host_time_s=host_time_s, fd=args.fd,
                             data_bitrate_bps=args.data_bitrate if args.fd else None)
     print(timing.render_markdown([b]))
     label = (f"CAN FD {args.bitrate / 1e6:g}/{args.data_bitrate / 1e6:g} Mbit/s" if args.fd
@@ -118,8 +177,9 @@ def main(args) -> int:
     for c in controllers:
         vs = verdict(stage, c, bitrate_bps=args.bitrate, fd=args.fd,
                      data_bitrate_bps=args.data_bitrate if args.fd else None,
-                     host_time_s=args.host_time_us * 1e-6)
+                     host_time_s=host_time_s, period_s=stage.loop.period_s)
         any_unstable |= not all(v.stable for v in vs)
-        for line in describe(stage, c, vs, label):
+        for line in describe(stage, c, vs, label, bitrate_bps=args.bitrate, fd=args.fd,
+                             host_time_s=host_time_s, period_s=stage.loop.period_s):
             print(line)
     return 1 if (any_unstable and args.strict) else 0

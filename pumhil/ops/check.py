@@ -399,16 +399,8 @@ class Checker:
                 self.add(f"latency {c}", OK, "the gains survive the bus: " + text, kind="config")
                 continue
             worst = max(v.latency_s for v in bad)
-            alt = ""
-            if not fd:
-                fvs = budget.verdict(self.stage, c, bitrate_bps=self.bitrate, fd=True,
-                                     data_bitrate_bps=5_000_000, host_time_s=lc.host_time_s,
-                                     period_s=lc.period_s)
-                alt = ("CAN FD 1/5 Mbit/s would be stable" if all(v.stable for v in fvs)
-                       else "CAN FD 1/5 Mbit/s would not be enough either")
-            fix = (f"--set controllers.delay_compensation_s={worst:.5f} (the latency), "
-                   + ("or CAN FD (" + alt + "), " if alt else "")
-                   + "or lower controllers.feedback.bandwidth_hz")
+            fix = "; or ".join(budget.fixes(self.stage, c, vs, bitrate_bps=self.bitrate, fd=fd,
+                                            host_time_s=lc.host_time_s, period_s=lc.period_s))
             if comp > 0 and comp >= 0.8 * worst:
                 self.add(f"latency {c}", OK,
                          f"{text}; compensated: controllers.delay_compensation_s = {comp * 1e6:.0f} µs "

@@ -108,9 +108,17 @@ def sim_socketcan_channel(args) -> str | None:
         with socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW) as s:
             s.bind((channel,))
     except (OSError, AttributeError) as exc:
+        # the bus is not there, as for `pumhil run -i socketcan`: exit 4 with the fix
+        from pumhil.ops import kernelcan
+
         why = getattr(exc, "strerror", None) or exc
-        raise ConfigError("--sim-bus", f"{kind} -c {channel}", f"cannot open kernel CAN channel "
-                          f"{channel}: {why} (a kernel without CAN: tools/vcan-uml)") from None
+        problem = kernelcan.kernel_can_problem()
+        fix = (kernelcan.KERNEL_CAN_FIX if problem else
+               f"sudo modprobe vcan && sudo ip link add dev {channel} type vcan && "
+               f"sudo ip link set up {channel}")
+        raise kernelcan.BusUnavailable("--sim-bus", f"{kind} -c {channel}",
+                                       f"cannot open kernel CAN channel {channel}: "
+                                       f"{problem or why}", fix) from None
     return channel
 
 

@@ -175,6 +175,11 @@ def test_on_this_kernel_without_can_run_check_and_accept_agree(tmp_path):
 
     run = pumhil("run", "circle-10hz", "-i", "socketcan", "-c", "can0", "--no-dashboard",
                  "--out", str(tmp_path / "run"))
+    # the simulated drives on the kernel's vcan0: the same bus failure, the same fix
+    sim = pumhil("run", "circle-10hz", "--sim", "--sim-bus", "socketcan", "-i", "socketcan",
+                 "-c", "vcan0", "--lockstep", "--no-dashboard", "--out", str(tmp_path / "sim"))
+    assert sim.returncode == 4 and NO_KERNEL_CAN in sim.stderr and KERNEL_CAN_FIX in sim.stderr, sim.stderr
+    assert not (tmp_path / "sim").exists()
     chk = pumhil("check", "-i", "socketcan", "-c", "can0", "--listen", "0.1")
     acc = pumhil("accept", "configs/acceptance/commissioning.yaml", "-i", "socketcan", "-c", "can0",
                  "--junit", str(tmp_path / "c.xml"), "--out", str(tmp_path / "acc"))
