@@ -212,12 +212,14 @@ STALL_SIGNS = ("missing_samples", "command_watchdog", "heartbeat_loss", "stale_s
 
 #: Real-time runs in tests whose subject is not timing. This shared 2-CPU VM stalls a process
 #: for several ms now and then (steal time): a wider TPDO window and 4 missing samples (not
-#: more: the drives' watchdog trips at 5 SYNCs without an RPDO), no stop on overruns, and a
-#: following-error limit that a stall's few ms at the circle's speed stay under (the stroke
-#: limits still hold) keep such a run going; a stall that the drives' watchdog or the sample
-#: window still sees ends the run early, and the test runs again (retry_if_the_machine_stalls).
+#: more: the drives' watchdog trips at 5 SYNCs without an RPDO), no stop on overruns, and
+#: following-error and velocity limits that a stall's few ms at the circle's speed (and the
+#: controller's catch-up after it) stay under (the stroke limits still hold) keep such a run
+#: going; a stall that the drives' watchdog or the sample window still sees ends the run
+#: early, and the test runs again (retry_if_the_machine_stalls).
 REALTIME_TOLERANT_SETS = ("loop.sample_timeout_s=0.0009", "safety.missing_samples_limit=4",
-                          "safety.max_consecutive_overruns=100000", "limits.following_error_mm=1.0")
+                          "safety.max_consecutive_overruns=100000", "limits.following_error_mm=1.0",
+                          "limits.velocity_mm_s=300")
 REALTIME_TOLERANT = [a for s in REALTIME_TOLERANT_SETS for a in ("--set", s)]
 
 

@@ -14,7 +14,7 @@ import pytest
 pytestmark = pytest.mark.timeout(60)
 
 _SCRIPT = """
-import json, os, signal, subprocess, sys, threading
+import json, os, signal, subprocess, sys, threading, time
 import numpy  # its threads, which do not block the stop signals
 from pumhil.ops.run.signals import StopSignals
 from pumhil.rt.osrt import start_without_stop_signals
@@ -28,6 +28,11 @@ with sig.spawning():
     child = subprocess.run(["grep", "SigBlk", "/proc/self/status"], capture_output=True,
                            text=True).stdout.split()[1]
     os.kill(os.getpid(), signal.SIGINT)  # to the process: any thread that does not block it
+# another thread takes it when the kernel next runs that thread (on a loaded machine, later
+# than this one gets here): wait for the handler, long enough for any load, not for ever
+end = time.monotonic() + 10.0
+while not sig.received and time.monotonic() < end:
+    time.sleep(0.001)
 ev.set()
 print(json.dumps({"received": sig.received, "child_blocked": int(child, 16)}))
 """

@@ -44,9 +44,13 @@ EXP = "circle-10hz"
 FIGURES_ENV = "PUMHIL_RELIABILITY_JSON"
 #: real time on a shared 2-CPU machine: a run that the machine stalls before its fault is run
 #: again (never counted as passed); the limits a stall trips that are not the row's subject are
-#: relaxed (procs.REALTIME_TOLERANT_SETS, but the row's own missing-samples limit)
+#: relaxed (procs.REALTIME_TOLERANT_SETS, but the row's own missing-samples limit). The sample
+#: window is 0.75 ms, not 0.9: a cycle without samples must still end within its period, or
+#: each takes two and the third missing one comes after the drives' 5 ms watchdog (bus-off
+#: stopped on the watchdog's EMCY, exit 3, on an idle machine with 0.9 ms)
 _REALTIME_ATTEMPTS = 5
-_REALTIME_SETS = tuple(s for s in REALTIME_TOLERANT_SETS if not s.startswith("safety.missing"))
+_REALTIME_SETS = ("loop.sample_timeout_s=0.00075",) + tuple(
+    s for s in REALTIME_TOLERANT_SETS if not s.startswith(("safety.missing", "loop.sample_timeout")))
 
 
 # ---------------------------------------------------------------------------- the rows

@@ -260,7 +260,8 @@ def test_a_frozen_simulator_is_missing_samples_exit_4(tmp_path):
     sim = SimServer()
     out = tmp_path / "run"
     try:
-        p = pumhil("run", "circle-10hz", "--no-dashboard", "--out", str(out), *sim.bus_args())
+        p = pumhil("run", "circle-10hz", "--no-dashboard", "--out", str(out), *TOLERANT,
+                   *sim.bus_args())
         wait_for_line(p, "experiment t=")
         os.kill(sim.proc.pid, signal.SIGSTOP)  # alive, connection open, but silent
         _, err = p.communicate(timeout=30)
@@ -269,7 +270,8 @@ def test_a_frozen_simulator_is_missing_samples_exit_4(tmp_path):
         sim.close()
     assert p.returncode == 4, err
     m = metrics(out)
-    assert m["stop"]["reason"] == "missing_samples" and "3 consecutive" in m["stop"]["text"]
+    # TOLERANT's safety.missing_samples_limit
+    assert m["stop"]["reason"] == "missing_samples" and "4 consecutive" in m["stop"]["text"]
 
 
 @retry_if_the_machine_stalls()
