@@ -308,6 +308,8 @@ def _stalled_first(run: Run) -> bool:
         inj = run.injected_ns()
         if inj is None or stop.get("t_ns", 0) < inj:
             return True  # it stopped before the fault came: whatever stopped it, not the fault
+    if "--host-fault" in run.row.args and not (run.metrics.get("bus") or {}).get("frames_dropped"):
+        return True  # the host's send errors never acted: it stopped before them
     text = run.metrics.get("stop_reason") or ""
     stall = (stop.get("reason") in ("missing_samples", "stale_samples", "heartbeat_loss", "overruns")
              or "0x8250" in text)
