@@ -19,7 +19,8 @@ def test_readme_starts_with_the_two_fresh_machine_commands():
     assert block[0].startswith("pip install -e . && pumhil run ") and "--sim" in block[0]
     assert block[1] == "pip install -e '.[test]' && python3 -m pytest"
     ci = (ROOT / ".ci" / "run").read_text()
-    assert "\npython3 -m pytest\n" in ci and "pip install" in ci
+    # the README's command as it is (``step`` runs it and keeps its exit code for the end)
+    assert {"python3 -m pytest", "step python3 -m pytest"} & set(ci.splitlines()) and "pip install" in ci
 
 
 def test_every_row_around_the_loop_names_a_test_that_exists():
