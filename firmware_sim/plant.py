@@ -283,151 +283,14 @@ class StagePlant:
         self.t_s = t0 + dt_s
 
     def _run(self, n: int, h: float, t0: float, dx: tuple, dy: tuple) -> None:
-        # Everything the loop touches is a local: see the module docstring.
-        x11, x12, x21, x22, xg1, xg2 = dx
-        y11, y12, y21, y22, yg1, yg2 = dy
-        cx = self._cx
-        cy = self._cy
-        xfr = cx.fr
-        xa0 = cx.a0
-        xa1 = cx.a1
-        xfcp = cx.fcp
-        xfcn = cx.fcn
-        xfsp = cx.fsp
-        xfsn = cx.fsn
-        xdsp = cx.dsp
-        xdsn = cx.dsn
-        xivs2 = cx.ivs2
-        xvcut = cx.vcut
-        xnvcut = -xvcut
-        yfr = cy.fr
-        ya0 = cy.a0
-        ya1 = cy.a1
-        yfcp = cy.fcp
-        yfcn = cy.fcn
-        yfsp = cy.fsp
-        yfsn = cy.fsn
-        ydsp = cy.dsp
-        ydsn = cy.dsn
-        yivs2 = cy.ivs2
-        yvcut = cy.vcut
-        ynvcut = -yvcut
-        band = self._band
-        nband = -band
-        stop = self._stop
-        nstop = -stop
-        c1 = self._c1
-        kacc = self._kacc
-        kvel = self._kvel
-        inv_h = 1.0 / h
-        Fx0 = self._Fx0
-        Fy0 = self._Fy0
-        sx = self._dist_sines["x"]
-        sy = self._dist_sines["y"]
-        exp = math.exp
-        sin = math.sin
-        qx = self._qx
-        vx = self._vx
-        qy = self._qy
-        vy = self._vy
-
-        for k in range(n):
-            # ------------------------------------------------------------ Y (first: X needs it)
-            F = Fy0
-            if sy:
-                t = t0 + (k + 0.5) * h
-                for a, w, ph in sy:
-                    F += a * sin(w * t + ph)
-            moving = True
-            if yfr:
-                if nband <= vy <= band:
-                    drive = F - ya0 * qy - ya1 * vy
-                    if drive > yfsp:
-                        F -= yfsp
-                    elif drive < -yfsn:
-                        F += yfsn
-                    else:
-                        moving = False
-                elif vy > 0.0:
-                    if vy < yvcut:
-                        F -= yfcp + ydsp * exp(-vy * vy * yivs2)
-                    else:
-                        F -= yfcp
-                elif vy < ynvcut:
-                    F += yfcn
-                else:
-                    F += yfcn + ydsn * exp(-vy * vy * yivs2)
-            if moving:
-                qn = y11 * qy + y12 * vy + yg1 * F
-                vn = y21 * qy + y22 * vy + yg2 * F
-                if yfr and ((vy > 0.0 and vn < 0.0) or (vy < 0.0 and vn > 0.0)):
-                    vn = 0.0
-                if qn >= stop:
-                    qn = stop
-                    if vn > 0.0:
-                        vn = 0.0
-                elif qn <= nstop:
-                    qn = nstop
-                    if vn < 0.0:
-                        vn = 0.0
-                ay = (vn - vy) * inv_h
-                qy = qn
-                vy = vn
-            else:
-                ay = -vy * inv_h
-                vy = 0.0
-
-            # ------------------------------------------------------------ X (+ coupling from Y)
-            F = Fx0 + kacc * ay + kvel * vy
-            if vy > 0.0:
-                F += c1
-            elif vy < 0.0:
-                F -= c1
-            if sx:
-                t = t0 + (k + 0.5) * h
-                for a, w, ph in sx:
-                    F += a * sin(w * t + ph)
-            moving = True
-            if xfr:
-                if nband <= vx <= band:
-                    drive = F - xa0 * qx - xa1 * vx
-                    if drive > xfsp:
-                        F -= xfsp
-                    elif drive < -xfsn:
-                        F += xfsn
-                    else:
-                        moving = False
-                elif vx > 0.0:
-                    if vx < xvcut:
-                        F -= xfcp + xdsp * exp(-vx * vx * xivs2)
-                    else:
-                        F -= xfcp
-                elif vx < xnvcut:
-                    F += xfcn
-                else:
-                    F += xfcn + xdsn * exp(-vx * vx * xivs2)
-            if moving:
-                qn = x11 * qx + x12 * vx + xg1 * F
-                vn = x21 * qx + x22 * vx + xg2 * F
-                if xfr and ((vx > 0.0 and vn < 0.0) or (vx < 0.0 and vn > 0.0)):
-                    vn = 0.0
-                if qn >= stop:
-                    qn = stop
-                    if vn > 0.0:
-                        vn = 0.0
-                elif qn <= nstop:
-                    qn = nstop
-                    if vn < 0.0:
-                        vn = 0.0
-                qx = qn
-                vx = vn
-            else:
-                vx = 0.0
-
-        self._qx = qx
-        self._vx = vx
-        self._qy = qy
-        self._vy = vy
+        """``n`` sub-steps of ``h`` from ``t0``: Y first over all of them (nothing of X acts
+        on Y), then X with Y's coupling forces of each sub-step."""
+        self._qy, self._vy, ay, vy = _integrate_axis(
+            self._cy, dy, self._qy, self._vy, n, h, t0, self._dist_sines["y"], self._Fy0,
+            self._band, self._stop, None)
+        self._qx, self._vx, _, _ = _integrate_axis(
+            self._cx, dx, self._qx, self._vx, n, h, t0, self._dist_sines["x"], self._Fx0,
+            self._band, self._stop, (ay, vy, self._kacc, self._kvel, self._c1))
 
     def sample_counts(self) -> tuple[int, int]:
         """Encoder reading now, ``(x, y)`` integer counts: true position plus gaussian noise,
@@ -466,3 +329,77 @@ class StagePlant:
     def effective_input_v(self) -> tuple[float, float]:
         """``(x, y)`` drive inputs after saturation and dead zone (disturbance excluded)."""
         return (self._ux_eff, self._uy_eff)
+
+
+def _integrate_axis(c: _AxisConsts, disc: tuple, q: float, v: float, n: int, h: float,
+                    t0: float, sines: tuple, F0: float, band: float, stop: float,
+                    coupling: tuple | None) -> tuple[float, float, list[float], list[float]]:
+    """``n`` sub-steps of one axis: the exact discretisation ``disc`` of its linear part, the
+    input-disturbance sines, Stribeck friction with stiction inside ``±band``, the hard stops
+    at ``±stop``. ``coupling`` = (Y's accelerations, Y's velocities per sub-step, k_acc,
+    k_vel, c1) adds Y's forces on X. Returns the end state and the axis' acceleration and
+    velocity after each sub-step (what X's coupling needs of Y)."""
+    # Everything the loop touches is a local: see the module docstring.
+    m11, m12, m21, m22, g1, g2 = disc
+    fr, a0, a1, fcp, fcn, fsp, fsn = c.fr, c.a0, c.a1, c.fcp, c.fcn, c.fsp, c.fsn
+    dsp, dsn, ivs2, vcut = c.dsp, c.dsn, c.ivs2, c.vcut
+    nvcut, nband, nstop, inv_h = -vcut, -band, -stop, 1.0 / h
+    exp, sin = math.exp, math.sin
+    acc, vel = [0.0] * n, [0.0] * n
+    coupled = coupling is not None
+    if coupling is not None:
+        ay_s, vy_s, kacc, kvel, c1 = coupling
+    for k in range(n):
+        if not coupled:
+            F = F0
+        else:
+            vy = vy_s[k]
+            F = F0 + kacc * ay_s[k] + kvel * vy
+            if vy > 0.0:
+                F += c1
+            elif vy < 0.0:
+                F -= c1
+        if sines:
+            t = t0 + (k + 0.5) * h
+            for a, w, ph in sines:
+                F += a * sin(w * t + ph)
+        moving = True
+        if fr:
+            if nband <= v <= band:
+                drive = F - a0 * q - a1 * v
+                if drive > fsp:
+                    F -= fsp
+                elif drive < -fsn:
+                    F += fsn
+                else:
+                    moving = False
+            elif v > 0.0:
+                if v < vcut:
+                    F -= fcp + dsp * exp(-v * v * ivs2)
+                else:
+                    F -= fcp
+            elif v < nvcut:
+                F += fcn
+            else:
+                F += fcn + dsn * exp(-v * v * ivs2)
+        if moving:
+            qn = m11 * q + m12 * v + g1 * F
+            vn = m21 * q + m22 * v + g2 * F
+            if fr and ((v > 0.0 and vn < 0.0) or (v < 0.0 and vn > 0.0)):
+                vn = 0.0
+            if qn >= stop:
+                qn = stop
+                if vn > 0.0:
+                    vn = 0.0
+            elif qn <= nstop:
+                qn = nstop
+                if vn < 0.0:
+                    vn = 0.0
+            acc[k] = (vn - v) * inv_h
+            q = qn
+            v = vn
+        else:
+            acc[k] = -v * inv_h
+            v = 0.0
+        vel[k] = v
+    return q, v, acc, vel

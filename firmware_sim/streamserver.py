@@ -21,6 +21,7 @@ import logging
 import selectors
 import socket
 import time
+from abc import ABC, abstractmethod
 from collections import deque
 from typing import Any, ClassVar, Generic, TypeVar
 
@@ -106,7 +107,7 @@ class StreamClient:
 C = TypeVar("C", bound=StreamClient)
 
 
-class StreamServer(Generic[C]):
+class StreamServer(ABC, Generic[C]):
     """The machinery of a server of stream clients on ``hub``'s reactor; a protocol
     subclasses it (:class:`~.socketcand.SocketcandServer`,
     :class:`~.unixcan.UnixCanServer`) and calls :meth:`_serve` with its listening socket.
@@ -148,40 +149,42 @@ class StreamServer(Generic[C]):
         self._managed_timer: Timer | None = None
 
     # ------------------------------------------------------------------ the protocol's
+    @abstractmethod
     def _peer_name(self, sock: socket.socket, addr: Any) -> str:
         """The client's name in log lines and :attr:`client_log`."""
-        raise NotImplementedError
 
+    @abstractmethod
     def _new_client(self, sock: socket.socket, addr: Any) -> C:
         """The client of an accepted connection (non-blocking already)."""
-        raise NotImplementedError
 
+    @abstractmethod
     def _greet(self, c: C) -> None:
         """The first thing a client gets, once its socket is watched."""
-        raise NotImplementedError
 
+    @abstractmethod
     def _refusal(self) -> bytes:
         """What a client beyond ``max_clients`` gets before it is closed."""
-        raise NotImplementedError
 
+    @abstractmethod
     def _parse(self, c: C, buf: bytes) -> None:
         """Act on what ``c`` sent; what ends inside a message goes back to ``c.rbuf``."""
-        raise NotImplementedError
 
+    @abstractmethod
     def _write(self, c: C) -> None:
         """What is queued for ``c`` onto ``c.out`` in the protocol's framing, then
         :meth:`_send_out`."""
-        raise NotImplementedError
 
+    @abstractmethod
     def _keeps_batching(self, c: C) -> bool:
         """Whether a listener just written to gets a next batch (a hold until then)."""
-        raise NotImplementedError
 
+    @abstractmethod
     def deliver(self, f: Frame, src: object) -> None:
-        raise NotImplementedError
+        """The hub's frame ``f`` (not from ``src``) to every client, in the protocol's form."""
 
+    @abstractmethod
     def flush_all(self, drain_s: float = EXIT_DRAIN_S) -> None:
-        raise NotImplementedError
+        """At exit: every client's queued frames out, for up to ``drain_s``."""
 
     # ------------------------------------------------------------------ server socket
     def _serve(self, listener: socket.socket) -> None:
