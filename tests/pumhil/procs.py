@@ -277,3 +277,34 @@ def small_tmpfs(folder: Path, size: str) -> Iterator[Path]:
         yield d
     finally:
         subprocess.run(["umount", "-l", str(d)], check=False)
+
+
+class FakeSocketcand:
+    """A socketcand server in a thread: the handshake, then ``frames``, then silence (or,
+    with ``echo``, the echo when asked) until the client closes."""
+
+    def __init__(self, frames: bytes, echo: bool = True):
+        import socket
+
+        self.srv = socket.create_server(("127.0.0.1", 0))
+        self.port = self.srv.getsockname()[1]
+        self.frames, self.echo = frames, echo
+        self.thread = threading.Thread(target=self._serve, daemon=True)
+        self.thread.start()
+
+    def _serve(self) -> None:
+        conn, _ = self.srv.accept()
+        with conn:
+            conn.sendall(b"< hi >")
+            for _ in range(2):               # < open vcan0 >, < rawmode >
+                conn.recv(256)
+                conn.sendall(b"< ok >")
+            conn.sendall(self.frames)
+            if conn.recv(256) == b"< echo >" and self.echo:
+                conn.sendall(b"< echo >")
+            conn.recv(256)                   # until the client closes
+        self.srv.close()
+
+    def kwargs(self) -> dict:
+        return {"interface": "socketcand", "host": "127.0.0.1", "port": self.port,
+                "channel": "vcan0"}

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from procs import ROOT, env
+from procs import ROOT, FakeSocketcand, env
 
 pytestmark = pytest.mark.usefixtures("no_leftover_processes")
 
@@ -127,37 +127,6 @@ def test_a_real_time_trace_holds_every_frame(tmp_path):
 
 
 # ---------------------------------------------------------------------------- the logger alone
-
-class FakeSocketcand:
-    """A socketcand server in a thread: the handshake, then ``frames``, then silence (or,
-    with ``echo``, the echo when asked)."""
-
-    def __init__(self, frames: bytes, echo: bool):
-        import socket
-        import threading
-
-        self.srv = socket.create_server(("127.0.0.1", 0))
-        self.port = self.srv.getsockname()[1]
-        self.frames, self.echo = frames, echo
-        self.thread = threading.Thread(target=self._serve, daemon=True)
-        self.thread.start()
-
-    def _serve(self) -> None:
-        conn, _ = self.srv.accept()
-        with conn:
-            conn.sendall(b"< hi >")
-            for _ in range(2):               # < open vcan0 >, < rawmode >
-                conn.recv(256)
-                conn.sendall(b"< ok >")
-            conn.sendall(self.frames)
-            if conn.recv(256) == b"< echo >" and self.echo:
-                conn.sendall(b"< echo >")
-            conn.recv(256)                   # until the logger closes
-
-    def kwargs(self) -> dict:
-        return {"interface": "socketcand", "host": "127.0.0.1", "port": self.port,
-                "channel": "vcan0"}
-
 
 FRAMES = (b"< frame 181 1702490000.123456 0100000037020000 >< frame 080 1702490000.123500  >"
           b"< frame 12345678 1702490000.200000 ff >")

@@ -4,10 +4,8 @@
 
 from __future__ import annotations
 
-import socket
-import threading
-
 import can
+from procs import FakeSocketcand
 
 from pumhil.ops.recorder import TraceLogger
 from pumhil.protocol.cobid import from_master
@@ -25,33 +23,9 @@ FRAMES = (b"< frame 000 1702490000.000100 0100 >"                  # NMT start, 
 HOST = {0x000, 0x080, 0x201, 0x202}
 
 
-class FakeSocketcand:
-    """The handshake, ``FRAMES``, then the echo the trace asks for at its stop."""
-
-    def __init__(self) -> None:
-        self.srv = socket.create_server(("127.0.0.1", 0))
-        self.port = self.srv.getsockname()[1]
-        self.thread = threading.Thread(target=self._serve, daemon=True)
-        self.thread.start()
-
-    def _serve(self) -> None:
-        conn, _ = self.srv.accept()
-        with conn:
-            conn.sendall(b"< hi >")
-            for _ in range(2):               # < open vcan0 >, < rawmode >
-                conn.recv(256)
-                conn.sendall(b"< ok >")
-            conn.sendall(FRAMES)
-            if conn.recv(256) == b"< echo >":
-                conn.sendall(b"< echo >")
-            conn.recv(256)
-        self.srv.close()
-
-
 def test_the_host_s_frames_read_back_as_sent_and_the_drives_as_received(tmp_path):
-    server = FakeSocketcand()
-    trace = TraceLogger({"interface": "socketcand", "host": "127.0.0.1", "port": server.port,
-                         "channel": "vcan0"}, tmp_path / "trace.log")
+    server = FakeSocketcand(FRAMES)
+    trace = TraceLogger(server.kwargs(), tmp_path / "trace.log")
     trace.stop()
     msgs = list(can.LogReader(tmp_path / "trace.log"))
     assert len(msgs) == 9
