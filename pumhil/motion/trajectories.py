@@ -85,7 +85,8 @@ class _Enveloped(Trajectory):
         """The un-enveloped shape and its derivatives, (x, y) each."""
 
     def at(self, t_s: float) -> Reference:
-        t = min(max(t_s, 0.0), self.duration_s)
+        d = self.duration_s
+        t = t_s if 0.0 <= t_s <= d else (0.0 if t_s < 0.0 else d)  # the loop's 1 kHz: no calls
         (sx, sy), (vx, vy), (ax, ay) = self._shape(t)
         if self.fade_in_s > 0.0 and t < self.fade_in_s:
             e, de, dde = smootherstep(t / self.fade_in_s)

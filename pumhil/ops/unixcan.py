@@ -38,6 +38,7 @@ import select
 import socket
 import struct
 import time
+from collections.abc import Sequence
 from typing import Any
 
 import can
@@ -144,6 +145,23 @@ def socket_address(path: str) -> str | bytes:
     return path
 
 
+def _record(msg: can.Message) -> bytes:
+    """A frame as one wire record."""
+    if msg.is_fd:
+        raise can.CanOperationError("unixcan carries classic CAN frames only (no CAN FD)")
+    cid = msg.arbitration_id
+    if msg.is_extended_id:
+        cid |= CAN_EFF_FLAG
+    if msg.is_remote_frame:
+        cid |= CAN_RTR_FLAG
+    if msg.is_error_frame:
+        cid |= CAN_ERR_FLAG
+    try:
+        return _pack(cid, msg.dlc, msg.data)
+    except struct.error as exc:
+        raise can.CanOperationError(f"unixcan: cannot send {msg}: {exc}") from None
+
+
 class UnixCanBus(can.BusABC):
     """``interface="unixcan"``: a member of the simulator's bus over its Unix socket.
 
@@ -242,27 +260,21 @@ class UnixCanBus(can.BusABC):
 
     # ------------------------------------------------------------------ send
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        if msg.is_fd:
-            raise can.CanOperationError("unixcan carries classic CAN frames only (no CAN FD)")
-        cid = msg.arbitration_id
-        if msg.is_extended_id:
-            cid |= CAN_EFF_FLAG
-        if msg.is_remote_frame:
-            cid |= CAN_RTR_FLAG
-        if msg.is_error_frame:
-            cid |= CAN_ERR_FLAG
-        data = msg.data
-        try:
-            rec = _pack(cid, msg.dlc, data)
-        except struct.error as exc:
-            raise can.CanOperationError(f"unixcan: cannot send {msg}: {exc}") from None
+        self._write(_record(msg), timeout)
+
+    def send_batch(self, msgs: Sequence[can.Message], timeout: float | None = None) -> None:
+        """Several frames in one write, in order: the loop's two RPDOs cost one system call
+        and wake the simulator once (pumhil/rt/drives.py uses it where a bus has it)."""
+        self._write(b"".join([_record(m) for m in msgs]), timeout)
+
+    def _write(self, rec: bytes, timeout: float | None) -> None:
         try:
             n = self._send(rec)
         except BlockingIOError:
             n = self._send_blocked(rec, timeout)
         except OSError as exc:
             raise self._lost("transmit", exc) from None
-        if n != RECORD_SIZE:
+        if n != len(rec):
             self._send_rest(rec, n)
 
     def _send_blocked(self, rec: bytes, timeout: float | None) -> int:

@@ -197,6 +197,25 @@ class Supervisor:
             return self.trip
         soft = self._soft
         jump = self._jump * (periods if periods > 1.0 else 1.0)
+        # Every cycle passes: one chained comparison per limit decides that (the slow path
+        # below names what failed). Python spends more on loops and calls than on compares.
+        vmax, tb = self._vmax, self._two_brake
+        if (-jump <= dqx <= jump and -jump <= dqy <= jump and -soft <= qx <= soft
+                and -soft <= qy <= soft and -vmax <= vx <= vmax and -vmax <= vy <= vmax
+                and -soft <= qx + vx * abs(vx) / tb <= soft
+                and -soft <= qy + vy * abs(vy) / tb <= soft
+                and (rx is None or ry is None
+                     or (-self._ferr <= qx - rx <= self._ferr
+                         and -self._ferr <= qy - ry <= self._ferr))):
+            return None
+        return self._motion_trip(t_ns, qx, qy, vx, vy, dqx, dqy, jump, rx, ry)
+
+    def _motion_trip(self, t_ns: int, qx: float, qy: float, vx: float, vy: float,
+                     dqx: float, dqy: float, jump: float, rx: float | None,
+                     ry: float | None) -> Trip | None:
+        """The first limit :meth:`check_motion`'s fast path found broken, named. (A NaN
+        fails the fast path and breaks no limit here: the command check stops it.)"""
+        soft = self._soft
         for i, q, v, dq in ((0, qx, vx, dqx), (1, qy, vy, dqy)):
             ax = self.AXES[i]
             if dq > jump or dq < -jump:
@@ -233,6 +252,10 @@ class Supervisor:
         marks a TPDO that arrived but whose sample_time_us did not advance."""
         if self.trip is not None:
             return self.trip
+        if fresh_x and fresh_y:
+            m = self.missing
+            m[0] = m[1] = 0
+            return None
         for i, fresh, stale in ((0, fresh_x, stale_x), (1, fresh_y, stale_y)):
             if fresh:
                 self.missing[i] = 0
@@ -247,6 +270,14 @@ class Supervisor:
         return None
 
     # ------------------------------------------------------------------ drive status
+    def check_statuses(self, t_ns: int, sw_x: int, sw_y: int) -> Trip | None:
+        """:meth:`check_status` of both axes, which should be enabled, in one call."""
+        if (self.trip is None and not (sw_x | sw_y) & (_FAULT | _LIMIT_BITS)
+                and (sw_x & _ENABLED_MASK) == _ENABLED_VALUE
+                and (sw_y & _ENABLED_MASK) == _ENABLED_VALUE):
+            return None
+        return self.check_status(t_ns, 0, sw_x, True) or self.check_status(t_ns, 1, sw_y, True)
+
     def check_status(self, t_ns: int, axis: int, statusword: int,
                      expect_enabled: bool) -> Trip | None:
         """The statusword of a fresh TPDO. Fault and limit-switch bits always trip once armed;
@@ -305,6 +336,9 @@ class Supervisor:
         if self.trip is not None:
             return self.trip
         if not self.armed:
+            return None
+        last, limit = self.last_heartbeat_ns, self._hb_timeout_ns
+        if t_ns - last[0] <= limit and t_ns - last[1] <= limit:
             return None
         for i in (0, 1):
             age = t_ns - self.last_heartbeat_ns[i]
@@ -372,20 +406,15 @@ class Supervisor:
             return 0.0, 0.0
         umax = self._umax
         step = self._slew * dt_s
-        out = []
-        for i, u in ((0, ux), (1, uy)):
-            if u > umax:
-                u = umax
-            elif u < -umax:
-                u = -umax
-            p = self._u_prev[i]
-            if u > p + step:
-                u = p + step
-            elif u < p - step:
-                u = p - step
-            self._u_prev[i] = u
-            out.append(u)
-        return out[0], out[1]
+        prev = self._u_prev
+        ux = _clamp(_clamp(ux, -umax, umax), prev[0] - step, prev[0] + step)
+        uy = _clamp(_clamp(uy, -umax, umax), prev[1] - step, prev[1] + step)
+        prev[0], prev[1] = ux, uy
+        return ux, uy
+
+
+def _clamp(u: float, lo: float, hi: float) -> float:
+    return lo if u < lo else hi if u > hi else u
 
 
 def _emcy_name(code: int) -> str:

@@ -161,23 +161,29 @@ class ControlStep:
     def _samples(self, s: Samples, t_ns: int) -> bool:
         """Fresh and stale samples, the supervisor's sample and heartbeat checks; returns
         whether this is a control sample (both axes fresh)."""
-        fresh = [s.fresh[0], s.fresh[1]]
-        stale = [False, False]
-        for i in (0, 1):
-            if fresh[i]:
-                st = s.sample_us[i]
-                if self.seen[i] and st == self.seen_st[i]:
-                    fresh[i], stale[i] = False, True
-                self.seen[i], self.seen_st[i] = True, st
-        self.missing = (0 if fresh[0] else 1) | (0 if fresh[1] else 2)
-        if self.missing:
+        fresh_x, fresh_y = s.fresh[0], s.fresh[1]
+        st_x, st_y = s.sample_us[0], s.sample_us[1]
+        seen, seen_st = self.seen, self.seen_st
+        # unrolled per axis: this runs every cycle, and loops and lists cost more than it does
+        stale_x = stale_y = False
+        if fresh_x:
+            if seen[0] and st_x == seen_st[0]:
+                fresh_x, stale_x = False, True
+            seen[0], seen_st[0] = True, st_x
+        if fresh_y:
+            if seen[1] and st_y == seen_st[1]:
+                fresh_y, stale_y = False, True
+            seen[1], seen_st[1] = True, st_y
+        self.missing = missing = (0 if fresh_x else 1) | (0 if fresh_y else 2)
+        if missing:
             self.missing_cycles += 1
+        sup = self.sup
         if self.phase != _ENABLE:
-            self.sup.check_samples(t_ns, fresh[0], fresh[1], stale[0], stale[1])
-        self.sup.check_heartbeats(t_ns)
+            sup.check_samples(t_ns, fresh_x, fresh_y, stale_x, stale_y)
+        sup.check_heartbeats(t_ns)
         self.sw = (s.status[0], s.status[1])
-        self.sample_us = (s.sample_us[0], s.sample_us[1])
-        return not self.missing
+        self.sample_us = (st_x, st_y)
+        return not missing
 
     def _positions(self, s: Samples) -> None:
         raw_x, raw_y = s.counts[0], s.counts[1]
@@ -277,8 +283,7 @@ class ControlStep:
                               self.dq_y, self.dt_us / self.period_us,
                               rpx if not ramping else None, rpy)
         if tr is None:
-            tr = (sup.check_status(t_ns, 0, self.sw[0], True)
-                  or sup.check_status(t_ns, 1, self.sw[1], True))
+            tr = sup.check_statuses(t_ns, self.sw[0], self.sw[1])
         if tr is None:
             self.uc_x_v, self.uc_y_v = self.ctrl.update(q, (self.v_x, self.v_y), ref, self.dt_s)
             ux, uy = self.uc_x_v, self.uc_y_v

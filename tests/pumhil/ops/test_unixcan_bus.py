@@ -112,6 +112,25 @@ def test_send_is_one_can_frame_record(server):
         bus.shutdown()
 
 
+def test_send_batch_is_the_same_records_in_one_write(server):
+    bus = server.client()
+    try:
+        frames = [can.Message(arbitration_id=0x201, data=bytearray(b"\x0f\x00\x2c\x01"),
+                              is_extended_id=False),
+                  can.Message(arbitration_id=0x202, data=bytearray(b"\x06\x00\xd4\xfe"),
+                              is_extended_id=False)]
+        bus.send_batch(frames)
+        # the records send() would write, in order
+        assert server.read(32, timeout=0.5) == (rec(0x201, b"\x0f\x00\x2c\x01")
+                                                + rec(0x202, b"\x06\x00\xd4\xfe"))
+        with pytest.raises(can.CanOperationError):  # nothing of a bad batch is sent
+            bus.send_batch([frames[0], can.Message(arbitration_id=0x1, data=b"x" * 12,
+                                                   is_fd=True)])
+        assert server.read(16, timeout=0.2) == b""
+    finally:
+        bus.shutdown()
+
+
 def test_records_split_across_reads_and_batched_in_one(server):
     bus = server.client()
     try:

@@ -3,6 +3,8 @@
 import math
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from pumhil.config import Limits, SafetyConfig
 from pumhil.rt.safety import Reason, Supervisor
@@ -212,3 +214,45 @@ def test_bus_load_warns_then_stops_after_its_time():
     assert sup.check_bus_load(300 * ms, 1.5) is None            # 150 ms above: not yet
     tr = sup.check_bus_load(350 * ms, 1.5)                      # 200 ms above: stop
     assert tr is not None and tr.reason is Reason.BUS_OVERLOAD and tr.exit_code == 4
+
+
+# The fast paths (one chained comparison for the cycle that passes every check) decide as the
+# named checks behind them do, at and around every limit, NaN included.
+_around = st.sampled_from([0.0, 0.05, -0.05, 0.2, -0.2, 0.5, -0.5, 0.5000001, 9.5, -9.5,
+                           9.6, 99.0, 100.0, -100.0, 100.5, math.nan])
+_speeds = st.sampled_from([0.0, 10.0, -10.0, 60.0, 99.9, 100.0, -100.0, 100.1, math.nan])
+
+
+@settings(max_examples=400, deadline=None)
+@given(q=st.tuples(_around, _around), v=st.tuples(_speeds, _speeds),
+       dq=st.tuples(_around, _around), e=st.one_of(st.none(), st.tuples(_around, _around)),
+       periods=st.sampled_from([1.0, 2.0]))
+def test_motion_fast_path_decides_as_the_named_checks(q, v, dq, e, periods):
+    ref = (None, None) if e is None else (q[0] - e[0], q[1] - e[1])
+    fast = motion(armed(), q=q, v=v, dq=dq, ref=ref, periods=periods)
+    s = armed()
+    named = s._motion_trip(5, q[0], q[1], v[0], v[1], dq[0], dq[1],
+                           s._jump * max(periods, 1.0), ref[0], ref[1])
+    assert (fast is None) == (named is None)
+    if fast is not None:
+        assert (fast.reason, fast.axis) == (named.reason, named.axis)
+
+
+@given(sw=st.tuples(st.integers(0, 0xFFFF), st.integers(0, 0xFFFF)))
+def test_both_statuses_in_one_call_decide_as_each_alone(sw):
+    both = armed().check_statuses(3, sw[0], sw[1])
+    s = armed()
+    each = s.check_status(3, 0, sw[0], True) or s.check_status(3, 1, sw[1], True)
+    assert (both is None) == (each is None)
+    if both is not None:
+        assert (both.reason, both.axis, both.text) == (each.reason, each.axis, each.text)
+
+
+@given(fresh=st.tuples(st.booleans(), st.booleans()), before=st.integers(0, 1))
+def test_samples_fast_path_keeps_the_counts(fresh, before):
+    s = armed()
+    assert s._missing_limit > before + 1  # no trip: the counts are the subject
+    for _ in range(before):
+        s.check_samples(1, False, False)
+    assert s.check_samples(2, *fresh) is None
+    assert s.missing == [0 if fresh[0] else before + 1, 0 if fresh[1] else before + 1]
