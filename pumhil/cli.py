@@ -411,6 +411,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--jobs", "-j", type=int, default=2, help="parallel simulations (default 2)")
     _add_stage_args(p)
     p.set_defaults(func=cmd_sweep)
+    from pumhil.offline.campaign.cli import add_parser as add_campaign_parser
+
+    _add_stage_args(add_campaign_parser(sub))  # pumhil campaign SPEC.yaml (issue 15)
 
     _add_run_parser(sub)
     _add_report_check_parsers(sub)
