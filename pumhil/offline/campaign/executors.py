@@ -59,7 +59,7 @@ def run_dask(tasks: list[Task], scheduler: str, progress: Progress | None = None
     with client:
         futures = client.map(fn, tasks, pure=False)
         index = {f.key: i for i, f in enumerate(futures)}
-        for done, fut in enumerate(as_completed(futures), 1):
+        for done, fut in enumerate(as_completed(futures, loop=client.loop), 1):
             fut.result()  # a failed run fails here, with its own exception
             if progress is not None:
                 progress(done, n, task_label(tasks[index[fut.key]]))
