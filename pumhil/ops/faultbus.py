@@ -18,12 +18,14 @@ Specs, ``KIND[:key=value,...]``, several separated by ``;``:
 =================  =========================================================================
 ``send_error``     ``bus.send`` raises instead of sending
 ``recv_error``     ``bus.recv`` raises
+``stall``          ``bus.send`` blocks ``ms=`` milliseconds, then sends: the host stalled (the
+                   VM, a page fault, a debugger) - the loop late, whatever its priority
 =================  =========================================================================
 
 keys: ``at=S`` (seconds after the bus was opened) or ``after=N`` (the N-th call, 1-based) or
 ``p=P`` (each call with probability P); ``count=N`` consecutive calls fail (default 1; with
 ``p`` a burst); ``for=S`` every call in a window from ``at``; ``frame=sync|rpdo|nmt|any`` or
-``id=0x201`` (send only); ``error=``:
+``id=0x201`` (send only); ``ms=`` (stall only, required); ``error=``:
 
 * ``enobufs`` (default): ``can.CanOperationError("Failed to transmit: No buffer space
   available", errno.ENOBUFS)``, what SocketCAN raises when the interface's transmit queue is
@@ -50,11 +52,13 @@ __all__ = ["FaultBus", "HostFault", "parse_host_faults", "wrap_bus_kwargs", "reg
            "INTERFACE"]
 
 INTERFACE = "faultbus"
-KINDS = ("send_error", "recv_error")
+KINDS = ("send_error", "recv_error", "stall")
+#: the call each kind acts on (``after=N`` counts that call's)
+_SIDE = {"send_error": "send", "recv_error": "recv", "stall": "send"}
 ERRORS = ("enobufs", "enetdown", "timeout", "error", "oserror")
 _FRAMES = {"sync": lambda cid: cid == 0x080, "nmt": lambda cid: cid == 0x000,
            "rpdo": lambda cid: 0x201 <= cid <= 0x27F, "any": lambda cid: True}
-_KEYS = ("at", "after", "p", "count", "for", "frame", "id", "error")
+_KEYS = ("at", "after", "p", "count", "for", "frame", "id", "error", "ms")
 
 
 class HostFaultError(ValueError):
@@ -72,6 +76,7 @@ class HostFault:
     frame: str = "any"
     id: int | None = None
     error: str = "enobufs"
+    ms: float | None = None
     text: str = ""
 
     def make_error(self) -> Exception:
@@ -113,10 +118,10 @@ def _parse_one(text: str) -> HostFault:
                                  + (f" (did you mean {hint[0]!r}?)" if hint else "")
                                  + f"; known: {', '.join(_KEYS)}")
         try:
-            if k in ("at", "for", "p"):
+            if k in ("at", "for", "p", "ms"):
                 f = float(v)
                 if not math.isfinite(f) or f < 0 or (k == "p" and not 0 < f <= 1) \
-                        or (k == "for" and f <= 0):
+                        or (k in ("for", "ms") and f <= 0):
                     raise ValueError
                 kw["for_s" if k == "for" else k] = f
             elif k in ("after", "count"):
@@ -142,7 +147,8 @@ def _parse_one(text: str) -> HostFault:
                        "p": "a probability in (0, 1]", "after": "an integer >= 1",
                        "count": "an integer >= 1", "id": "a CAN id 0..0x7FF",
                        "frame": f"one of {', '.join(_FRAMES)}",
-                       "error": f"one of {', '.join(ERRORS)}"}[k]
+                       "error": f"one of {', '.join(ERRORS)}",
+                       "ms": "a number of milliseconds > 0"}[k]
             raise HostFaultError(f"{where}: {k} = {v!r}: expected {allowed}") from None
     hf = HostFault(**kw)
     if sum(x is not None for x in (hf.at, hf.after, hf.p)) == 0:
@@ -150,6 +156,9 @@ def _parse_one(text: str) -> HostFault:
                              f"call) or p= (a probability)")
     if hf.kind == "recv_error" and (hf.id is not None or hf.frame != "any"):
         raise HostFaultError(f"{where}: frame=/id= select sends only")
+    if (hf.kind == "stall") != (hf.ms is not None):
+        raise HostFaultError(f"{where}: ms= " + ("is required: how long the send blocks"
+                                                  if hf.kind == "stall" else "is for stall only"))
     return hf
 
 
@@ -166,16 +175,17 @@ class _Injector:
         self.faults = faults
         self.rng = random.Random(seed)
         self.t0 = time.monotonic()
-        self.calls = {"send_error": 0, "recv_error": 0}
+        self.calls = {"send": 0, "recv": 0}
         self.left = [0] * len(faults)      # calls still to fail in the current burst
         self.started = [False] * len(faults)
         self.injected = 0
 
-    def check(self, kind: str, can_id: int | None) -> Exception | None:
-        n = self.calls[kind] = self.calls[kind] + 1
+    def check(self, side: str, can_id: int | None) -> HostFault | None:
+        """The fault that hits this ``side`` (send or recv) call, if one does."""
+        n = self.calls[side] = self.calls[side] + 1
         t = time.monotonic() - self.t0
         for i, f in enumerate(self.faults):
-            if f.kind != kind:
+            if _SIDE[f.kind] != side:
                 continue
             if can_id is not None and (f.id is not None and can_id != f.id
                                        or not _FRAMES[f.frame](can_id)):
@@ -198,7 +208,7 @@ class _Injector:
                 hit = True
             if hit:
                 self.injected += 1
-                return f.make_error()
+                return f
         return None
 
 
@@ -234,15 +244,18 @@ class FaultBus(can.BusABC):
         return self._inj.injected
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        exc = self._inj.check("send_error", msg.arbitration_id)
-        if exc is not None:
-            raise exc
+        f = self._inj.check("send", msg.arbitration_id)
+        if f is not None:
+            if f.kind != "stall":
+                raise f.make_error()
+            assert f.ms is not None
+            time.sleep(f.ms * 1e-3)
         self.inner.send(msg, timeout)
 
     def _recv_internal(self, timeout: float | None):
-        exc = self._inj.check("recv_error", None)
-        if exc is not None:
-            raise exc
+        f = self._inj.check("recv", None)
+        if f is not None:
+            raise f.make_error()
         return self.inner.recv(timeout), True
 
     def fileno(self) -> int:

@@ -422,6 +422,7 @@ def summary_text(doc: dict, *, experiment: str, controller: str, run_dir: Path,
         f"pumhil run: {experiment} with {controller} ({mode})",
         f"status: {doc['status']} (exit {doc['exit_code']})"
         + (f" - {doc['stop_reason']}" if doc.get("stop_reason") else ""),
+        *([f"timing: {doc['stop_kind']}"] if doc.get("stop_kind") else []),
         f"tracking (eq 33, t >= {doc['evaluation']['start_s']:g} s, "
         f"{doc['evaluation']['n_samples']} samples): "
         f"x rms {_fmt(doc['x']['rms_um'], ' um')} max {_fmt(doc['x']['max_um'], ' um')}, "

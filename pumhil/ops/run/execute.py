@@ -463,7 +463,22 @@ class _Run:
             doc["host_error"] = self.host_error
         if self.sim is not None and self.sim.stats_line:
             doc["simulator"] = self.sim.stats_line
+        if doc.get("stop") and not plan.lockstep and self._recorded:
+            self._stop_kind(doc)
         return doc
+
+    def _stop_kind(self, doc: dict) -> None:
+        """A real-time stop's kind of lateness, from the records and the trace just closed."""
+        from pumhil.ops.run.stopkind import Timing, classify_run
+
+        st = self.plan.stage
+        kind = classify_run(self.plan.out_dir,
+                            Timing(st.loop.period_s, st.loop.sample_timeout_s,
+                                   st.safety.late_threshold_s),
+                            (st.axes.x.node_id, st.axes.y.node_id), simulated=self.sim is not None)
+        if kind is not None:
+            doc["stop"]["kind"] = kind.as_dict()
+            doc["stop_kind"] = kind.text
 
     def _write_files(self, doc: dict) -> None:
         from pumhil.ops.dashboard.ending import stall_hint
@@ -496,6 +511,8 @@ class _Run:
         expected = (doc.get("stop") or {}).get("reason") in plan.expected_stops  # an accept step's aim
         if doc.get("stop_reason") and int(doc["exit_code"]) != EXIT_OK and not expected:
             self.out.warn(f"{doc['status']}: {doc['stop_reason']}")
+            if doc.get("stop_kind"):
+                self.out.warn(f"timing: {doc['stop_kind']}")
             hint = stall_hint(doc)   # a stall's stop: what to try next
             if hint:
                 self.out.warn(f"hint: {hint}")

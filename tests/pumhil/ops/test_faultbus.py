@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import errno
+import time
 
 import can
 import pytest
@@ -105,6 +106,9 @@ def test_probability_is_seeded():
     ("send_error:p=2", "probability"),
     ("send_error:after=1,error=boom", "one of enobufs"),
     ("recv_error:after=1,frame=rpdo", "sends only"),
+    ("stall:after=1", "ms= is required"),
+    ("stall:after=1,ms=0", "milliseconds > 0"),
+    ("send_error:after=1,ms=5", "for stall only"),
 ])
 def test_bad_specs(text, fragment):
     with pytest.raises(HostFaultError, match=fragment):
@@ -139,3 +143,21 @@ def test_drives_drop_a_frame_on_a_transient_error_and_give_up_after_the_limit():
             d.send_sync(1)
     finally:
         b.shutdown()
+
+
+def test_a_stall_blocks_the_matching_send_then_sends_it():
+    b = fault_bus("stall:after=2,ms=30,frame=sync", channel="fb-stall")
+    peer = can.Bus(interface="virtual", channel="fb-stall")
+    try:
+        took = []
+        # after=2: the first SYNC from the 2nd send on (the 2nd is an RPDO, not selected)
+        for cid in (0x080, 0x201, 0x080, 0x080):
+            t0 = time.monotonic()
+            b.send(msg(cid))
+            took.append(time.monotonic() - t0)
+        assert took[2] >= 0.030
+        assert [peer.recv(0.1).arbitration_id for _ in range(4)] == [0x080, 0x201, 0x080, 0x080]
+        assert b.injected == 1
+    finally:
+        b.shutdown()
+        peer.shutdown()

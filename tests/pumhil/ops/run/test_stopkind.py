@@ -61,8 +61,21 @@ def test_a_late_sync_is_the_loop_late_with_its_lateness_and_gap():
     k = classify(r, TIMING, trace_of(r))
     assert k is not None and k.kind == "loop late"
     assert k.numbers["cycle"] == 100 and k.numbers["lateness_us"] == 8005.0
-    assert k.numbers["sync_gap_ms"] == pytest.approx(9.0)
+    assert k.numbers["sync_gap_ms"] == pytest.approx(1.0)
+    assert k.numbers["stall_ms"] == pytest.approx(8.005)
     assert "cycle 100's SYNC 8005 µs after its deadline" in k.text
+
+
+def test_a_stall_after_a_sync_is_the_loop_late_in_that_cycle():
+    """The loop stamped the SYNC on time and then did not run for 15 ms: that cycle's
+    samples missed their window, and the bus took the next SYNC as late as the loop sent it."""
+    r = records()
+    r["t_sync_ns"][101:] += 15_000_000
+    r["t_deadline_ns"][101:] += 15_000_000
+    miss_x(r, range(100, 101), 104)
+    k = classify(r, TIMING, trace_of(r, sync_late_ms={k: 15.0 for k in range(101, 200)}))
+    assert k is not None and k.kind == "loop late"
+    assert k.numbers["cycle"] == 100 and k.numbers["sync_gap_ms"] == pytest.approx(16.0)
 
 
 def test_a_gap_between_syncs_alone_is_the_loop_late():
@@ -71,7 +84,9 @@ def test_a_gap_between_syncs_alone_is_the_loop_late():
     r["t_deadline_ns"][150:] += 3_000_000
     r["safety"][151:] = 17
     k = classify(r, TIMING)
-    assert k is not None and k.kind == "loop late" and k.numbers["sync_gap_ms"] == pytest.approx(4.0)
+    assert k is not None and k.kind == "loop late" and k.numbers["cycle"] == 149
+    assert k.numbers["sync_gap_ms"] == pytest.approx(4.0)
+    assert k.numbers["stall_ms"] == pytest.approx(2.995)  # less the next SYNC's own 5 µs
 
 
 def test_a_tpdo_on_the_bus_after_the_window_is_the_simulator_late():
@@ -102,9 +117,26 @@ def test_a_sync_the_bus_took_late_is_the_simulator_late():
     # the simulator's process read cycle 100's SYNC 6 ms late, its TPDOs right after it
     tr = trace_of(r, sync_late_ms={k: 6.0 for k in range(100, 200)})
     k = classify(r, TIMING, tr)
-    assert k is not None and k.kind == "simulator late"
+    assert k is not None and k.kind == "simulator late" and k.numbers["cycle"] == 100
     assert k.numbers["bus_sync_gap_ms"] == pytest.approx(7.0)
-    assert "the bus took that SYNC 7.00 ms after the one before" in k.text
+    assert k.numbers["loop_sync_gap_ms"] == pytest.approx(1.0)
+    assert "the bus took cycle 100's SYNC 7.00 ms after the one before" in k.text
+
+
+def test_the_longest_stall_before_the_stop_takes_the_blame():
+    """A 2 ms hiccup of the loop 40 cycles before a 6 ms stall of the simulator that the
+    drives' watchdog then stopped: the simulator late."""
+    r = records()
+    r["t_sync_ns"][61:] += 1_000_000
+    r["t_deadline_ns"][61:] += 1_000_000
+    r["safety"][108:] = 9
+    tr = trace_of(r, sync_late_ms={k: 1.0 for k in range(61, 100)}
+                  | {k: 7.0 for k in range(100, 200)})
+    k = classify(r, TIMING, tr)
+    assert k is not None and k.kind == "simulator late" and k.numbers["cycle"] == 100
+    assert k.numbers["stall_ms"] == pytest.approx(6.0)
+    k = classify(r, TIMING, None)  # without the bus's view: the loop's hiccup is all there is
+    assert k is not None and k.kind == "loop late" and k.numbers["cycle"] == 60
 
 
 def test_a_tpdo_on_the_bus_in_time_but_missing_is_a_sample_late():
@@ -155,3 +187,16 @@ def test_from_the_run_folder_files(tmp_path):
     (tmp_path / "trace.log").unlink()
     k = classify_run(tmp_path, TIMING, (1, 2), simulated=True)
     assert k is not None and k.kind == "sample late"
+
+
+def test_a_stall_in_the_stop_cycles_sync_send_is_the_loop_late():
+    """The loop stamped cycle 100's SYNC and then its send blocked 15 ms: the bus took that
+    SYNC 16 ms after the one before, and the loop's next SYNC (after the stop) as late."""
+    r = records()
+    r["t_sync_ns"][101:] += 15_000_000
+    r["t_deadline_ns"][101:] += 15_000_000
+    miss_x(r, range(100, 101), 100)
+    tr = trace_of(r, sync_late_ms={k: 15.0 for k in range(100, 200)})
+    k = classify(r, TIMING, tr)
+    assert k is not None and k.kind == "loop late" and k.numbers["cycle"] == 100
+    assert k.numbers["sync_gap_ms"] == pytest.approx(16.0)
