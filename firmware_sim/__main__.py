@@ -19,7 +19,7 @@ import sys
 from typing import Any
 
 from .bustime import BusTiming
-from .config import SimConfig, SimConfigError, load_sim_config, with_overrides
+from .config import PROFILES, SimConfig, SimConfigError, load_sim_config, with_overrides
 from .faults import FaultSpec, FaultSpecError, check_for_bus, load_faults_file, parse_cli
 from .hub import BusError, Hub
 from .kernel import SocketCanLink, socketcan_available
@@ -33,7 +33,9 @@ EXIT_USAGE = 2
 _OVERRIDES = (("interface", "bus.interface"), ("host", "bus.host"),
               ("port", "bus.port"), ("channel", "bus.channel"),
               ("bitrate", "bus.bitrate"), ("lockstep", "clock.mode"), ("seed", "seed"),
-              ("node_x", "drives.node_ids.x"), ("node_y", "drives.node_ids.y"))
+              ("node_x", "drives.node_ids.x"), ("node_y", "drives.node_ids.y"),
+              ("profile", "drives.profile"), ("eds_x", "drives.eds.x"), ("eds_y", "drives.eds.y"),
+              ("od_value", "drives.od_values"), ("sdo_abort", "drives.sdo_aborts"))
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -67,6 +69,15 @@ def _parser() -> argparse.ArgumentParser:
                    help="node id of the X drive (1..127)")
     p.add_argument("--node-y", type=int, metavar="N",
                    help="node id of the Y drive (1..127)")
+    p.add_argument("--profile", choices=PROFILES,
+                   help="the nodes' device profile (default pumhil-bridge: docs/protocol.md; "
+                        "cia402, cia401+cia406: standard CANopen nodes built from their EDS)")
+    p.add_argument("--eds-x", metavar="FILE", help="the X node's EDS (default: the profile's)")
+    p.add_argument("--eds-y", metavar="FILE", help="the Y node's EDS (default: the profile's)")
+    p.add_argument("--od-value", action="append", default=[], metavar="NODE:INDEX:SUB=VALUE",
+                   help="set a value in a node's object dictionary at power-on (repeatable)")
+    p.add_argument("--sdo-abort", action="append", default=[], metavar="NODE:INDEX:SUB=CODE",
+                   help="a node refuses SDO writes of that object with that abort code")
     p.add_argument("--fault", action="append", default=[],
                    metavar="KIND[:KEY=VALUE,...]",
                    help="inject a fault (repeatable), e.g. "
@@ -94,6 +105,8 @@ def _config(args: argparse.Namespace) -> tuple[SimConfig, list[FaultSpec]]:
         v = getattr(args, opt)
         if opt == "lockstep":
             v = "lockstep" if v else None
+        elif opt in ("od_value", "sdo_abort"):
+            v = tuple(v) or None
         if v is not None:
             ov[key] = v
     if ov:
@@ -200,7 +213,7 @@ def main(argv: list[str] | None = None) -> int:
     gc.freeze()
     x, y = cfg.drives.node_ids.x, cfg.drives.node_ids.y
     print(ready, flush=True)
-    print(f"firmware_sim: nodes x={x} y={y}, clock {cfg.clock.mode}, "
+    print(f"firmware_sim: nodes x={x} y={y} ({cfg.drives.profile}), clock {cfg.clock.mode}, "
           f"{cfg.bus.bitrate} bit/s{' FD' if cfg.bus.fd else ''}", file=sys.stderr,
           flush=True)
     stats = _serve(reactor, hub, stage, injector)

@@ -61,12 +61,33 @@ class NodeIds:
     y: int = 2
 
 
+PROFILES = ("pumhil-bridge", "cia402", "cia401+cia406")
+#: The EDS a profile's node is built from when ``drives.eds`` names none (configs/devices).
+PROFILE_EDS = {"cia402": "cia402-drive.eds", "cia401+cia406": "cia401-406-io.eds"}
+
+
+@dataclass(frozen=True)
+class EdsFiles:
+    x: str | None = None
+    y: str | None = None
+
+
 @dataclass(frozen=True)
 class DrivesConfig:
     node_ids: NodeIds = field(default_factory=NodeIds)
     heartbeat_ms: int = 100
     watchdog_periods: int = 5
     limit_switch_mm: float = 9.9
+    #: ``pumhil-bridge``: docs/protocol.md's firmware (no SDO); ``cia402``, ``cia401+cia406``:
+    #: standard CANopen nodes with an object dictionary from their EDS and an SDO server
+    profile: str = "pumhil-bridge"
+    #: each axis's EDS (null: the profile's file in configs/devices)
+    eds: EdsFiles = field(default_factory=EdsFiles)
+    #: values set in a node's dictionary at power-on: ``"NODE:INDEX:SUB=VALUE"`` (e.g. another
+    #: vendor id in 0x1018:01, for a wrong-device test)
+    od_values: tuple = ()
+    #: SDO writes a node refuses: ``"NODE:INDEX:SUB=ABORT_CODE"``
+    sdo_aborts: tuple = ()
 
 
 @dataclass(frozen=True)
@@ -189,6 +210,17 @@ def validate(cfg: SimConfig) -> SimConfig:
     _check_int(s, "drives.heartbeat_ms", d.heartbeat_ms, 0, 65535)
     _check_int(s, "drives.watchdog_periods", d.watchdog_periods, 1, 1000)
     _check_float(s, "drives.limit_switch_mm", d.limit_switch_mm, gt=0.0)
+    _check_choice(s, "drives.profile", d.profile, PROFILES)
+    for axis in ("x", "y"):
+        e = getattr(d.eds, axis)
+        if e is not None and (not isinstance(e, str) or not Path(e).is_file()):
+            raise _err(s, f"drives.eds.{axis}", e, "no such EDS file")
+    for key in ("od_values", "sdo_aborts"):
+        for item in getattr(d, key):
+            try:
+                parse_od_item(item)
+            except ValueError as exc:
+                raise _err(s, f"drives.{key}", item, str(exc)) from None
     c = cfg.clock
     _check_choice(s, "clock.mode", c.mode, CLOCKS)
     _check_float(s, "clock.period_s", c.period_s, gt=0.0, le=1.0)
@@ -209,6 +241,17 @@ def validate(cfg: SimConfig) -> SimConfig:
         except FaultSpecError as exc:
             raise SimConfigError(str(exc)) from None
     return cfg
+
+
+def parse_od_item(text: Any) -> tuple[int, int, int, int]:
+    """``"NODE:INDEX:SUB=VALUE"`` (numbers in any base Python reads: 0x1018) as ints."""
+    if not isinstance(text, str) or text.count("=") != 1 or text.split("=")[0].count(":") != 2:
+        raise ValueError("expected NODE:INDEX:SUB=VALUE, e.g. 1:0x1018:1=0x1234")
+    left, value = text.split("=")
+    node, index, sub = (int(p, 0) for p in left.split(":"))
+    if not 1 <= node <= 127 or not 0 <= index <= 0xFFFF or not 0 <= sub <= 0xFF:
+        raise ValueError("node 1..127, index 0..0xFFFF, sub-index 0..0xFF")
+    return node, index, sub, int(value, 0)
 
 
 def _build(cls: type, data: Any, prefix: str, source: str) -> Any:
@@ -248,6 +291,7 @@ _NESTED: dict[tuple[type, str], type] = {
     (SimConfig, "drives"): DrivesConfig,
     (SimConfig, "clock"): ClockConfig,
     (DrivesConfig, "node_ids"): NodeIds,
+    (DrivesConfig, "eds"): EdsFiles,
 }
 
 

@@ -185,6 +185,14 @@ def decode_emcy(data: bytes) -> tuple[int, int, int, int]:
     return _EMCY.unpack(data)
 
 
+#: Set-point units per volt of the command objects this firmware drives its +-10 V output
+#: with: the bridge's mV, CiA 402 target torque in per mille of the rated torque (1000 = 10 V),
+#: target velocity (0.1 mV a unit), CiA 401's 16-bit analog output (0x7FFF = +10 V).
+UNITS_PER_V = {(0x2000, 0): 1000.0, (0x6071, 0): 100.0, (0x60FF, 0): 10000.0, (0x6411, 1): 3276.7}
+#: Device types (0x1000, low 16 bits): which profile a dictionary's node implements.
+PROFILE_402, PROFILE_401, PROFILE_406 = 0x192, 0x191, 0x196
+
+
 @dataclass(frozen=True)
 class DriveParams:
     heartbeat_ms: int = 100
@@ -237,10 +245,15 @@ class DriveIO(Protocol):
 class DriveNode:
     """A simulated C-185 on node ``node_id`` driving axis ``axis`` (0 = x, 1 = y)."""
 
-    def __init__(self, node_id: int, axis: int, params: DriveParams, io: DriveIO):
+    def __init__(self, node_id: int, axis: int, params: DriveParams, io: DriveIO,
+                 od: Any = None):
         if not 1 <= node_id <= 127:
             raise ValueError(f"node id must be 1..127, got {node_id}")
         self.node_id = node_id
+        #: ``od``: a :class:`firmware_sim.od.NodeDictionary` (standard CANopen profiles:
+        #: an SDO server, PDOs as mapped by SDO); None: the bridge of docs/protocol.md
+        self.od = od
+        self._pdo = None if od is None else _OdPdos(self, od)
         self.axis = axis
         self.p = params
         self.io = io
@@ -249,6 +262,13 @@ class DriveNode:
         self.tpdo_id = TPDO1_BASE + n
         self.rpdo_id = RPDO1_BASE + n
         self.hb_id = HEARTBEAT_BASE + n
+        self._pack_tpdo: Callable[[int, int, int], bytes] = _pack_tpdo
+        self._rpdo_dlc = 4
+        self._unpack_rpdo: Callable[[bytes], tuple[int, int]] = _RPDO.unpack
+        self._units_per_v = 1000.0
+        #: CiA 401/406 modules have no CiA 402 state machine: an RPDO's command acts whenever
+        #: the node is operational
+        self.state_machine = True
         self._mine_unknown = {0x300 + n, 0x400 + n, 0x500 + n, 0x600 + n,
                               self.emcy_id, self.tpdo_id, self.hb_id,
                               0x280 + n, 0x380 + n, 0x480 + n, 0x580 + n}
@@ -429,6 +449,9 @@ class DriveNode:
             self._on_rpdo(f)
         elif cid == NMT_ID:
             self._on_nmt(f)
+        elif self._pdo is not None and cid == 0x600 + self.node_id:
+            if self.nmt is not Nmt.STOPPED:
+                self._pdo.sdo.on_request(f.data)
         else:
             self._classify_other(cid)
 
@@ -454,6 +477,8 @@ class DriveNode:
             self.counters["foreign"] += 1
             return
         if cmd == NMT_START:
+            if self._pdo is not None and self.nmt is not Nmt.OPERATIONAL:
+                self._pdo.compile()
             self.nmt = Nmt.OPERATIONAL
         elif cmd == NMT_STOP:
             self._leave_operational()
@@ -476,6 +501,10 @@ class DriveNode:
             self.counters["unknown"] += 1
 
     def _leave_operational(self) -> None:
+        if not self.state_machine:
+            if self.nmt is Nmt.OPERATIONAL:
+                self.module_error()
+            return
         if self.state in _POWERED:
             self._fall_back()
 
@@ -510,7 +539,15 @@ class DriveNode:
             self._syncs_since_rpdo += 1
             if self._syncs_since_rpdo >= self._wd_periods:
                 self._trip_watchdog()
-        tpdo = io.send(self.tpdo_id, _pack_tpdo(
+        elif not self.state_machine and self._last_rpdo_us:
+            self._syncs_since_rpdo += 1
+            if self._syncs_since_rpdo == self._wd_periods:
+                self._emcy(EMCY_WATCHDOG, ERR_GENERIC | ERR_COMMUNICATION,
+                           self.io.now_us() - self._last_rpdo_us)
+                self.module_error()
+        if self._pdo is not None and self.tpdo_id == 0:
+            return  # TPDO1 disabled by its COB-ID (0x1800:01 bit 31)
+        tpdo = io.send(self.tpdo_id, self._pack_tpdo(
             ((counts + 0x80000000) & 0xFFFFFFFF) - 0x80000000, self.statusword,
             (t_sample_us - self.boot_us) & 0xFFFF))
         c["tpdo"] += 1
@@ -518,14 +555,17 @@ class DriveNode:
 
     def _on_rpdo(self, f: CanFrame) -> None:
         d = f.data
-        if len(d) != 4:
+        if len(d) != self._rpdo_dlc:
             self.counters["malformed"] += 1
             return
         if self.nmt != Nmt.OPERATIONAL:
             self.counters["ignored_state"] += 1
             return
         self.counters["rpdo"] += 1
-        cw, mv = _RPDO.unpack(d)
+        cw, mv = self._unpack_rpdo(d)
+        if not self.state_machine:
+            self._module_output(mv, f)
+            return
         was_enabled = self.state is State.OPERATION_ENABLED
         if was_enabled and self.p.realtime and self._sync_seen_enabled \
                 and f.t - self._last_sync_wall > self._wd_timeout_s:
@@ -541,14 +581,40 @@ class DriveNode:
             if not was_enabled:
                 self._sync_seen_enabled = False
                 self._arm_wd_timer()
-            mv = max(-COMMAND_LIMIT_MV, min(COMMAND_LIMIT_MV, mv))
-            self.command_mv = mv
-            self.output_v = mv / 1000.0
+            if self._units_per_v == 1000.0:
+                mv = max(-COMMAND_LIMIT_MV, min(COMMAND_LIMIT_MV, mv))
+                self.command_mv = mv
+                self.output_v = mv / 1000.0
+            else:
+                self.output_v = self._volts(mv)
+                self.command_mv = int(round(self.output_v * 1000.0))
             self.io.output(self.axis, self.output_v, f)
         elif was_enabled or self.output_v != 0.0:
             self.command_mv = 0
             self.output_v = 0.0
             self.io.output(self.axis, 0.0, f)
+
+    def _volts(self, units: int) -> float:
+        """A set-point in this node's units as output volts, clamped to +-10 V."""
+        lim = 10.0 * self._units_per_v
+        return max(-lim, min(lim, units)) / self._units_per_v
+
+    def _module_output(self, units: int, f: CanFrame) -> None:
+        """CiA 401: the analog output takes the set-point at once (no state machine); the
+        RPDO deadline (0x1400:05) is the watchdog, its reaction 0x6443/0x6444."""
+        self._syncs_since_rpdo = 0
+        self._last_rpdo_wall = f.t
+        self._last_rpdo_us = self.io.now_us()
+        self.output_v = self._volts(units)
+        self.command_mv = int(round(self.output_v * 1000.0))
+        self.io.output(self.axis, self.output_v, f)
+
+    def module_error(self) -> None:
+        """CiA 401: a communication error (RPDO deadline, NMT left operational): the
+        output goes to the error value 0x6444:01 if the error mode 0x6443:01 is on."""
+        assert self._pdo is not None
+        if self._pdo.error_mode_on():
+            self._set_output_now(self._volts(self._pdo.error_value()))
 
     def _controlword(self, cw: int) -> None:
         rising_reset = bool(cw & 0x80) and not (self.last_cw & 0x80)
@@ -686,3 +752,132 @@ class DriveNode:
                 "statusword": f"0x{self.statusword:04X}", "output_v": self.output_v,
                 "limit": self.limit, "faults": [f"0x{c:04X}" for c in self.faults],
                 **self.counters}
+
+
+# ---------------------------------------------------------------------- object dictionary
+
+
+class _OdPdos:
+    """A node's PDOs as its object dictionary maps them (standard CANopen profiles): the
+    mapping is compiled into one struct each at NMT start; PDO parameters cannot be written
+    while operational; a mapping entry must name a mappable object of its length and fit
+    8 bytes."""
+
+    def __init__(self, node: DriveNode, od: Any):
+        from .od import SdoPort
+
+        self.node, self.od = node, od
+        self.sdo = SdoPort(node.node_id, od, lambda cid, data: node.io.send(cid, data))
+        od.live[(0x6041, 0)] = lambda: node.statusword
+        od.live[(0x6064, 0)] = lambda: node.io.position_counts(node.axis)
+        od.live[(0x6004, 0)] = lambda: node.io.position_counts(node.axis) & 0xFFFFFFFF
+        od.live[(0x6061, 0)] = lambda: od.value(0x6060) if (0x6060 in od.object_dictionary) else 0
+        od.check_write = self.check_write
+        profile = od.value(0x1000) & 0xFFFF
+        node.state_machine = profile == PROFILE_402
+
+    def error_mode_on(self) -> bool:
+        od = self.od.object_dictionary
+        return 0x6443 in od and self.od.value(0x6443, 1) == 1
+
+    def error_value(self) -> int:
+        return self.od.value(0x6444, 1) if 0x6444 in self.od.object_dictionary else 0
+
+    def check_write(self, index: int, sub: int, value: int) -> int | None:
+        from .od import ABORT_MAPPING, ABORT_PDO_LENGTH, ABORT_STATE
+
+        if 0x1400 <= index <= 0x1BFF and self.node.nmt is Nmt.OPERATIONAL:
+            return ABORT_STATE
+        if index in (0x1600, 0x1A00):
+            comm = 0x1400 if index == 0x1600 else 0x1800
+            if not self.od.value(comm, 1) & 0x80000000:
+                return ABORT_STATE  # mapping of a valid PDO: disable it first (CiA 301)
+            if sub == 0:
+                entries = [self.od.value(index, i) for i in range(1, value + 1)]
+                if sum(e & 0xFF for e in entries) > 64:
+                    return ABORT_PDO_LENGTH
+            elif value and not self._mappable(value):
+                return ABORT_MAPPING
+        return None
+
+    def _mappable(self, entry: int) -> bool:
+        index, sub, bits = entry >> 16, (entry >> 8) & 0xFF, entry & 0xFF
+        try:
+            var = self.od.var(index, sub)
+        except Exception:  # noqa: BLE001 - canopen's abort: no such object
+            return False
+        return bool(var.pdo_mappable) and len(var) == bits
+
+    def _entries(self, index: int) -> list[tuple[int, int, int]]:
+        n = self.od.value(index, 0)
+        out = []
+        for i in range(1, n + 1):
+            e = self.od.value(index, i)
+            out.append((e >> 16, (e >> 8) & 0xFF, e & 0xFF))
+        return out
+
+    def compile(self) -> None:
+        """NMT start: the TPDO1/RPDO1 the dictionary maps now."""
+        node, od = self.node, self.od.object_dictionary
+        if 0x1800 in od:
+            cob = self.od.value(0x1800, 1)
+            node.tpdo_id = 0 if cob & 0x80000000 else cob & 0x7FF
+            node._pack_tpdo = self._tpdo_packer(self._entries(0x1A00))
+        else:
+            node.tpdo_id = 0
+        if 0x1400 in od:
+            cob = self.od.value(0x1400, 1)
+            node.rpdo_id = -1 if cob & 0x80000000 else cob & 0x7FF
+            entries = self._entries(0x1600)
+            node._rpdo_dlc = sum(b for _, _, b in entries) // 8
+            node._unpack_rpdo, node._units_per_v = self._rpdo_unpacker(entries)
+            timer_ms = self.od.value(0x1400, 5)
+            if timer_ms:
+                node._wd_periods = max(1, int(round(timer_ms * 1e-3 / node.p.period_s)))
+                node._wd_timeout_s = timer_ms * 1e-3
+        else:
+            node.rpdo_id = -1
+
+    def _tpdo_packer(self, entries: list[tuple[int, int, int]]) -> Callable[[int, int, int], bytes]:
+        codes = {16: "H", 32: "I", 8: "B"}
+        fmt = "<" + "".join("i" if (i, s) in ((0x6064, 0), (0x6004, 0)) else codes[b]
+                            for i, s, b in entries)
+        pack = struct.Struct(fmt).pack
+        od = self.od
+        roles: list[Any] = []
+        for i, s, b in entries:
+            if (i, s) in ((0x6064, 0), (0x6004, 0)):
+                roles.append(0)
+            elif (i, s) == (0x6041, 0):
+                roles.append(1)
+            elif (i, s) in ((0x2001, 0), (0x1013, 0)):
+                roles.append(2)
+            else:
+                roles.append((i, s, (1 << b) - 1))
+
+        if roles == [0, 1]:
+            return lambda counts, sw, st: pack(counts, sw)
+        if roles == [0]:
+            return lambda counts, sw, st: pack(counts)
+
+        def packer(counts: int, sw: int, st: int) -> bytes:
+            vals = (counts, sw, st)
+            return pack(*(vals[r] if isinstance(r, int) else od.value(r[0], r[1]) & r[2] for r in roles))
+
+        return packer
+
+    def _rpdo_unpacker(self, entries: list[tuple[int, int, int]]
+                       ) -> tuple[Callable[[bytes], tuple[int, int]], float]:
+        codes = {8: "b", 16: "h", 32: "i"}
+        fmt = "<" + "".join("H" if (i, s) == (0x6040, 0) else codes[b] for i, s, b in entries)
+        unpack = struct.Struct(fmt).unpack
+        keys = [(i, s) for i, s, _ in entries]
+        icw = keys.index((0x6040, 0)) if (0x6040, 0) in keys else -1
+        icmd = next((k for k, key in enumerate(keys) if key in UNITS_PER_V), -1)
+        upv = UNITS_PER_V[keys[icmd]] if icmd >= 0 else 1000.0
+
+        def unpacker(data: bytes) -> tuple[int, int]:
+            v = unpack(data)
+            return (v[icw] if icw >= 0 else 0), (v[icmd] if icmd >= 0 else 0)
+
+        return unpacker, upv

@@ -244,9 +244,31 @@ class SimulatedStage:
                              limit_switch_mm=d.limit_switch_mm,
                              realtime=not self.lockstep)
         self._ios = [_NodeIO(self), _NodeIO(self)]
-        self.nodes = [DriveNode(d.node_ids.x, 0, params, self._ios[0]),
-                      DriveNode(d.node_ids.y, 1, params, self._ios[1])]
+        self.nodes = [DriveNode(d.node_ids.x, 0, params, self._ios[0], self._dictionary(0)),
+                      DriveNode(d.node_ids.y, 1, params, self._ios[1], self._dictionary(1))]
         self._nodes_by_id = sorted(self.nodes, key=lambda n: n.node_id)
+
+    def _dictionary(self, axis: int) -> Any:
+        """A standard profile's node: its object dictionary from its EDS, with the values and
+        refusals the configuration injects; None for the bridge."""
+        d = self.config.drives
+        if d.profile == "pumhil-bridge":
+            return None
+        from .config import PROFILE_EDS, parse_od_item
+        from .od import DEVICES_DIR, NodeDictionary
+
+        node_id = (d.node_ids.x, d.node_ids.y)[axis]
+        eds = getattr(d.eds, "xy"[axis]) or DEVICES_DIR / PROFILE_EDS[d.profile]
+        od = NodeDictionary(eds, node_id)
+        for item in d.od_values:
+            n, index, sub, value = parse_od_item(item)
+            if n == node_id:
+                od.set_value(index, sub, value)
+        for item in d.sdo_aborts:
+            n, index, sub, code = parse_od_item(item)
+            if n == node_id:
+                od.refuse[(index, sub)] = code
+        return od
 
     def _read_counts_per_mm(self) -> float:
         try:

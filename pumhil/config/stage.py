@@ -386,6 +386,58 @@ class SafetyConfig:
 
 
 @dataclass(frozen=True, kw_only=True)
+class DriveAxisConfig:
+    """One axis's CAN node(s) beyond the node id (axes.<axis>.node_id): EDS, scaling, identity."""
+
+    eds: str | None = spec(None, doc="EDS/DCF of the axis' node (its analog output module with cia401+cia406); "
+                                     "a bare name is looked up in configs/devices (null: the profile's file there)")
+    encoder_node_id: int | None = spec(None, min=1, max=127,
+                                       doc="cia401+cia406: the encoder module's node id (null: one node per axis, "
+                                           "axes.<axis>.node_id has both)")
+    encoder_eds: str | None = spec(None, doc="cia401+cia406: the encoder module's EDS (null: cia406-encoder.eds)")
+    command_per_v: float | None = spec(None, doc="set-point units per volt of command; a negative value reverses "
+                                                 "the command (null: the profile's: bridge 1000 mV, cia402 torque "
+                                                 "100 per mille, velocity 10000, cia401 3276.7 = 0x7FFF/10 V)")
+    vendor_id: int | None = spec(None, min=0, max=0xFFFFFFFF, doc="0x1018:01 the node must report (null: the EDS's)")
+    product_code: int | None = spec(None, min=0, max=0xFFFFFFFF,
+                                    doc="0x1018:02 the node must report (null: the EDS's)")
+    revision: int | None = spec(None, min=0, max=0xFFFFFFFF,
+                                doc="0x1018:03 the node must report (null: not checked)")
+
+    def validate(self):
+        if self.command_per_v is not None and not (math.isfinite(self.command_per_v) and self.command_per_v != 0):
+            raise FieldError("command_per_v", f"must be a non-zero number, got {self.command_per_v!r}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class DrivesConfig:
+    """What the nodes on the bus are (docs/hardware.md): the bridge firmware of docs/protocol.md, or
+    standard CANopen devices commissioned from their EDS by SDO before the loop starts."""
+
+    profile: Literal["pumhil-bridge", "cia402", "cia401+cia406"] = spec(
+        "pumhil-bridge", doc="pumhil-bridge: docs/protocol.md's firmware (no SDO); cia402: a CiA 402 drive in a "
+                             "cyclic synchronous mode; cia401+cia406: an analog output module and an encoder module")
+    setpoint: Literal["torque", "velocity"] = spec(
+        "torque", doc="cia402: cyclic synchronous torque (0x6060 = 10, 0x6071) or velocity (9, 0x60FF)")
+    rpdo_timeout_ms: int = spec(5, min=0, max=65535,
+                                doc="standard devices: RPDO deadline 0x1400:05, ms (the bridge's 5-period "
+                                    "watchdog); 0: off")
+    restore_on_exit: bool = spec(False, doc="standard devices: write back, after the run, every object "
+                                            "commissioning changed")
+    x: DriveAxisConfig = spec(default_factory=DriveAxisConfig, doc="the X axis' node(s)")
+    y: DriveAxisConfig = spec(default_factory=DriveAxisConfig, doc="the Y axis' node(s)")
+
+    def validate(self):
+        for axis in ("x", "y"):
+            a = getattr(self, axis)
+            if self.profile != "cia401+cia406" and (a.encoder_node_id is not None or a.encoder_eds is not None):
+                raise FieldError(f"{axis}.encoder_node_id", f"only with profile cia401+cia406 (profile is "
+                                                            f"{self.profile})")
+            if self.profile == "pumhil-bridge" and a.command_per_v not in (None, 1000.0):
+                raise FieldError(f"{axis}.command_per_v", f"the bridge takes mV: 1000 or null, got {a.command_per_v!r}")
+
+
+@dataclass(frozen=True, kw_only=True)
 class StageConfig:
     axes: Axes = spec(doc="per-axis nominal model, encoder and CAN node")
     limits: Limits = spec(default_factory=Limits, doc="stroke, velocity and safety limits")
@@ -394,8 +446,16 @@ class StageConfig:
     bus: BusConfig = spec(default_factory=BusConfig, doc="CAN bus of pumhil run without --sim")
     loop: LoopConfig = spec(default_factory=LoopConfig, doc="the 1 kHz loop of pumhil run")
     safety: SafetyConfig = spec(default_factory=SafetyConfig, doc="timing limits of the safety supervisor")
+    drives: DrivesConfig = spec(default_factory=DrivesConfig, doc="the nodes on the bus: their profile, EDS and "
+                                                                  "scaling (docs/hardware.md)")
 
     def validate(self):
+        ids = [self.axes.x.node_id, self.axes.y.node_id] + [
+            n for n in (self.drives.x.encoder_node_id, self.drives.y.encoder_node_id) if n is not None]
+        for key, n in (("drives.x.encoder_node_id", self.drives.x.encoder_node_id),
+                       ("drives.y.encoder_node_id", self.drives.y.encoder_node_id)):
+            if n is not None and ids.count(n) > 1:
+                raise FieldError(key, f"node id {n} is used twice")
         # ASMC+'s boxes must hold its initial estimates: the identified a1, a0 and b0 of
         # axes.x/axes.y, and 0 for friction, coupling, offsets and break-away.
         p = self.controllers.asmc_plus

@@ -28,20 +28,22 @@ from typing import Any
 
 import can
 
+from pumhil.protocol.cia402 import apply_controlword
 from pumhil.protocol.cobid import cob_id
 from pumhil.protocol.codec import (
     FrameError,
     decode_emcy,
     decode_heartbeat,
-    decode_tpdo,
     encode_nmt,
-    encode_rpdo,
 )
-from pumhil.protocol.definitions import Function, NmtCommand
+from pumhil.protocol.definitions import STATUSWORD_BASE, Function, NmtCommand, State
+from pumhil.protocol.pdo_codec import ABSENT, rpdo_encoder, tpdo_decoder
+from pumhil.protocol.pdo_layout import AxisLayout
+from pumhil.protocol.profiles import bridge_axis_layout
 from pumhil.protocol.timing import frame_bits
 
 __all__ = ["BusLost", "first_line", "Drives", "open_bus", "quiet_python_can", "transient_send_error", "TPDO",
-           "EMCY", "HEARTBEAT"]
+           "EMCY", "HEARTBEAT", "LAYOUTS_KWARG"]
 
 TPDO, EMCY, HEARTBEAT = 1, 2, 3
 
@@ -79,12 +81,23 @@ def quiet_python_can() -> None:
     logging.getLogger("can.interfaces.socketcand.socketcand").setLevel(logging.ERROR)
 
 
+#: The loop's bus kwargs may carry the PDO layouts commissioning configured (pumhil run puts
+#: them there: the loop hands :class:`Drives` nothing but the bus and the node ids); open_bus
+#: takes them out and hangs them on the bus for :class:`Drives`.
+LAYOUTS_KWARG = "pumhil_pdo_layouts"
+
+
 def open_bus(kwargs: dict[str, Any]) -> can.BusABC:
     """``can.Bus(**kwargs)`` with the configuration already resolved by the caller
     (``ignore_config``: the parent process resolved python-can's config/env once). Our own
-    interfaces (``faultbus``) come in by python-can's entry points, as any plug-in's."""
+    interfaces (``faultbus``) come in by python-can's entry points, as any plug-in's.
+    :data:`LAYOUTS_KWARG`, if given, goes to the bus's ``pumhil_pdo_layouts`` attribute."""
     quiet_python_can()
-    return can.Bus(ignore_config=True, **kwargs)
+    rest = {k: v for k, v in kwargs.items() if k != LAYOUTS_KWARG}
+    bus = can.Bus(ignore_config=True, **rest)
+    if kwargs.get(LAYOUTS_KWARG) is not None:
+        bus.pumhil_pdo_layouts = kwargs[LAYOUTS_KWARG]  # type: ignore[attr-defined]
+    return bus
 
 
 def transient_send_error(exc: BaseException) -> bool:
@@ -105,31 +118,56 @@ class Drives:
 
     ``on_emcy(t_ns, axis, code, register, detail)`` and ``on_heartbeat(t_ns, axis, state)``
     are called for those frames whenever they arrive (also while waiting for TPDOs).
+
+    ``layouts``: each axis's PDOs (pumhil.protocol.pdo_layout; default: the bus's
+    ``pumhil_pdo_layouts`` from :func:`open_bus`, else docs/protocol.md's bridge). A TPDO
+    without a statusword reads the CiA 402 state the host keeps for a module without one
+    (its controlwords through :func:`~pumhil.protocol.cia402.apply_controlword`; an EMCY is a
+    fault); one without a sample time reads the SYNC clock (``sync_period_us`` per SYNC).
+    :attr:`node_ids` is every node of both axes, X's first.
     """
 
     def __init__(self, bus: can.BusABC, node_ids: tuple[int, int],
-                 transient_send_errors: int = 0):
+                 transient_send_errors: int = 0,
+                 layouts: tuple[AxisLayout, AxisLayout] | None = None):
         self.bus = bus
         #: Up to this many consecutive sends may fail with a :func:`transient_send_error`:
         #: each drops its frame (counted) and the cycle goes on; one more is a lost bus.
         self.transient_send_errors = transient_send_errors
         self._send_error_run = 0
-        self.node_ids = node_ids
+        if layouts is None:
+            layouts = getattr(bus, "pumhil_pdo_layouts", None)
+        if layouts is None:
+            layouts = (bridge_axis_layout(node_ids[0]), bridge_axis_layout(node_ids[1]))
+        self.layouts = layouts
+        self.node_ids = tuple(n for lay in layouts for n in lay.nodes)
         self._sync = can.Message(arbitration_id=cob_id(Function.SYNC), data=bytearray(1),
                                  is_extended_id=False)
-        self._rpdo = tuple(can.Message(arbitration_id=cob_id(Function.RPDO1, n),
-                                       data=bytearray(4), is_extended_id=False)
-                           for n in node_ids)
+        self._rpdo = tuple(can.Message(arbitration_id=lay.rpdo.cob_id,
+                                       data=bytearray(lay.rpdo.dlc), is_extended_id=False)
+                           for lay in layouts)
+        self._decode = [tpdo_decoder(lay.tpdo) for lay in layouts]
+        self._encode_x, self._encode_y = (rpdo_encoder(lay.rpdo) for lay in layouts)
         self._kind: dict[int, tuple[int, int]] = {}
-        for axis, n in enumerate(node_ids):
-            self._kind[cob_id(Function.TPDO1, n)] = (TPDO, axis)
-            self._kind[cob_id(Function.EMCY, n)] = (EMCY, axis)
-            self._kind[cob_id(Function.HEARTBEAT, n)] = (HEARTBEAT, axis)
+        for axis, lay in enumerate(layouts):
+            self._kind[lay.tpdo.cob_id] = (TPDO, axis)
+            for n in lay.nodes:
+                self._kind[cob_id(Function.EMCY, n)] = (EMCY, axis)
+                self._kind[cob_id(Function.HEARTBEAT, n)] = (HEARTBEAT, axis)
+        self._hb_axis = {cob_id(Function.HEARTBEAT, n): n for lay in layouts for n in lay.nodes}
+        #: the host's CiA 402 state per axis, for modules without one (None: the drive's own)
+        self._host_sm = any(lay.host_state_machine for lay in layouts)
+        self.host_state: list[State | None] = [State.SWITCH_ON_DISABLED if lay.host_state_machine
+                                               else None for lay in layouts]
+        self._host_sw = [STATUSWORD_BASE[State.SWITCH_ON_DISABLED]] * 2
+        self._host_cw = [0, 0]
+        self._sample_period_us = layouts[0].sync_period_us
+        self._sync_us = 0
         # frames only this host may send: one on these ids that arrives was sent by another
         # master (the loop never receives its own frames: socketcand and SocketCAN send a
         # client's frames to the others only)
         self._own_ids = {cob_id(Function.SYNC): "SYNC",
-                         **{cob_id(Function.RPDO1, n): f"RPDO1 of node {n}" for n in node_ids}}
+                         **{lay.rpdo.cob_id: f"RPDO of node {lay.nodes[-1]}" for lay in layouts}}
         self.on_foreign: Callable[[int, int, str], Any] | None = None
         self.fresh = [False, False]
         self.counts = [0, 0]
@@ -183,19 +221,40 @@ class Drives:
     def send_sync(self, counter: int) -> None:
         self._sync.data[0] = counter
         self._send(self._sync)
+        self._sync_us = (self._sync_us + self._sample_period_us) & 0xFFFF
 
     def send_rpdos(self, cw_x: int, u_x: float, cw_y: int, u_y: float) -> None:
-        """Both RPDO1s, X first (its id wins arbitration anyway)."""
+        """Both RPDOs, X first (its id wins arbitration anyway)."""
         mx, my = self._rpdo
-        mx.data[0:4] = encode_rpdo(cw_x, u_x)
-        my.data[0:4] = encode_rpdo(cw_y, u_y)
+        if self._host_sm:
+            u_x = self._host_controlword(0, cw_x, u_x)
+            u_y = self._host_controlword(1, cw_y, u_y)
+        mx.data[:] = self._encode_x(cw_x, u_x)
+        my.data[:] = self._encode_y(cw_y, u_y)
         self._send(mx)
         self._send(my)
 
     def send_rpdo(self, axis: int, cw: int, u: float) -> None:
         m = self._rpdo[axis]
-        m.data[0:4] = encode_rpdo(cw, u)
+        if self._host_sm:
+            u = self._host_controlword(axis, cw, u)
+        m.data[:] = (self._encode_x, self._encode_y)[axis](cw, u)
         self._send(m)
+
+    def _host_controlword(self, axis: int, cw: int, u: float) -> float:
+        """A module without a CiA 402 state machine: the host's own takes the controlword;
+        the command is 0 V unless it is operation enabled (docs/protocol.md section 4.2)."""
+        st = self.host_state[axis]
+        if st is None:
+            return u
+        st = apply_controlword(st, cw, self._host_cw[axis])
+        self._host_cw[axis] = cw
+        self._set_host_state(axis, st)
+        return u if st is State.OPERATION_ENABLED else 0.0
+
+    def _set_host_state(self, axis: int, st: State) -> None:
+        self.host_state[axis] = st
+        self._host_sw[axis] = STATUSWORD_BASE[st]
 
     def send_nmt(self, command: NmtCommand, node: int) -> None:
         self._send(can.Message(arbitration_id=cob_id(Function.NMT), data=encode_nmt(command, node),
@@ -222,7 +281,11 @@ class Drives:
         data = msg.data
         try:
             if kind == TPDO:
-                counts, sw, st = decode_tpdo(data)
+                counts, sw, st = self._decode[axis](data)
+                if sw == ABSENT:
+                    sw = self._host_sw[axis]
+                if st == ABSENT:
+                    st = self._sync_us
                 if (self._have_sample[axis] and (st - self.sample_us[axis]) & 0xFFFF >= 0x8000
                         and t_ns - self.t_rx_ns[axis] < _OLDER_WITHIN_NS):
                     # older than the sample already taken: a TPDO delayed past its cycle
@@ -242,6 +305,8 @@ class Drives:
                 t_ns = self.event_clock()
             if kind == EMCY:
                 e = decode_emcy(data)
+                if e.error_code and self.host_state[axis] is not None:
+                    self._set_host_state(axis, State.FAULT)
                 if self.on_emcy is not None:
                     self.on_emcy(t_ns, axis, e.error_code, e.error_register, e.detail)
                 return 0
@@ -308,19 +373,21 @@ class Drives:
     def wait_heartbeats(self, timeout_s: float,
                         should_stop: Callable[[], Any] | None = None) -> list[int]:
         """Receive until every node has sent a heartbeat, ``timeout_s`` passed or
-        ``should_stop()`` is true; returns the axes still silent."""
-        seen = [False, False]
+        ``should_stop()`` is true; returns the axes still silent (an axis of two nodes is
+        silent until both have been heard)."""
+        silent = set(self._hb_axis)
         prev = self.on_heartbeat
+        last = [0]
 
         def hb(t_ns: int, axis: int, state: int) -> None:
-            seen[axis] = True
+            silent.discard(last[0])
             if prev is not None:
                 prev(t_ns, axis, state)
 
         self.on_heartbeat = hb
         try:
             end = _mono() + int(timeout_s * 1e9)
-            while not all(seen):
+            while silent:
                 if should_stop is not None and should_stop():
                     break
                 left = (end - _mono()) * 1e-9
@@ -331,10 +398,12 @@ class Drives:
                     if self.closed():
                         raise BusLost("the bus connection was closed by the other end")
                     continue
+                last[0] = msg.arbitration_id
                 self._dispatch(msg, _mono())
         finally:
             self.on_heartbeat = prev
-        return [i for i in (0, 1) if not seen[i]]
+        silent_nodes = {self._hb_axis[i] for i in silent}
+        return [a for a, lay in enumerate(self.layouts) if silent_nodes & set(lay.nodes)]
 
     # ------------------------------------------------------------------ connection
     def closed(self) -> bool:

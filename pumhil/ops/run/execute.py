@@ -140,6 +140,8 @@ class _Run:
         self.recorder: Any = None
         self.recorder_ok = True
         self.trace: Any = None
+        self.layouts: Any = None
+        self.commissioned: Any = None
         self.made_way: tuple[set[int], int] | None = None
         self.dash: Any = None
         self.result: dict | None = None
@@ -174,6 +176,7 @@ class _Run:
             raise _Abort
         assert bus_kwargs is not None
         self._start_recording(bus_kwargs)
+        self._commission(bus_kwargs)
         # the loop's interpreter starts while the writer's does; it waits for the go
         self._start_loop(bus_kwargs)
         self._recording_ready()
@@ -240,6 +243,67 @@ class _Run:
         except Exception as exc:  # noqa: BLE001 - the trace is a diagnostic, not the run
             self.out.warn(f"warning: no trace.log ({first_line(exc)})")
 
+    def _commission(self, bus_kwargs: dict) -> None:
+        """Standard CANopen devices: SDO before the loop starts, on a bus of its own (in the
+        trace); the loop then decodes the mappings read back. A failure ends the run with
+        nothing enabled (the loop never started)."""
+        plan = self.plan.commission
+        if plan is None:
+            return
+        from pumhil.ops.commission import CommissionError, commission
+        from pumhil.rt.drives import open_bus
+
+        try:
+            bus = open_bus(bus_kwargs)
+        except Exception as exc:  # noqa: BLE001 - any backend error: the bus is not there
+            self._commission_failed(EXIT_BUS_FAILURE, f"commissioning: cannot open the bus: {first_line(exc)}")
+        try:
+            done = commission(plan, bus)
+        except CommissionError as exc:
+            self._commission_failed(exc.exit_code, f"commissioning: {exc}")
+        finally:
+            bus.shutdown()
+        for line in done.lines:
+            self.out.say(f"pumhil: commissioned {line}")
+        self.layouts = done.layouts
+        self.commissioned = (done, bus_kwargs)
+
+    def _restore(self) -> None:
+        """drives.restore_on_exit: the nodes back to pre-operational (SDO is not served when
+        stopped, CiA 301), the values commissioning found written back, stopped again."""
+        plan = self.plan.commission
+        if plan is None or self.commissioned is None or not plan.restore:
+            return
+        import can
+
+        from pumhil.ops.commission.sdo import restore
+        from pumhil.protocol.codec import encode_nmt
+        from pumhil.protocol.definitions import NmtCommand
+        from pumhil.rt.drives import open_bus
+
+        done, bus_kwargs = self.commissioned
+        nodes = sorted({n for n, _ in done.saved})
+        bus = open_bus(bus_kwargs)
+        try:
+            for n in nodes:
+                bus.send(can.Message(arbitration_id=0, data=encode_nmt(NmtCommand.ENTER_PRE_OPERATIONAL, n),
+                                     is_extended_id=False))
+            problems = restore(plan, done, bus)
+            for n in nodes:
+                bus.send(can.Message(arbitration_id=0, data=encode_nmt(NmtCommand.STOP, n), is_extended_id=False))
+        finally:
+            bus.shutdown()
+        for p in problems:
+            self.out.warn(f"warning: restore: {p}")
+        if not problems:
+            self.out.say(f"pumhil: restored {len(done.saved)} objects on nodes {', '.join(map(str, nodes))}")
+
+    def _commission_failed(self, code: int, text: str) -> None:
+        self.out.warn(f"error: {text}")
+        self.log.append(text)
+        self.result = {"exit_code": code, "status": "fault", "stop": {"reason": "commissioning", "text": text}}
+        raise _Abort
+
     def _recording_ready(self) -> None:
         """Wait for the CSV writer, then give the loop its go; a writer that fails stops the
         loop before it opened the bus."""
@@ -269,6 +333,10 @@ class _Run:
             from pumhil.ops.faultbus import wrap_bus_kwargs
 
             loop_bus = wrap_bus_kwargs(loop_bus, plan.host_faults, plan.stage.simulation.seed)
+        if self.layouts is not None:  # the mappings commissioning read back
+            from pumhil.rt.drives import LAYOUTS_KWARG
+
+            loop_bus = {**loop_bus, LAYOUTS_KWARG: self.layouts}
         ctx = mp.get_context("spawn")
         self.link = ParentLink.create(ctx)
         spec = loop_mod.LoopSpec(stage=plan.stage, experiment=plan.experiment,
@@ -372,7 +440,7 @@ class _Run:
             self.beater.stop()
         if self.made_way is not None:
             set_threads(*self.made_way)
-        for step in (self._collect_result, self._stop_helpers):
+        for step in (self._collect_result, self._restore, self._stop_helpers):
             try:
                 step()
             except Exception as exc:  # noqa: BLE001 - the next step still runs

@@ -47,6 +47,9 @@ class RunPlan:
     #: step that causes them on purpose (soft_limit, drive_fault, stop): such a stop is the
     #: step's result, reported by the step, not a ``pumhil: fault:`` line on stderr
     expected_stops: tuple[str, ...] = ()
+    #: standard CANopen devices (stage drives.profile): what commissioning writes before the
+    #: loop starts (pumhil.ops.commission); None: the bridge, nothing to write
+    commission: Any = None
 
 
 # ---------------------------------------------------------------------------- validation
@@ -157,6 +160,16 @@ def prepare(args: Any) -> RunPlan:
             parse_host_faults(list(host_faults))
         except HostFaultError as exc:
             raise ConfigError("--host-fault", "", str(exc)) from None
+    from pumhil.ops.commission import CommissionError, build_plan
+
+    try:  # the EDS files and the mappings, before anything starts (exit 2)
+        commission = build_plan(stage)
+    except CommissionError as exc:
+        raise ConfigError("drives", stage.drives.profile, str(exc)) from None
+    if args.sim and commission is not None:
+        sim_args = (*sim_args, "--profile", stage.drives.profile,
+                    *(a for axis, n in (("x", commission.axis_nodes("x")), ("y", commission.axis_nodes("y")))
+                      for a in (f"--eds-{axis}", str(n[0].eds.resolve()))))
     if not args.sim and bus_kwargs is not None:
         probe_bus(bus_kwargs, bus_source(stage, args))
     out = claim_run_folder(Path(args.out) if args.out else _default_out(exp.name, args.controller),
@@ -166,7 +179,7 @@ def prepare(args: Any) -> RunPlan:
                    lockstep=args.lockstep, duration_s=args.duration, out_dir=out,
                    bus_kwargs=bus_kwargs, bitrate=bitrate, dashboard=not args.no_dashboard,
                    quiet=getattr(args, "quiet", False), sim_args=sim_args,
-                   host_faults=host_faults, sim_channel=sim_channel)
+                   host_faults=host_faults, sim_channel=sim_channel, commission=commission)
 
 
 def bus_source(stage: StageConfig, args: Any) -> str:
