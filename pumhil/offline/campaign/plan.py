@@ -98,7 +98,9 @@ class _Builder:
             try:
                 build_with_overrides(StageConfig, self.raw, [_assignment(key, value), *self.cli], str(self.stage_file))
             except ConfigError as single:
-                return ConfigError(self.spec.source, self.spec.where(key), f"{json.dumps(value)}: {single}")
+                detail = single.detail.split(" (with --set ", 1)[0]  # the campaign's key, not a --set, set it
+                return ConfigError(self.spec.source, self.spec.where(key),
+                                   f"{json.dumps(value)}: {single.source}: {single.key}: {detail}")
         if values:
             given = ", ".join(f"{k} = {json.dumps(v)}" for k, v in values.items())
             return ConfigError(self.spec.source, "", f"with {given}: {exc}")

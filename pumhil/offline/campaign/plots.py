@@ -22,6 +22,7 @@ from pumhil.offline.campaign.spec import CampaignSpec
 
 METRICS = (("x_rms_um", "X µe (µm)"), ("y_rms_um", "Y µe (µm)"), ("ae_um", "Ae (µm)"))
 UNSTABLE_COLOUR = "0.2"
+LATENCY_TITLES = {"bus": "of the lockstep bus model", "stage": "simulation.latency_s"}
 
 
 def _figure(w: float, h: float) -> Any:
@@ -192,8 +193,11 @@ def robustness_figure(rows: list[dict[str, Any]], spec: CampaignSpec, title: str
     if len(grid) >= 2:
         fig = _figure(1.5 + 3.6 * len(ctrls), 4.0)
         _grid_map(fig, rows, ctrls, grid[0], grid[1], list(spec.grid[grid[0]]), list(spec.grid[grid[1]]))
-        pooled = "draws and seeds" + (", other grid keys" if len(grid) > 2 else "")
-        fig.suptitle(f"{title}: median Ae over each cell\n({pooled} pooled; grey: every run unstable)", fontsize=10)
+        pools = (("the draws", spec.monte_carlo is not None), ("the seeds", len(spec.seeds) > 1),
+                 ("the other grid keys", len(grid) > 2))
+        pooled = [what for what, yes in pools if yes]
+        how = f"{', '.join(pooled)} pooled" if pooled else "one run per cell"
+        fig.suptitle(f"{title}: median Ae over each cell\n({how}; grey: every run unstable)", fontsize=10)
     elif len(varied) >= 2:
         fig = _figure(1.5 + 3.6 * len(ctrls), 4.0)
         _scatter_map(fig, rows, ctrls, varied[0], varied[1])
@@ -220,7 +224,7 @@ def draw_all(rows: list[dict[str, Any]], spec: CampaignSpec, out: str | Path) ->
         made.append(p)
         for lat in dict.fromkeys(r["latency"] for r in er):
             lr = [r for r in er if r["latency"] == lat]
-            fig = robustness_figure(lr, spec, f"{exp}, latency {lat}" + (" µs" if lat not in ("bus", "stage") else ""))
+            fig = robustness_figure(lr, spec, f"{exp}, latency {LATENCY_TITLES.get(lat, lat + ' µs')}")
             if fig is not None:
                 p = out / f"robustness-{_safe(exp)}-{_safe(lat)}.png"
                 fig.savefig(p, dpi=110)

@@ -173,3 +173,8 @@ def test_an_experiment_file_is_relative_to_the_campaign_file(tmp_path):
     p = write(tmp_path, "experiments: [exps/mine.yaml]\ncontrollers: [pid]\n")
     pl = plan(load_campaign(p))
     assert [r.experiment for r in pl.runs] == ["mine"]
+
+
+@pytest.mark.parametrize("path", sorted((ROOT / "configs" / "campaigns").glob("*.yaml")), ids=lambda p: p.name)
+def test_every_shipped_campaign_is_valid(path):
+    assert plan(load_campaign(path)).runs
