@@ -323,6 +323,38 @@ def _add_report_check_parsers(sub) -> None:
     p.set_defaults(func=cmd_latency)
 
 
+def cmd_identify(args) -> int:
+    from pumhil.ops import identify
+
+    return identify.main(args)
+
+
+def _add_identify_parser(sub) -> None:
+    p = sub.add_parser(
+        "identify", help="identify each axis' model (b0, a1, a0, friction, dead zone) through the loop",
+        description="Per axis, a low-bandwidth PID hold with a multisine on the command, through the real "
+                    "loop with the safety supervisor on (configs/identification/default.yaml; checked "
+                    "before anything moves); then the fit of eq (1) with Coulomb friction and dead zone, "
+                    "its intervals and its validation on a held-out segment. Writes DIR (model.yaml, "
+                    "identification.json, summary.md, Bode, time-domain and residual figures) and prints "
+                    "the model in the stage config's format.")
+    p.add_argument("--spec", metavar="FILE", help="identification experiment (default "
+                   "configs/identification/default.yaml)")
+    p.add_argument("--spec-set", metavar="KEY=VALUE", action="append", default=[],
+                   help="override a value of the spec, e.g. --spec-set x.peak_v=5")
+    p.add_argument("--axes", nargs="+", choices=("x", "y"), default=["x", "y"], help="axes to identify")
+    p.add_argument("--out", metavar="DIR", required=True, help="report folder (new)")
+    p.add_argument("--write", metavar="FILE", help="also write the stage file with the identified model")
+    p.add_argument("--latency-us", type=parse_latency_us, metavar="US[,US]",
+                   help="sample-to-actuation latency the fit takes out (default: the bus model of the stage)")
+    p.add_argument("--sim", action="store_true", help="against the simulated drives (started per run)")
+    p.add_argument("--lockstep", action="store_true", help="--sim: the simulator advances one period per SYNC")
+    add_sim_bus_flag(p)
+    _add_stage_args(p)
+    add_bus_flags(p)
+    p.set_defaults(func=cmd_identify)
+
+
 def cmd_budget(args) -> int:
     from pumhil.offline import budget
 
@@ -416,6 +448,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_stage_args(add_campaign_parser(sub))  # pumhil campaign SPEC.yaml (issue 15)
 
     _add_run_parser(sub)
+    _add_identify_parser(sub)
     _add_report_check_parsers(sub)
     from pumhil.ops.accept import add_parser as add_accept_parser
 
