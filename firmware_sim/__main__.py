@@ -20,7 +20,7 @@ from typing import Any
 
 from .bustime import BusTiming
 from .config import PROFILES, SimConfig, SimConfigError, load_sim_config, with_overrides
-from .faults import FaultSpec, FaultSpecError, check_for_bus, load_faults_file, parse_cli
+from .faults import FaultSpec, FaultSpecError, check_for_bus, load_faults_file, parse_cli, static_faults
 from .hub import BusError, Hub
 from .kernel import SocketCanLink, socketcan_available
 from .reactor import Reactor
@@ -116,6 +116,11 @@ def _config(args: argparse.Namespace) -> tuple[SimConfig, list[FaultSpec]]:
     if args.faults:
         faults += load_faults_file(args.faults)
     faults += [parse_cli(text) for text in args.fault]
+    nodes = (cfg.drives.node_ids.x, cfg.drives.node_ids.y)
+    faults, values, aborts = static_faults(faults, nodes)
+    if values or aborts:
+        cfg = with_overrides(cfg, {"drives.od_values": cfg.drives.od_values + values,
+                                   "drives.sdo_aborts": cfg.drives.sdo_aborts + aborts}, source=cfg.source)
     b = cfg.bus
     check_for_bus(faults, BusTiming(b.bitrate, b.fd, b.data_bitrate),
                   (cfg.drives.node_ids.x, cfg.drives.node_ids.y))

@@ -253,7 +253,6 @@ class DriveNode:
         #: ``od``: a :class:`firmware_sim.od.NodeDictionary` (standard CANopen profiles:
         #: an SDO server, PDOs as mapped by SDO); None: the bridge of docs/protocol.md
         self.od = od
-        self._pdo = None if od is None else _OdPdos(self, od)
         self.axis = axis
         self.p = params
         self.io = io
@@ -269,6 +268,7 @@ class DriveNode:
         #: CiA 401/406 modules have no CiA 402 state machine: an RPDO's command acts whenever
         #: the node is operational
         self.state_machine = True
+        self._pdo = None if od is None else _OdPdos(self, od)
         self._mine_unknown = {0x300 + n, 0x400 + n, 0x500 + n, 0x600 + n,
                               self.emcy_id, self.tpdo_id, self.hb_id,
                               0x280 + n, 0x380 + n, 0x480 + n, 0x580 + n}

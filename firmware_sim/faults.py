@@ -94,7 +94,7 @@ from .hub import Frame
 from .socketcand import Client
 from .unixcan import UnixClient
 
-__all__ = ["FaultSpec", "FaultSpecError", "FaultInjector", "KINDS", "check_for_bus",
+__all__ = ["FaultSpec", "FaultSpecError", "FaultInjector", "KINDS", "STATIC_KINDS", "static_faults", "check_for_bus",
            "parse_cli", "parse_spec", "parse_specs", "load_faults_file"]
 
 _perf = time.perf_counter
@@ -113,7 +113,14 @@ KINDS: dict[str, tuple[str, ...]] = {
     "disconnect": ("at", "p", "count", "who"),
     "bus_off": ("at", "for", "p", "who"),
     "flood": ("at", "for", "id", "hz", "dlc"),
+    "sdo_abort": ("axis", "index", "sub", "abort"),
+    "od_value": ("axis", "index", "sub", "value"),
 }
+#: Faults of a standard node's object dictionary, there from power-on (no at=): ``sdo_abort``
+#: refuses SDO writes of ``index``:``sub`` with ``abort`` (a CiA 301 abort code), ``od_value``
+#: makes the object read ``value`` (another device's identity, say). They change the node's
+#: build (the stage), not the bus: :func:`static_faults`.
+STATIC_KINDS = ("sdo_abort", "od_value")
 FRAME_KINDS = ("sync", "tpdo", "rpdo", "emcy", "heartbeat", "nmt", "any")
 _FRAME_FAULTS = ("drop", "delay", "reorder")
 _WINDOWS = ("stuck_encoder", "heartbeat_stop", "bus_off")
@@ -150,6 +157,10 @@ class FaultSpec:
     who: str = "host"
     hz: float = 5000.0
     dlc: int = 8
+    index: int = 0
+    sub: int = 0
+    abort: int = 0
+    value: int = 0
     source: str = field(default="", compare=False)
 
     def describe(self) -> str:
@@ -167,7 +178,7 @@ class FaultSpec:
             if k in ("kind", "source"):
                 continue
             if v != getattr(default, k):
-                hexed = k in ("code", "id")
+                hexed = k in ("code", "id", "index", "abort")
                 d["for" if k == "for_s" else k] = f"0x{v:04X}" if hexed else v
         return d
 
@@ -248,6 +259,10 @@ _FIELDS: dict[str, tuple[str, Callable[[str, str, Any], Any]]] = {
     "who": ("who", lambda s, k, v: _choice(s, k, v, ("host", "all"))),
     "hz": ("hz", lambda s, k, v: _num(s, k, v, lo=0.0, lo_open=True)),
     "dlc": ("dlc", lambda s, k, v: _int(s, k, v, 0, 8)),
+    "index": ("index", lambda s, k, v: _int(s, k, v, 0, 0xFFFF)),
+    "sub": ("sub", lambda s, k, v: _int(s, k, v, 0, 0xFF)),
+    "abort": ("abort", lambda s, k, v: _int(s, k, v, 1, 0xFFFFFFFF)),
+    "value": ("value", lambda s, k, v: _int(s, k, v, -(1 << 31), 0xFFFFFFFF)),
 }
 
 
@@ -282,6 +297,11 @@ def _check_spec(spec: FaultSpec, data: dict, source: str) -> None:
     """What no single key can say wrong: missing keys, keys that do not go together."""
     at = f"{source}: " if source else ""
     kind = spec.kind
+    if kind in STATIC_KINDS:
+        for key in ("axis", "index", "abort" if kind == "sdo_abort" else "value"):
+            if key not in data:
+                raise FaultSpecError(f"{at}{kind} fault needs {key}=")
+        return
     if spec.at is None and spec.p is None:
         if "p" not in KINDS[kind]:
             raise FaultSpecError(f"{at}{kind} fault needs at= (s after the first SYNC)")
@@ -332,6 +352,20 @@ def check_for_bus(specs: tuple[FaultSpec, ...] | list[FaultSpec], timing: BusTim
                 raise _err(s.source, "id", f"0x{s.id:03X}",
                            f"an id of drive {axis} (node {node}: 0x{s.id - node:03X} + "
                            f"{node}): a flood needs an id foreign to the drives")
+
+
+def static_faults(specs: list[FaultSpec], node_ids: tuple[int, int]) -> tuple[list[FaultSpec], tuple[str, ...],
+                                                                             tuple[str, ...]]:
+    """The specs the injector runs, and the static ones as ``drives.od_values`` and
+    ``drives.sdo_aborts`` items (``NODE:INDEX:SUB=VALUE``) of the nodes' builds."""
+    values, aborts = [], []
+    for s in specs:
+        node = node_ids[0 if s.axis == "x" else 1]
+        if s.kind == "od_value":
+            values.append(f"{node}:0x{s.index:04X}:{s.sub}={s.value}")
+        elif s.kind == "sdo_abort":
+            aborts.append(f"{node}:0x{s.index:04X}:{s.sub}=0x{s.abort:08X}")
+    return [s for s in specs if s.kind not in STATIC_KINDS], tuple(values), tuple(aborts)
 
 
 def parse_cli(text: str, source: str = "--fault") -> FaultSpec:

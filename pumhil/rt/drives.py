@@ -37,7 +37,7 @@ from pumhil.protocol.codec import (
     encode_nmt,
 )
 from pumhil.protocol.definitions import STATUSWORD_BASE, Function, NmtCommand, State
-from pumhil.protocol.pdo_codec import ABSENT, rpdo_encoder, tpdo_decoder
+from pumhil.protocol.pdo_codec import rpdo_encoder, tpdo_decoder
 from pumhil.protocol.pdo_layout import AxisLayout
 from pumhil.protocol.profiles import bridge_axis_layout
 from pumhil.protocol.timing import frame_bits
@@ -146,8 +146,6 @@ class Drives:
         self._rpdo = tuple(can.Message(arbitration_id=lay.rpdo.cob_id,
                                        data=bytearray(lay.rpdo.dlc), is_extended_id=False)
                            for lay in layouts)
-        self._decode = [tpdo_decoder(lay.tpdo) for lay in layouts]
-        self._encode_x, self._encode_y = (rpdo_encoder(lay.rpdo) for lay in layouts)
         self._kind: dict[int, tuple[int, int]] = {}
         for axis, lay in enumerate(layouts):
             self._kind[lay.tpdo.cob_id] = (TPDO, axis)
@@ -156,13 +154,16 @@ class Drives:
                 self._kind[cob_id(Function.HEARTBEAT, n)] = (HEARTBEAT, axis)
         self._hb_axis = {cob_id(Function.HEARTBEAT, n): n for lay in layouts for n in lay.nodes}
         #: the host's CiA 402 state per axis, for modules without one (None: the drive's own)
-        self._host_sm = any(lay.host_state_machine for lay in layouts)
         self.host_state: list[State | None] = [State.SWITCH_ON_DISABLED if lay.host_state_machine
                                                else None for lay in layouts]
         self._host_sw = [STATUSWORD_BASE[State.SWITCH_ON_DISABLED]] * 2
         self._host_cw = [0, 0]
         self._sample_period_us = layouts[0].sync_period_us
-        self._sync_us = 0
+        self._sync_us = [0]  # the SYNC clock, us mod 65536 (a list: the decoders read it)
+        # what a layout lacks is filled in by its decoder/encoder, so the hot path is the
+        # bridge's whatever the profile
+        self._decode = [self._decoder(a, lay) for a, lay in enumerate(layouts)]
+        self._encode_x, self._encode_y = (self._encoder(a, lay) for a, lay in enumerate(layouts))
         # frames only this host may send: one on these ids that arrives was sent by another
         # master (the loop never receives its own frames: socketcand and SocketCAN send a
         # client's frames to the others only)
@@ -221,14 +222,12 @@ class Drives:
     def send_sync(self, counter: int) -> None:
         self._sync.data[0] = counter
         self._send(self._sync)
-        self._sync_us = (self._sync_us + self._sample_period_us) & 0xFFFF
+        clock = self._sync_us
+        clock[0] = (clock[0] + self._sample_period_us) & 0xFFFF
 
     def send_rpdos(self, cw_x: int, u_x: float, cw_y: int, u_y: float) -> None:
         """Both RPDOs, X first (its id wins arbitration anyway)."""
         mx, my = self._rpdo
-        if self._host_sm:
-            u_x = self._host_controlword(0, cw_x, u_x)
-            u_y = self._host_controlword(1, cw_y, u_y)
         mx.data[:] = self._encode_x(cw_x, u_x)
         my.data[:] = self._encode_y(cw_y, u_y)
         self._send(mx)
@@ -236,10 +235,30 @@ class Drives:
 
     def send_rpdo(self, axis: int, cw: int, u: float) -> None:
         m = self._rpdo[axis]
-        if self._host_sm:
-            u = self._host_controlword(axis, cw, u)
         m.data[:] = (self._encode_x, self._encode_y)[axis](cw, u)
         self._send(m)
+
+    def _decoder(self, axis: int, layout: AxisLayout) -> Callable[[Any], tuple[int, int, int]]:
+        """The TPDO's decoder; what it lacks read from the host's state and SYNC clock."""
+        base = tpdo_decoder(layout.tpdo)
+        no_sw, no_st = layout.tpdo.slot("statusword") < 0, layout.tpdo.slot("sample_time") < 0
+        if not (no_sw or no_st):
+            return base
+        host_sw, clock = self._host_sw, self._sync_us
+
+        def decode(data: Any) -> tuple[int, int, int]:
+            counts, sw, st = base(data)
+            return counts, host_sw[axis] if no_sw else sw, clock[0] if no_st else st
+
+        return decode
+
+    def _encoder(self, axis: int, layout: AxisLayout) -> Callable[[int, float], bytes]:
+        """The RPDO's encoder; a module without a state machine gets the host's in front."""
+        base = rpdo_encoder(layout.rpdo)
+        if not layout.host_state_machine:
+            return base
+        host = self._host_controlword
+        return lambda cw, u: base(cw, host(axis, cw, u))
 
     def _host_controlword(self, axis: int, cw: int, u: float) -> float:
         """A module without a CiA 402 state machine: the host's own takes the controlword;
@@ -282,10 +301,6 @@ class Drives:
         try:
             if kind == TPDO:
                 counts, sw, st = self._decode[axis](data)
-                if sw == ABSENT:
-                    sw = self._host_sw[axis]
-                if st == ABSENT:
-                    st = self._sync_us
                 if (self._have_sample[axis] and (st - self.sample_us[axis]) & 0xFFFF >= 0x8000
                         and t_ns - self.t_rx_ns[axis] < _OLDER_WITHIN_NS):
                     # older than the sample already taken: a TPDO delayed past its cycle

@@ -1,0 +1,178 @@
+"""Standard CANopen profiles against the bridge (issue 16): the paper's experiments in
+lockstep per profile, and the cost of the host's PDO work per cycle.
+
+    python benchmarks/bench_profiles.py                 # both parts
+    python benchmarks/bench_profiles.py --codec-only    # the per-cycle cost only
+    python benchmarks/bench_profiles.py --experiments circle-10hz,triangle-2hz --controller asmc
+
+Runs: ``pumhil run EXPERIMENT --sim --lockstep`` once per profile (pumhil-bridge, cia402,
+cia401+cia406) on the same simulated plant and seed, and prints eq (33)'s metrics and each
+profile's ratio to the bridge's; exit 1 if a ratio is off by more than --tolerance (5 %).
+
+Cost: one cycle's bus work of pumhil.rt.drives.Drives with a bus that discards what is sent
+(SYNC, both TPDOs dispatched, both RPDOs encoded and sent), median ns, for the Drives of
+--before (a git revision; default the commit before issue 16's) and of the working tree, with
+the bridge's layout and the standard profiles'.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import os
+import statistics
+import struct
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+PROFILES = ("pumhil-bridge", "cia402", "cia401+cia406")
+PAPER = ("circle-1hz", "circle-5hz", "circle-10hz", "triangle-1hz", "triangle-2hz", "robustness-1hz",
+         "robustness-5hz", "robustness-10hz", "specified-motion", "coupling")
+METRICS = (("x", "rms_um"), ("x", "max_um"), ("y", "rms_um"), ("y", "max_um"), ("ae_um", None))
+
+
+# ------------------------------------------------------------------------------ the runs
+
+def run_one(experiment: str, controller: str, profile: str, out: Path) -> dict:
+    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    cmd = [sys.executable, "-m", "pumhil", "run", experiment, "--controller", controller, "--sim",
+           "--lockstep", "--no-dashboard", "--no-report", "--out", str(out),
+           "--set", f"drives.profile={profile}"]
+    p = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
+    doc = json.loads((out / "metrics.json").read_text()) if (out / "metrics.json").exists() else {}
+    if p.returncode != 0:
+        raise SystemExit(f"{' '.join(cmd)}: exit {p.returncode}\n{p.stdout[-2000:]}\n{p.stderr[-2000:]}")
+    return doc
+
+
+def metric(doc: dict, axis: str, name: str | None) -> float:
+    m = doc.get("metrics", doc)
+    return float(m[axis] if name is None else m[axis][name])
+
+
+def runs(experiments: list[str], controller: str, tolerance: float) -> bool:
+    ok = True
+    worst = 0.0
+    with tempfile.TemporaryDirectory(prefix="bench-profiles-") as tmp:
+        print(f"{'experiment':18} {'profile':15} " + " ".join(f"{a + '.' + (n or ''):>10}" for a, n in METRICS)
+              + "   ratios to the bridge")
+        for exp in experiments:
+            docs = {p: run_one(exp, controller, p, Path(tmp) / f"{exp}-{p.replace('+', '-')}") for p in PROFILES}
+            base = [metric(docs[PROFILES[0]], a, n) for a, n in METRICS]
+            for p in PROFILES:
+                vals = [metric(docs[p], a, n) for a, n in METRICS]
+                ratios = [v / b if b else float("nan") for v, b in zip(vals, base)]
+                off = max(abs(r - 1.0) for r in ratios)
+                if p != PROFILES[0]:
+                    worst = max(worst, off)
+                    ok = ok and off <= tolerance
+                print(f"{exp:18} {p:15} " + " ".join(f"{v:10.3f}" for v in vals)
+                      + ("" if p == PROFILES[0] else "   " + " ".join(f"{r:.3f}" for r in ratios)
+                         + ("" if off <= tolerance else "  OVER")))
+    print(f"largest deviation from the bridge: {100 * worst:.2f} % (tolerance {100 * tolerance:.0f} %)")
+    return ok
+
+
+# ------------------------------------------------------------------------------ the cost
+
+class _NullBus:
+    def send(self, msg: object) -> None:
+        pass
+
+    def recv(self, timeout: float | None = None) -> None:
+        return None
+
+
+def _drives_module(revision: str | None):
+    if revision is None:
+        from pumhil.rt import drives
+        return drives
+    src = subprocess.run(["git", "show", f"{revision}:pumhil/rt/drives.py"], cwd=ROOT, capture_output=True,
+                         text=True, check=True).stdout
+    path = Path(tempfile.mkdtemp()) / "drives_before.py"
+    path.write_text(src)
+    spec = importlib.util.spec_from_file_location("drives_before", path)
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _cycle_ns(drives_mod, layouts, calls: int, repeats: int) -> float:
+    import can
+
+    d = drives_mod.Drives(_NullBus(), (1, 2)) if layouts is None else drives_mod.Drives(_NullBus(), (1, 2),
+                                                                                       layouts=layouts)
+    lx, ly = d.layouts if hasattr(d, "layouts") else (None, None)
+    fmt_x = lx.tpdo.struct_format if lx else "<iHH"
+    fmt_y = ly.tpdo.struct_format if ly else "<iHH"
+    vals = {"<iHH": (123456, 0x0237, 1000), "<iH": (123456, 0x0237), "<i": (123456,)}
+    tx = can.Message(arbitration_id=lx.tpdo.cob_id if lx else 0x181, data=struct.pack(fmt_x, *vals[fmt_x]),
+                     is_extended_id=False)
+    ty = can.Message(arbitration_id=ly.tpdo.cob_id if ly else 0x182, data=struct.pack(fmt_y, *vals[fmt_y]),
+                     is_extended_id=False)
+    dispatch, sync, rpdos = d._dispatch, d.send_sync, d.send_rpdos
+
+    def cycle() -> None:
+        sync(1)
+        dispatch(tx, 0)
+        dispatch(ty, 0)
+        rpdos(0x000F, 1.234, 0x000F, -2.5)
+
+    per = []
+    for _ in range(repeats):
+        t0 = time.perf_counter_ns()
+        for _ in range(calls):
+            cycle()
+        per.append((time.perf_counter_ns() - t0) / calls)
+    return statistics.median(per)
+
+
+def cost(before: str, calls: int, repeats: int) -> None:
+    from pumhil.protocol.pdo_layout import AxisLayout, rpdo_layout, tpdo_layout
+    from pumhil.protocol.profiles import CIA401_RPDO, CIA402_RPDO, CIA402_TPDO, CIA406_TPDO
+
+    def std(tp, rp, k):
+        return tuple(AxisLayout(tpdo_layout(0x180 + n, tp), rpdo_layout(0x200 + n, rp, k), (n,)) for n in (1, 2))
+
+    old, new = _drives_module(before), _drives_module(None)
+    rows = [(f"Drives of {before}, bridge", old, None), ("Drives now, bridge", new, None),
+            ("Drives now, cia402 torque", new, std(CIA402_TPDO, CIA402_RPDO["torque"], 100.0)),
+            ("Drives now, cia401+cia406", new, std(CIA406_TPDO, CIA401_RPDO, 3276.7))]
+    # alternated, so a change in the machine's load hits every row alike
+    results: dict[str, list[float]] = {name: [] for name, _, _ in rows}
+    for _ in range(5):
+        for name, mod, lay in rows:
+            results[name].append(_cycle_ns(mod, lay, calls, repeats))
+    base = statistics.median(results[rows[0][0]])
+    print("one cycle's bus work (SYNC, 2 TPDOs dispatched, 2 RPDOs sent), median ns:")
+    for name, _, _ in rows:
+        v = statistics.median(results[name])
+        print(f"  {name:32} {v:8.0f} ns   x{v / base:.3f}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--experiments", default=",".join(PAPER))
+    p.add_argument("--controller", default="asmc")
+    p.add_argument("--tolerance", type=float, default=0.05)
+    p.add_argument("--codec-only", action="store_true")
+    p.add_argument("--before", default="4f5ee51", help="git revision of the Drives to compare with")
+    p.add_argument("--calls", type=int, default=2000)
+    p.add_argument("--repeats", type=int, default=11)
+    a = p.parse_args(argv)
+    cost(a.before, a.calls, a.repeats)
+    if a.codec_only:
+        return 0
+    return 0 if runs(a.experiments.split(","), a.controller, a.tolerance) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,97 @@
+"""pumhil run on each standard profile in lockstep: the same experiment on the same plant within
+5 % of the bridge's metrics (benchmarks/bench_profiles.py runs every paper experiment); the
+commissioning's SDO traffic is in trace.log and decodes with canopen; a device's bad answer ends
+the run with exit 4 before anything is enabled."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import can
+import pytest
+from procs import pumhil
+
+from pumhil.config.stage import REPO_CONFIGS
+
+pytestmark = pytest.mark.process
+
+_RUN = ("circle-10hz", "--sim", "--lockstep", "--duration", "2.5", "--no-dashboard", "--no-report")
+
+
+def _run(out: Path, profile: str, *extra: str) -> tuple[int, dict, str]:
+    p = pumhil("run", *_RUN, "--out", str(out), "--set", f"drives.profile={profile}", *extra)
+    stdout, stderr = p.communicate(timeout=300)
+    doc = json.loads((out / "metrics.json").read_text())
+    return p.returncode, doc, stdout + stderr
+
+
+@pytest.fixture(scope="module")
+def bridge(tmp_path_factory) -> dict:
+    code, doc, text = _run(tmp_path_factory.mktemp("bridge") / "run", "pumhil-bridge")
+    assert code == 0, text
+    return doc
+
+
+def _metrics(doc: dict) -> list[float]:
+    m = doc
+    return [m["x"]["rms_um"], m["x"]["max_um"], m["y"]["rms_um"], m["y"]["max_um"], m["ae_um"]]
+
+
+@pytest.mark.parametrize("profile", ["cia402", "cia401+cia406"])
+def test_profile_within_5_percent_of_the_bridge(tmp_path, bridge, profile):
+    code, doc, text = _run(tmp_path / "run", profile)
+    assert code == 0, text
+    ratios = [a / b for a, b in zip(_metrics(doc), _metrics(bridge))]
+    assert max(abs(r - 1.0) for r in ratios) <= 0.05, (ratios, text)
+    assert "pumhil: commissioned node 1 (axis x" in text
+    _check_sdo_trace(tmp_path / "run" / "trace.log", profile)
+
+
+def _check_sdo_trace(trace: Path, profile: str) -> None:
+    """Every SDO exchange of node 1 in the trace, decoded with canopen's SDO constants and the
+    EDS's data types: the identity read, the TPDO mapping and transmission type written."""
+    import canopen
+    from canopen.sdo.constants import (
+        EXPEDITED,
+        REQUEST_DOWNLOAD,
+        RESPONSE_UPLOAD,
+        SDO_STRUCT,
+        SIZE_SPECIFIED,
+    )
+
+    eds = "cia402-drive.eds" if profile == "cia402" else "cia401-406-io.eds"
+    od = canopen.objectdictionary.import_od(str(REPO_CONFIGS / "devices" / eds), 1)
+    written: dict[tuple[int, int], int] = {}
+    read: dict[tuple[int, int], int] = {}
+    for msg in can.LogReader(str(trace)):
+        if msg.arbitration_id not in (0x601, 0x581):
+            continue
+        command, index, sub = SDO_STRUCT.unpack_from(msg.data)
+        if command & 0xE0 not in (REQUEST_DOWNLOAD, RESPONSE_UPLOAD):
+            continue
+        var = od[index] if not hasattr(od[index], "subindices") else od[index][sub]
+        size = 4 - ((command >> 2) & 0x3) if command & SIZE_SPECIFIED else len(var) // 8
+        value = var.decode_raw(bytes(msg.data[4:4 + size]))
+        if msg.arbitration_id == 0x601 and command & 0xE0 == REQUEST_DOWNLOAD and command & EXPEDITED:
+            written[(index, sub)] = value
+        elif msg.arbitration_id == 0x581 and command & 0xE0 == RESPONSE_UPLOAD and command & EXPEDITED:
+            read[(index, sub)] = value
+    assert read[(0x1018, 1)] == 0xACE
+    tpdo = [0x60640020, 0x60410010] if profile == "cia402" else [0x60040020]
+    assert [written[(0x1A00, i + 1)] for i in range(len(tpdo))] == tpdo
+    assert written[(0x1A00, 0)] == len(tpdo) and written[(0x1800, 2)] == 1
+    assert written[(0x1800, 1)] == 0x181 and read[(0x1A00, 1)] == tpdo[0]  # enabled, read back
+
+
+def test_an_sdo_abort_stops_the_run_before_anything_moves(tmp_path):
+    """The simulated drive refuses a mapping (its injected abort): exit 4 naming node and object;
+    the loop never started, so no RPDO was ever sent."""
+    out = tmp_path / "run"
+    code, doc, text = _run(out, "cia402", "--sim-fault", "sdo_abort:axis=y,index=0x1600,sub=2,abort=0x06040041")
+    assert code == 4, text
+    assert ("node 2 (axis y, drive): 0x1600:02 Mapped object 2: SDO abort 0x06040041 "
+            "(Object cannot be mapped to the PDO)") in text
+    assert doc["exit_code"] == 4
+    ids = {m.arbitration_id for m in can.LogReader(str(out / "trace.log"))}
+    assert not ids & {0x201, 0x202, 0x080}, sorted(hex(i) for i in ids)
