@@ -19,8 +19,9 @@ OUTCOME_COLUMNS: dict[str, str] = {
     "ae_um": "eq (33) Ae, the average composite error, µm",
     "n_samples": "samples in the evaluation window (the whole run when unstable)",
     "unstable": "the loop diverged: end stop, > 5 % of the window on the saturation, or (bus model) a safety stop",
-    "saturated_share": "share of the window with a command on the saturation",
-    "trip": "bus model: the supervisor's stop reason, if any",
+    "saturated_share": "share of the window with a command on the saturation (1.0 for an unstable run, as "
+                       "compare counts it)",
+    "trip": "bus model: the safety supervisor's stop reason (e.g. following_error), if it stopped the run",
 }
 
 
