@@ -372,17 +372,26 @@ def _cycles(spec: LoopSpec, res: LoopResult, sup: Supervisor, drives: Drives, st
     tel: tuple[float, ...] = (_NAN,) * len(ctrl.telemetry_names())
     fresh, t_rx = drives.fresh, drives.t_rx_ns
     room = _RoomForARow(rec, watch) if spec.lockstep else None
-    counter, cycle = 1, 0
+    # Lockstep: the next SYNC goes out right after this cycle's RPDOs, so that the simulator
+    # steps the next period while this process records this one (the bus carries the same
+    # frames in the same order: RPDOs, then SYNC). Its cycle then starts at that SYNC, and
+    # what arrives before its TPDOs is handled in its sample window (there is no drain).
+    presync = spec.lockstep
+    counter, cycle, t_next_sync = 1, 0, 0
     while not step.done:
         t_deadline = clock.wait(cycle)
         if sup.trip is None:
             cause = watch.cause(_mono())
             if cause is not None:
                 sup.stop(Reason(cause[0]), cause[1], clock.now())
-        drives.drain()
-        t_sync = _mono()
-        drives.send_sync(counter)
-        counter = next_sync_counter(counter)
+        if t_next_sync:
+            t_deadline = t_sync = t_next_sync
+            t_next_sync = 0
+        else:
+            drives.drain()
+            t_sync = _mono()
+            drives.send_sync(counter)
+            counter = next_sync_counter(counter)
         drives.receive_samples(t_sync + win_ns)
         t_now = clock.now()
         if not (fresh[0] and fresh[1]) and drives.closed():
@@ -391,6 +400,13 @@ def _cycles(spec: LoopSpec, res: LoopResult, sup: Supervisor, drives: Drives, st
         step.cycle(drives, t_now)
         t_ctrl = _mono()
         lost, t_rpdo = _send(drives, step)
+        if presync and not step.done and lost is None:
+            t_next_sync = _mono()
+            try:
+                drives.send_sync(counter)
+            except BusLost as exc:
+                lost, t_next_sync = exc, 0
+            counter = next_sync_counter(counter)
         if step.tel_due and tel_fn is not None:  # after the RPDOs: off the sample-to-command path
             tel = tuple(tel_fn().values())
         late = clock.finish(t_deadline, t_sync, t_rpdo or _mono())
