@@ -17,7 +17,8 @@ One cycle (:func:`_cycles`; times are ``time.monotonic_ns``, all recorded in the
 A late cycle is counted and timestamped; the next deadline is then the first future multiple
 of the period (no burst of catch-up cycles). With ``lockstep`` there is no waiting at all: the
 simulator advances one period per SYNC, so the loop runs as fast as the two processes can
-exchange frames, and every protocol time is on that simulated clock.
+exchange frames, and every protocol time is on that simulated clock; there the next cycle's
+SYNC goes out right after the RPDOs (step 5 overlaps the simulator's next period).
 
 Lifecycle: connect; every configured node's heartbeat; NMT start; the cycles (enable, lead-in,
 experiment, ramp-down, disable); NMT stop; close. Any stop (safety trip, signal, the parent's
