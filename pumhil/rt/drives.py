@@ -43,7 +43,7 @@ from pumhil.protocol.profiles import bridge_axis_layout
 from pumhil.protocol.timing import frame_bits
 
 __all__ = ["BusLost", "first_line", "Drives", "open_bus", "quiet_python_can", "transient_send_error", "TPDO",
-           "EMCY", "HEARTBEAT", "LAYOUTS_KWARG"]
+           "EMCY", "HEARTBEAT"]
 
 TPDO, EMCY, HEARTBEAT = 1, 2, 3
 
@@ -81,23 +81,12 @@ def quiet_python_can() -> None:
     logging.getLogger("can.interfaces.socketcand.socketcand").setLevel(logging.ERROR)
 
 
-#: The loop's bus kwargs may carry the PDO layouts commissioning configured (pumhil run puts
-#: them there: the loop hands :class:`Drives` nothing but the bus and the node ids); open_bus
-#: takes them out and hangs them on the bus for :class:`Drives`.
-LAYOUTS_KWARG = "pumhil_pdo_layouts"
-
-
 def open_bus(kwargs: dict[str, Any]) -> can.BusABC:
     """``can.Bus(**kwargs)`` with the configuration already resolved by the caller
     (``ignore_config``: the parent process resolved python-can's config/env once). Our own
-    interfaces (``faultbus``) come in by python-can's entry points, as any plug-in's.
-    :data:`LAYOUTS_KWARG`, if given, goes to the bus's ``pumhil_pdo_layouts`` attribute."""
+    interfaces (``faultbus``) come in by python-can's entry points, as any plug-in's."""
     quiet_python_can()
-    rest = {k: v for k, v in kwargs.items() if k != LAYOUTS_KWARG}
-    bus = can.Bus(ignore_config=True, **rest)
-    if kwargs.get(LAYOUTS_KWARG) is not None:
-        bus.pumhil_pdo_layouts = kwargs[LAYOUTS_KWARG]  # type: ignore[attr-defined]
-    return bus
+    return can.Bus(ignore_config=True, **kwargs)
 
 
 def transient_send_error(exc: BaseException) -> bool:
@@ -119,9 +108,8 @@ class Drives:
     ``on_emcy(t_ns, axis, code, register, detail)`` and ``on_heartbeat(t_ns, axis, state)``
     are called for those frames whenever they arrive (also while waiting for TPDOs).
 
-    ``layouts``: each axis's PDOs (pumhil.protocol.pdo_layout; default: the bus's
-    ``pumhil_pdo_layouts`` from :func:`open_bus`, else docs/protocol.md's bridge). A TPDO
-    without a statusword reads the CiA 402 state the host keeps for a module without one
+    ``layouts``: each axis's PDOs (pumhil.protocol.pdo_layout; default: docs/protocol.md's
+    bridge). A TPDO without a statusword reads the CiA 402 state the host keeps for a module without one
     (its controlwords through :func:`~pumhil.protocol.cia402.apply_controlword`; an EMCY is a
     fault); one without a sample time reads the SYNC clock (``sync_period_us`` per SYNC).
     :attr:`node_ids` is every node of both axes, X's first.
@@ -135,8 +123,6 @@ class Drives:
         #: each drops its frame (counted) and the cycle goes on; one more is a lost bus.
         self.transient_send_errors = transient_send_errors
         self._send_error_run = 0
-        if layouts is None:
-            layouts = getattr(bus, "pumhil_pdo_layouts", None)
         if layouts is None:
             layouts = (bridge_axis_layout(node_ids[0]), bridge_axis_layout(node_ids[1]))
         self.layouts = layouts

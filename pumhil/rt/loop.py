@@ -42,6 +42,7 @@ from pumhil.controllers.base import Controller
 from pumhil.motion.leadin import lead_in_us, min_jerk
 from pumhil.protocol.codec import next_sync_counter
 from pumhil.protocol.definitions import Controlword, NmtCommand
+from pumhil.protocol.pdo_layout import AxisLayout
 from pumhil.rt.drives import BusLost, BusStats, Drives, first_line, open_bus
 from pumhil.rt.osrt import set_parent_death_signal, set_timer_slack_ns, setup_realtime
 from pumhil.rt.parentlink import ParentLink, StopWatch, await_go
@@ -81,6 +82,9 @@ class LoopSpec:
     duration_s: float | None = None
     #: the parent's stop request and heartbeat (pumhil/rt/parentlink.py); None: no parent watch
     parent: ParentLink | None = None
+    #: each axis's PDOs as commissioning configured them (pumhil.protocol.pdo_layout); None:
+    #: docs/protocol.md's bridge
+    layouts: tuple[AxisLayout, AxisLayout] | None = None
 
 
 @dataclass
@@ -207,7 +211,8 @@ def _connect(spec: LoopSpec, res: LoopResult, sup: Supervisor) -> Drives | None:
     # a transient send error (ENOBUFS: the transmit queue is full) drops that frame; more than
     # missing_samples_limit of them in a row is a lost bus (the drives' watchdog trips at 5)
     drives = Drives(bus, (ax.node_id, ay.node_id),
-                    transient_send_errors=spec.stage.safety.missing_samples_limit)
+                    transient_send_errors=spec.stage.safety.missing_samples_limit,
+                    layouts=spec.layouts)
 
     def on_emcy(t_ns: int, axis: int, code: int, register: int, detail: int) -> None:
         sup.on_emcy(t_ns, axis, code, register, detail)

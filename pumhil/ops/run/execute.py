@@ -333,17 +333,13 @@ class _Run:
             from pumhil.ops.faultbus import wrap_bus_kwargs
 
             loop_bus = wrap_bus_kwargs(loop_bus, plan.host_faults, plan.stage.simulation.seed)
-        if self.layouts is not None:  # the mappings commissioning read back
-            from pumhil.rt.drives import LAYOUTS_KWARG
-
-            loop_bus = {**loop_bus, LAYOUTS_KWARG: self.layouts}
         ctx = mp.get_context("spawn")
         self.link = ParentLink.create(ctx)
         spec = loop_mod.LoopSpec(stage=plan.stage, experiment=plan.experiment,
                                  controller=plan.controller, bus_kwargs=loop_bus,
                                  record_ring=self.rec_ring.name, snapshot_ring=self.snap_ring.name,
                                  lockstep=plan.lockstep, duration_s=plan.duration_s,
-                                 parent=self.link)
+                                 parent=self.link, layouts=self.layouts)
         r_conn, w_conn = ctx.Pipe(duplex=False)
         self.conn = r_conn
         self.proc = ctx.Process(target=loop_mod.process_main, args=(spec, w_conn),

@@ -5,13 +5,14 @@ fault) and a sample time from the SYNC clock; two nodes per axis both heard befo
 from __future__ import annotations
 
 import struct
+from dataclasses import fields
 
 import can
 
 from pumhil.protocol.definitions import State
 from pumhil.protocol.pdo_layout import AxisLayout, rpdo_layout, tpdo_layout
 from pumhil.protocol.profiles import CIA401_RPDO, CIA402_RPDO, CIA402_TPDO, CIA406_TPDO
-from pumhil.rt.drives import LAYOUTS_KWARG, Drives, _mono, open_bus
+from pumhil.rt.drives import Drives, _mono, open_bus
 
 
 def _pair(channel: str, layouts) -> tuple[Drives, can.BusABC]:
@@ -86,10 +87,14 @@ def test_two_nodes_per_axis_are_both_waited_for():
         d.bus.shutdown()
 
 
-def test_layouts_reach_drives_through_the_bus_kwargs():
+def test_layouts_reach_the_loops_drives_through_its_spec():
+    from pumhil.rt import loop
+
+    assert "layouts" in {f.name for f in fields(loop.LoopSpec)}
     lay = (_module(1, 3), _module(2, 4))
-    bus = open_bus({"interface": "virtual", "channel": "canopen-kw", LAYOUTS_KWARG: lay})
+    bus = open_bus({"interface": "virtual", "channel": "canopen-kw"})
     try:
-        assert Drives(bus, (1, 2)).layouts == lay
+        assert Drives(bus, (1, 2), layouts=lay).layouts == lay
+        assert Drives(bus, (1, 2)).layouts[0].nodes == (1,)  # the bridge by default
     finally:
         bus.shutdown()
