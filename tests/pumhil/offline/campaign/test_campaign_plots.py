@@ -87,6 +87,19 @@ def test_monte_carlo_keys_are_a_scatter_with_crosses_for_the_unstable(tmp_path, 
     assert len(crosses) == 1 and len(crosses[0].get_xdata()) == 2
 
 
+def test_one_varied_key_is_ae_against_it_with_the_unstable_values_marked(tmp_path, mpl_closed):
+    rows = [r for r in _rows() if r[KY] == 80.0]
+    fig = robustness_figure(rows, _spec(tmp_path, f"{{{KX}: [60.0, 100.0]}}"), "t")
+    ax = fig.axes[0]
+    lines = {ln.get_label(): ln for ln in ax.get_lines()}
+    pid = lines["PID"]
+    assert list(pid.get_xdata()) == [60.0, 60.0] and list(pid.get_ydata()) == sorted(
+        r["ae_um"] for r in rows if r["controller"] == "pid" and not r["unstable"])
+    assert "PID: unstable (2)" in lines  # the (100, 80) runs, drawn as dotted lines at x = 100
+    assert [ln.get_xdata()[0] for ln in ax.get_lines() if ln.get_linestyle() == ":" and len(ln.get_xdata())] == \
+        [100.0, 100.0]
+
+
 def test_nothing_varied_no_map_and_draw_all_writes_the_files(tmp_path, mpl_closed):
     rows = _rows()
     assert robustness_figure(rows, _spec(tmp_path, "{}"), "t") is None

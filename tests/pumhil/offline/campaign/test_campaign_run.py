@@ -105,8 +105,12 @@ def test_the_cli_writes_the_table_its_legend_and_the_summary(tiny, tmp_path, cap
     spec, pl, outcomes = tiny
     out = tmp_path / "out"
     assert main(["campaign", str(spec), "--out", str(out), "--jobs", "2", "--no-plots"]) == 0
-    printed = capsys.readouterr().out
+    captured = capsys.readouterr()
+    printed = captured.out
     assert "| circle-10hz | asmc | 4 |" in printed and "8 runs in" in printed
+    # the progress, on stderr (not a terminal here: a line per finished run)
+    progress = [ln for ln in captured.err.splitlines() if ln.startswith("campaign: ")]
+    assert progress[0] == "campaign: 8 to do" and len(progress) == 9 and progress[-1].startswith("campaign: 8/8 #")
     want = tmp_path / "want.csv"
     tbl.write_csv(want, tbl.columns(pl), tbl.rows(pl, outcomes))
     assert (out / "results.csv").read_bytes() == want.read_bytes()
