@@ -355,6 +355,40 @@ def _add_identify_parser(sub) -> None:
     p.set_defaults(func=cmd_identify)
 
 
+def cmd_tune(args) -> int:
+    from pumhil.offline import tune
+
+    return tune.main(args)
+
+
+def _add_tune_parser(sub) -> None:
+    from pumhil.controllers import registry
+
+    modelled = tuple(n for n in registry.names() if registry.info(n).family)
+    p = sub.add_parser(
+        "tune", help="gains for an identified model and the bus's latency (exact check, then compare)",
+        description="The largest feedback bandwidth per axis the exact sampled-loop check proves stable on "
+                    "MODEL at the bus's latency, then among shares of it (and ASMC's friction rates or "
+                    "SMC-ESO's observer bandwidth) the lowest RMS error of the target experiment, simulated "
+                    "on the identified stage over the bus model; each experiment's predicted errors; the "
+                    "gains in the stage config's format.")
+    p.add_argument("model", metavar="MODEL", help="stage file with the identified model (pumhil identify's "
+                   "DIR/stage.yaml; its identification.json beside it gives the friction)")
+    p.add_argument("--controller", required=True, choices=modelled, metavar="NAME",
+                   help=f"controller: {', '.join(modelled)}")
+    p.add_argument("--identification", metavar="FILE", help="identification.json (default: beside MODEL)")
+    p.add_argument("--target", default="circle-10hz", metavar="EXPERIMENT",
+                   help="the experiment whose RMS error picks the gains (default circle-10hz)")
+    p.add_argument("--experiment", "-e", action="append", metavar="NAME",
+                   help="predict only this experiment (repeatable; default: the paper's)")
+    p.add_argument("--latency-us", type=parse_latency_us, metavar="US[,US]",
+                   help="the bus's latency, e.g. measured (default: the stage's bus model)")
+    p.add_argument("--write", metavar="FILE", help="write MODEL with the chosen gains")
+    p.add_argument("--set", dest="overrides", metavar="KEY=VALUE", action="append", default=[],
+                   help="override a value of MODEL")
+    p.set_defaults(func=cmd_tune)
+
+
 def cmd_budget(args) -> int:
     from pumhil.offline import budget
 
@@ -449,6 +483,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     _add_run_parser(sub)
     _add_identify_parser(sub)
+    _add_tune_parser(sub)
     _add_report_check_parsers(sub)
     from pumhil.ops.accept import add_parser as add_accept_parser
 

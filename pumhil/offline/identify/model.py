@@ -14,7 +14,7 @@ from typing import Any
 
 from pumhil.offline.identify.validate import AxisIdentification
 
-__all__ = ["model_section", "with_model", "record"]
+__all__ = ["model_section", "with_model", "set_values", "record"]
 
 
 def _g(v: float) -> str:
@@ -38,33 +38,34 @@ def model_section(results: dict[str, AxisIdentification], header: str) -> str:
 
 
 def with_model(stage_text: str, results: dict[str, AxisIdentification]) -> str:
-    """``stage_text`` with ``axes.<axis>.b0/a1/a0`` replaced, block-style YAML as the stage
-    files are written; ``ValueError`` if a key is not found as ``key: value`` in its block."""
-    out = stage_text.splitlines(keepends=True)
-    for axis, r in results.items():
-        for key in ("b0", "a1", "a0"):
-            _replace(out, axis, key, _g(getattr(r.fit, key)))
-    return "".join(out)
+    """``stage_text`` with ``axes.<axis>.b0/a1/a0`` replaced (:func:`set_values`)."""
+    return set_values(stage_text, {("axes", axis, key): _g(getattr(r.fit, key))
+                                   for axis, r in results.items() for key in ("b0", "a1", "a0")},
+                      "pumhil identify")
 
 
-def _replace(lines: list[str], axis: str, key: str, value: str) -> None:
-    section, axis_indent, current = None, None, None
+def set_values(text: str, values: dict[tuple[str, ...], str], tag: str) -> str:
+    """Block-style YAML ``text`` (as the stage files are written) with the value of each key
+    path replaced on its own line, the old value in a comment after ``tag``; every other line
+    as it was. ``ValueError`` if a path is not a ``key: value`` line."""
+    lines = text.splitlines(keepends=True)
+    left = dict(values)
+    stack: list[tuple[int, str]] = []
     for i, line in enumerate(lines):
         m = re.match(r"^(\s*)([A-Za-z_]\w*)\s*:(.*)$", line)
         if not m:
             continue
-        indent, name = len(m.group(1)), m.group(2)
-        if indent == 0:
-            section, axis_indent, current = name, None, None
-        elif section != "axes":
-            continue
-        elif axis_indent is None or indent <= axis_indent:
-            axis_indent, current = indent, name
-        elif current == axis and name == key:
+        indent = len(m.group(1))
+        while stack and stack[-1][0] >= indent:
+            stack.pop()
+        stack.append((indent, m.group(2)))
+        path = tuple(n for _, n in stack)
+        if path in left:
             was = m.group(3).split("#", 1)[0].strip()
-            lines[i] = f"{m.group(1)}{key}: {value}    # pumhil identify (was {was})\n"
-            return
-    raise ValueError(f"axes.{axis}.{key}: not found as a 'key: value' line of the stage file")
+            lines[i] = f"{m.group(1)}{path[-1]}: {left.pop(path)}    # {tag} (was {was})\n"
+    if left:
+        raise ValueError(f"{'.'.join(next(iter(left)))}: not found as a 'key: value' line of the stage file")
+    return "".join(lines)
 
 
 def record(results: dict[str, AxisIdentification], latency_s: dict[str, float]) -> dict[str, Any]:

@@ -97,11 +97,12 @@ def main(args: argparse.Namespace) -> int:
     (out / "summary.md").write_text(_summary(results, section, figures))
     print(section, end="")
     print(f"report: {out}/summary.md ({len(figures)} figures)")
-    if args.write:
-        text = Path(args.stage or DEFAULT_STAGE).read_text()
-        Path(args.write).write_text(with_model(text, results))
-        load_stage(args.write)  # what was written must load
-        print(f"wrote {args.write}")
+    # the stage file with the model, beside identification.json (pumhil tune reads both)
+    staged = with_model(Path(args.stage or DEFAULT_STAGE).read_text(), results)
+    for p in [out / "stage.yaml"] + ([Path(args.write)] if args.write else []):
+        p.write_text(staged)
+        load_stage(p)  # what was written must load
+    print(f"wrote {out / 'stage.yaml'}" + (f" and {args.write}" if args.write else ""))
     return EXIT_OK
 
 

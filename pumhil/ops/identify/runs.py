@@ -58,7 +58,9 @@ def read_axis(folder: Path, axis: str, transient_s: float, command_v: float) -> 
     c = {n: i for i, n in enumerate(cols)}
     phases = read_legend(folder)["codes"]["phase"]
     exp_code = [int(k) for k, v in phases.items() if v == "experiment"][0]
-    rows = data[:, c["phase"]] == exp_code
+    # a cycle without fresh samples repeats the last sample and the command the drives hold:
+    # left out, the rest is still the drives' 1 kHz grid (checked below)
+    rows = (data[:, c["phase"]] == exp_code) & (data[:, c["missing"]] == 0)
     t = data[rows, c["t_s"]]
     keep = t >= transient_s - 1e-9
     dt = np.diff(t[keep])

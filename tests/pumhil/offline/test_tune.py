@@ -1,0 +1,67 @@
+"""pumhil tune (pumhil/offline/tune.py): the identified stage as a truth, the bandwidths the
+exact check allows, the choice by simulation, the gains in the stage file's format."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import yaml
+
+from pumhil.config import DEFAULT_STAGE, load_stage
+from pumhil.offline import budget, tune
+from pumhil.offline.compare import stage_truth
+from pumhil.offline.identify.model import set_values
+
+FIT = {axis: {"coulomb_pos_mm_s2": c[0], "coulomb_neg_mm_s2": c[1], "dead_zone_identified": False,
+              "dead_zone_v": 0.0} for axis, c in (("x", (2800.0, 3000.0)), ("y", (1500.0, 1400.0)))}
+IDENTIFIED = ["axes.x.b0=2964", "axes.x.a1=204", "axes.y.b0=1839", "axes.y.a1=184.2"]
+
+
+def test_the_identified_truth_is_the_fit():
+    stage = load_stage(None, IDENTIFIED)
+    t = stage_truth(stage, tune.identified_truth_overrides(FIT, stage)).plant
+    assert t.x.b0_mm_s2_per_v * t.x.b0_factor == 2964
+    assert t.x.a1_per_s * t.x.a1_factor + t.x.viscous_mm_s2_per_mm_s == 204
+    assert (t.x.coulomb_pos_mm_s2, t.x.coulomb_neg_mm_s2) == (2800.0, 3000.0)
+    assert not t.y.stribeck_enabled and not t.y.dead_zone_enabled
+    assert t.coupling_y_to_x.c1_mm_s2 == 0.0
+    lin = stage_truth(stage, tune.identified_truth_overrides(None, stage)).plant
+    assert not lin.x.friction_enabled
+
+
+def test_tune_picks_the_best_tried_within_the_stable_range(monkeypatch, tmp_path):
+    monkeypatch.setattr(tune, "FRACTIONS", (0.6, 0.8))
+    monkeypatch.setattr(tune, "FRICTION_RATES", (1000.0, 3000.0))
+    stage_file = tmp_path / "stage.yaml"
+    stage_file.write_text(set_values(DEFAULT_STAGE.read_text(), {
+        ("axes", "x", "b0"): "2964", ("axes", "y", "b0"): "1839"}, "test"))
+    res = tune.tune(str(stage_file), [], "asmc", fit=FIT, say=lambda s: None)
+    stage = load_stage(stage_file)
+    for i, axis in enumerate(("x", "y")):
+        edge = budget._max_stable_bandwidth_hz(getattr(stage.axes, axis), res.latency_s[i], "smc", 1e-3, 400.0)
+        assert res.max_stable_hz[i] == pytest.approx(edge)
+        # chosen among the shares tried, each below the edge
+        assert res.bandwidth_hz[i] in (math.floor(0.6 * edge), math.floor(0.8 * edge))
+        tried = [t for t in res.tried if t[0].startswith("bandwidth")]
+        best = min(tried, key=lambda t: t[1 + i])
+        assert float(best[0].split()[1].split("/")[i]) == res.bandwidth_hz[i]
+    rates = [t for t in res.tried if t[0].startswith("friction")]
+    assert len(rates) == 2
+    chosen = min(rates, key=lambda t: math.hypot(t[1], t[2]))
+    assert any(chosen[0].split()[-1] in s for s in res.overrides if "gamma_x" in s)
+    # the gains as the stage file's keys, and written into it
+    doc = yaml.safe_load(tune.gains_section(res, "test"))
+    assert doc["controllers"]["feedback"]["bandwidth_hz"] == {"x": res.bandwidth_hz[0], "y": res.bandwidth_hz[1]}
+    out = tmp_path / "tuned.yaml"
+    out.write_text(set_values(stage_file.read_text(), tune.stage_values(res), "pumhil tune"))
+    st = load_stage(out)
+    assert (st.controllers.feedback.bandwidth_hz.x, st.controllers.feedback.bandwidth_hz.y) == res.bandwidth_hz
+    assert st.controllers.asmc.gamma_x[2] == float(chosen[0].split()[-1])
+
+
+def test_a_controller_the_check_does_not_model_is_refused():
+    from pumhil.config.schema import ConfigError
+
+    with pytest.raises(ConfigError, match="--controller"):
+        tune.tune(str(DEFAULT_STAGE), [], "asmc_plus", fit=None, say=lambda s: None)
