@@ -40,7 +40,19 @@ METRICS = (("x", "rms_um"), ("x", "max_um"), ("y", "rms_um"), ("y", "max_um"), (
 
 # ------------------------------------------------------------------------------ the runs
 
-def run_one(experiment: str, controller: str, profile: str, out: Path) -> dict:
+def run_one(experiment: str, controller: str, profile: str, out: Path, tries: int = 3) -> dict:
+    """One lockstep run; again (up to ``tries``) if a cycle missed its samples: a stall of the
+    shared machine longer than loop.lockstep_sample_timeout_s makes a lockstep run differ."""
+    for k in range(tries):
+        doc = _run_once(experiment, controller, profile, out.with_name(f"{out.name}-{k}"))
+        missing = doc["timing"]["missing_sample_cycles"]
+        if not missing:
+            return doc
+        print(f"  ({experiment} {profile}: {missing} cycles without samples, run again)", flush=True)
+    return doc
+
+
+def _run_once(experiment: str, controller: str, profile: str, out: Path) -> dict:
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     cmd = [sys.executable, "-m", "pumhil", "run", experiment, "--controller", controller, "--sim",
            "--lockstep", "--no-dashboard", "--no-report", "--out", str(out),

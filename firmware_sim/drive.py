@@ -186,9 +186,10 @@ def decode_emcy(data: bytes) -> tuple[int, int, int, int]:
 
 
 #: Set-point units per volt of the command objects this firmware drives its +-10 V output
-#: with: the bridge's mV, CiA 402 target torque in per mille of the rated torque (1000 = 10 V),
-#: target velocity (0.1 mV a unit), CiA 401's 16-bit analog output (0x7FFF = +10 V).
-UNITS_PER_V = {(0x2000, 0): 1000.0, (0x6071, 0): 100.0, (0x60FF, 0): 10000.0, (0x6411, 1): 3276.7}
+#: with: the bridge's mV, CiA 402 target torque in per mille of the rated torque (the rated
+#: torque is 1 V; clamped to 0x6072 max torque, per mille), target velocity (0.1 mV a unit),
+#: CiA 401's 16-bit analog output (0x7FFF = +10 V).
+UNITS_PER_V = {(0x2000, 0): 1000.0, (0x6071, 0): 1000.0, (0x60FF, 0): 10000.0, (0x6411, 1): 3276.7}
 #: Device types (0x1000, low 16 bits): which profile a dictionary's node implements.
 PROFILE_402, PROFILE_401, PROFILE_406 = 0x192, 0x191, 0x196
 
@@ -265,6 +266,7 @@ class DriveNode:
         self._rpdo_dlc = 4
         self._unpack_rpdo: Callable[[bytes], tuple[int, int]] = _RPDO.unpack
         self._units_per_v = 1000.0
+        self._units_limit = float("inf")
         #: CiA 401/406 modules have no CiA 402 state machine: an RPDO's command acts whenever
         #: the node is operational
         self.state_machine = True
@@ -314,6 +316,7 @@ class DriveNode:
         self.output_v = 0.0
         self.boot_us = self.io.now_us()
         self._syncs_since_rpdo = 0
+        self._module_rpdo_seen = False
         self._last_rpdo_wall = 0.0
         self._last_rpdo_us = 0
         self._last_sync_wall = 0.0
@@ -539,7 +542,7 @@ class DriveNode:
             self._syncs_since_rpdo += 1
             if self._syncs_since_rpdo >= self._wd_periods:
                 self._trip_watchdog()
-        elif not self.state_machine and self._last_rpdo_us:
+        elif not self.state_machine and self._module_rpdo_seen:
             self._syncs_since_rpdo += 1
             if self._syncs_since_rpdo == self._wd_periods:
                 self._emcy(EMCY_WATCHDOG, ERR_GENERIC | ERR_COMMUNICATION,
@@ -581,7 +584,7 @@ class DriveNode:
             if not was_enabled:
                 self._sync_seen_enabled = False
                 self._arm_wd_timer()
-            if self._units_per_v == 1000.0:
+            if self._pdo is None:
                 mv = max(-COMMAND_LIMIT_MV, min(COMMAND_LIMIT_MV, mv))
                 self.command_mv = mv
                 self.output_v = mv / 1000.0
@@ -595,14 +598,16 @@ class DriveNode:
             self.io.output(self.axis, 0.0, f)
 
     def _volts(self, units: int) -> float:
-        """A set-point in this node's units as output volts, clamped to +-10 V."""
-        lim = 10.0 * self._units_per_v
+        """A set-point in this node's units as output volts, clamped to +-10 V (and a 402
+        torque to its max torque 0x6072)."""
+        lim = min(10.0 * self._units_per_v, self._units_limit)
         return max(-lim, min(lim, units)) / self._units_per_v
 
     def _module_output(self, units: int, f: CanFrame) -> None:
         """CiA 401: the analog output takes the set-point at once (no state machine); the
         RPDO deadline (0x1400:05) is the watchdog, its reaction 0x6443/0x6444."""
         self._syncs_since_rpdo = 0
+        self._module_rpdo_seen = True
         self._last_rpdo_wall = f.t
         self._last_rpdo_us = self.io.now_us()
         self.output_v = self._volts(units)
@@ -831,6 +836,8 @@ class _OdPdos:
             entries = self._entries(0x1600)
             node._rpdo_dlc = sum(b for _, _, b in entries) // 8
             node._unpack_rpdo, node._units_per_v = self._rpdo_unpacker(entries)
+            torque = any((i, s) == (0x6071, 0) for i, s, _ in entries)
+            node._units_limit = float(self.od.value(0x6072)) if torque and 0x6072 in od else float("inf")
             timer_ms = self.od.value(0x1400, 5)
             if timer_ms:
                 node._wd_periods = max(1, int(round(timer_ms * 1e-3 / node.p.period_s)))

@@ -78,7 +78,12 @@ class NodeDictionary:
 
     # ---- canopen's node interface
     def get_data(self, index: int, subindex: int, check_readable: bool = False) -> bytes:
+        from canopen import objectdictionary
+
         v = self.var(index, subindex)
+        if v.data_type not in objectdictionary.NUMBER_TYPES:  # strings, domains: as stored
+            raw = self._store.get((index, subindex))
+            return raw if raw is not None else bytes(v.encode_raw(v.default if v.default is not None else b""))
         return bytes(v.encode_raw(self.value(index, subindex)))
 
     def set_data(self, index: int, subindex: int, data: bytes, check_writable: bool = False) -> None:

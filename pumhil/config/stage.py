@@ -397,7 +397,8 @@ class DriveAxisConfig:
     encoder_eds: str | None = spec(None, doc="cia401+cia406: the encoder module's EDS (null: cia406-encoder.eds)")
     command_per_v: float | None = spec(None, doc="set-point units per volt of command; a negative value reverses "
                                                  "the command (null: the profile's: bridge 1000 mV, cia402 torque "
-                                                 "100 per mille, velocity 10000, cia401 3276.7 = 0x7FFF/10 V)")
+                                                 "1000 per mille (rated torque 1 V), velocity 10000, cia401 3276.7 = "
+                                                 "0x7FFF/10 V)")
     vendor_id: int | None = spec(None, min=0, max=0xFFFFFFFF, doc="0x1018:01 the node must report (null: the EDS's)")
     product_code: int | None = spec(None, min=0, max=0xFFFFFFFF,
                                     doc="0x1018:02 the node must report (null: the EDS's)")

@@ -109,6 +109,9 @@ class Checker:
         self.sim_note = sim_note
         self.bus_error = ""        # why the bus settings did not resolve (pumhil.ops.run)
         self.findings: list[Finding] = []
+        #: standard CANopen devices (drives.profile): what commissioning will write; None for
+        #: the bridge or when their EDS files are wrong (a finding)
+        self.devices: Any = None
         self.heartbeats: dict[int, list[tuple[float, int]]] = {}
         self.other_frames: dict[str, int] = {}
 
@@ -147,9 +150,33 @@ class Checker:
         self.check_limits()
         self.check_experiments()
         self.check_latency()
+        self.check_devices()
         if bus:
             self.check_bus()
         return self.findings
+
+    # ------------------------------------------------------------------ standard devices
+    def check_devices(self) -> None:
+        """drives.profile: the nodes' EDS files and the mappings pumhil run will write."""
+        from pumhil.ops.commission import CommissionError, build_plan
+
+        try:
+            self.devices = build_plan(self.stage)
+        except CommissionError as exc:
+            self.add("devices", ERROR, str(exc), "fix drives.<axis>.eds (or the EDS file) in the stage config",
+                     kind="config")
+            return
+        if self.devices is not None:
+            nodes = ", ".join(f"{n.who} {n.eds.name}" for n in self.devices.nodes)
+            self.add("devices", OK, f"{self.stage.drives.profile}: {nodes}; pumhil run commissions them by SDO",
+                     kind="config")
+
+    def _inspect_devices(self, bus: can.BusABC) -> None:
+        """Identity and mappings now, by SDO reads only (pumhil.ops.commission.inspect)."""
+        from pumhil.ops.commission.inspect import inspect
+
+        for level, check, text, fix in inspect(self.devices, bus):
+            self.add(check, level, text, fix)
 
     # ------------------------------------------------------------------ python-can
     def check_python_can(self) -> None:
@@ -449,7 +476,10 @@ class Checker:
                 time.sleep(probe.SOCKETCAND_GRACE_S)
             self._listen(bus)
             self._report_nodes()
-            if not self.passive:
+            if self.devices is not None and not self.passive:
+                self._inspect_devices(bus)
+                self.add("encoders", OK, "standard devices: the encoders are read once commissioned, by pumhil run")
+            elif not self.passive:
                 self._read_encoders(bus)
         finally:
             try:
@@ -694,9 +724,16 @@ def main(args) -> int:
             except SimulatorError as exc:
                 raise input_error(exc, "simulation") from None
             tmp = tempfile.TemporaryDirectory(prefix="pumhil-check-")
+            from pumhil.ops.commission import CommissionError, build_plan
+            from pumhil.ops.commission.plan import sim_args
+
+            try:  # standard devices: the simulator builds its nodes from the same EDS files
+                devices = sim_args(build_plan(stage))
+            except CommissionError:
+                devices = []  # the checker reports it
             sim = Simulator(lockstep=False, node_ids=(stage.axes.x.node_id, stage.axes.y.node_id),
                             host_time_s=stage.loop.host_time_s, log_path=Path(tmp.name) / "sim.log",
-                            config_dir=Path(tmp.name), extra_args=truth)
+                            config_dir=Path(tmp.name), extra_args=truth + devices)
             try:
                 bus_kwargs = sim.start()
             except SimulatorError as exc:

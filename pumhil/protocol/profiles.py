@@ -32,10 +32,12 @@ CIA402_MODES = {"torque": 10, "velocity": 9}
 CIA401_RPDO = (mapping_entry(0x6411, 1, 16),)
 CIA406_TPDO = (mapping_entry(0x6004, 0, 32),)
 
-#: set-point units per volt when the config gives none: the bridge's mV; 402 torque: 10 V is
-#: the rated torque, 1000 per mille; 402 velocity: 0.1 mV a unit; 401: 0x7FFF is +10 V.
+#: set-point units per volt when the config gives none: the bridge's mV; 402 torque: per mille
+#: of a rated torque of 1 V (commissioning sets 0x6072 max torque to 10 V's 10000 per mille,
+#: so the set-point has the bridge's 1 mV resolution); 402 velocity: 0.1 mV a unit; 401:
+#: 0x7FFF is +10 V.
 _COMMAND_PER_V = {("pumhil-bridge", "torque"): 1000.0, ("pumhil-bridge", "velocity"): 1000.0,
-                  ("cia402", "torque"): 100.0, ("cia402", "velocity"): 10000.0,
+                  ("cia402", "torque"): 1000.0, ("cia402", "velocity"): 10000.0,
                   ("cia401+cia406", "torque"): 3276.7, ("cia401+cia406", "velocity"): 3276.7}
 
 

@@ -26,7 +26,7 @@ from pumhil.protocol.profiles import (
 )
 
 __all__ = ["CommissionError", "Write", "NodePlan", "CommissionPlan", "build_plan", "resolve_eds",
-           "DEVICES_DIR"]
+           "DEVICES_DIR", "sim_args"]
 
 DEVICES_DIR = REPO_CONFIGS / "devices"
 _DEFAULT_EDS = {"pumhil-bridge": "pumhil-bridge.eds", "cia402": "cia402-drive.eds",
@@ -79,6 +79,17 @@ class CommissionPlan:
 
     def axis_nodes(self, axis: str) -> list[NodePlan]:
         return [n for n in self.nodes if n.axis == axis]
+
+
+def sim_args(plan: CommissionPlan | None) -> list[str]:
+    """``python -m firmware_sim`` flags for nodes of ``plan``'s profile built from the same EDS
+    files (none for the bridge). The simulator has one node per axis: the output module's."""
+    if plan is None:
+        return []
+    out = ["--profile", plan.profile]
+    for axis in ("x", "y"):
+        out += [f"--eds-{axis}", str(plan.axis_nodes(axis)[0].eds.resolve())]
+    return out
 
 
 def resolve_eds(given: str | None, default: str) -> Path:
@@ -161,6 +172,8 @@ def build_plan(stage: StageConfig) -> CommissionPlan | None:
         eds = resolve_eds(cfg.eds, _DEFAULT_EDS[d.profile])
         if d.profile == "cia402":
             extra = [Write(0x6060, 0, CIA402_MODES[d.setpoint]), Write(0x6007, 0, 1)]
+            if d.setpoint == "torque":  # +-10 V reachable: the command limit in per mille
+                extra.append(Write(0x6072, 0, int(round(10.0 * abs(k)))))
             _fits(stage, axis, node_id, node_id, tpdo, rpdo, k)
             nodes.append(_node(stage, axis, node_id, "drive", eds, cfg, tpdo, rpdo, extra))
             continue

@@ -21,8 +21,9 @@ from pumhil.protocol.sdo_abort import abort_text
 
 __all__ = ["Commissioned", "commission", "restore", "SDO_TIMEOUT_S"]
 
-#: One SDO answer's wait; a device answers within a few ms, a busy simulator within 100.
-SDO_TIMEOUT_S = 0.5
+#: One SDO answer's wait: a device answers within a few ms; a simulator on a loaded machine
+#: (the CI's two CPU hogs) took over 0.5 s now and then. Only a failure waits this long.
+SDO_TIMEOUT_S = 2.0
 
 
 @dataclass

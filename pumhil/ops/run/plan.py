@@ -167,9 +167,9 @@ def prepare(args: Any) -> RunPlan:
     except CommissionError as exc:
         raise ConfigError("drives", stage.drives.profile, str(exc)) from None
     if args.sim and commission is not None:
-        sim_args = (*sim_args, "--profile", stage.drives.profile,
-                    *(a for axis, n in (("x", commission.axis_nodes("x")), ("y", commission.axis_nodes("y")))
-                      for a in (f"--eds-{axis}", str(n[0].eds.resolve()))))
+        from pumhil.ops.commission.plan import sim_args as device_sim_args
+
+        sim_args = (*sim_args, *device_sim_args(commission))
     if not args.sim and bus_kwargs is not None:
         probe_bus(bus_kwargs, bus_source(stage, args))
     out = claim_run_folder(Path(args.out) if args.out else _default_out(exp.name, args.controller),

@@ -39,7 +39,7 @@ def test_cia402_torque_layout_decodes_and_encodes():
     with pytest.raises(codec.FrameError):
         dec(b"\x00" * 8)
     enc = rpdo_encoder(rpdo_layout(0x201, CIA402_RPDO["torque"], 100.0))
-    # 1.234 V at 100 per mille per volt: 123.4 -> 123; +-10 V is +-1000; beyond clamps
+    # 1.234 V at 100 per mille per volt (a drive rated at 10 V): 123.4 -> 123; +-10 V is +-1000
     assert enc(0x000F, 1.234) == struct.pack("<Hh", 0x000F, 123)
     assert enc(0x000F, 25.0) == struct.pack("<Hh", 0x000F, 1000)
     assert enc(0x000F, float("-inf")) == struct.pack("<Hh", 0x000F, -1000)
