@@ -65,3 +65,38 @@ def test_a_controller_the_check_does_not_model_is_refused():
 
     with pytest.raises(ConfigError, match="--controller"):
         tune.tune(str(DEFAULT_STAGE), [], "asmc_plus", fit=None, say=lambda s: None)
+
+
+def test_the_command_prints_and_writes_the_gains(monkeypatch, tmp_path, capsys):
+    import json
+
+    from pumhil.cli import main
+
+    monkeypatch.setattr(tune, "FRACTIONS", (0.7,))
+    model = tmp_path / "stage.yaml"
+    model.write_text(set_values(DEFAULT_STAGE.read_text(), {("axes", "x", "b0"): "2964"}, "test"))
+    fit = tmp_path / "fit.json"
+    fit.write_text(json.dumps(FIT))
+    out = tmp_path / "tuned.yaml"
+    code = main(["tune", str(model), "--controller", "pid", "-e", "circle-1hz", "--identification", str(fit),
+                 "--write", str(out)])
+    text = capsys.readouterr().out
+    assert code == 0, text
+    assert "with the fit's friction" in text and "circle-1hz" in text and "bandwidth_hz: {x:" in text
+    st = load_stage(out)
+    from pumhil.protocol.timing import lockstep_latency_s
+
+    edge = budget._max_stable_bandwidth_hz(st.axes.x, lockstep_latency_s(st)[0], "pid", 1e-3, 400.0)
+    assert edge is not None and st.controllers.feedback.bandwidth_hz.x == math.floor(0.7 * edge)
+
+
+def test_the_shipped_simulated_stage_is_the_fit_beside_it():
+    import json
+
+    from pumhil.config import REPO_CONFIGS
+
+    st = load_stage(REPO_CONFIGS / "identification" / "simulated-stage.yaml")
+    fit = json.loads((REPO_CONFIGS / "identification" / "simulated-stage.json").read_text())
+    for axis in ("x", "y"):
+        a = getattr(st.axes, axis)
+        assert (a.b0, a.a1, a.a0) == pytest.approx(tuple(fit[axis][k] for k in ("b0", "a1", "a0")), rel=1e-4)

@@ -31,7 +31,8 @@ def test_bad_excitation_is_refused_before_anything_moves(tmp_path, capsys, spec_
 
 
 def test_a_velocity_beyond_the_limit_is_refused(tmp_path, capsys):
-    code = main(["identify", "--sim", "--out", str(tmp_path / "id"), "--set", "limits.velocity_mm_s=30"])
+    code = main(["identify", "--sim", "--axes", "x", "--out", str(tmp_path / "id"), "--set",
+                 "limits.velocity_mm_s=30"])
     err = capsys.readouterr().err
     assert code == 2 and "x.peak_v" in err and "velocity limit" in err, err
 
@@ -69,3 +70,13 @@ def test_the_model_section_reads_as_the_stage_files_axes():
     res = {"x": _result("x", 2963.7, 203.98, 248.39)}
     doc = yaml.safe_load(model_section(res, "test"))
     assert doc == {"axes": {"x": {"b0": 2963.7, "a1": 203.98, "a0": 248.39}}}
+
+
+def test_a_spec_file_of_ones_own_is_validated_with_its_name(tmp_path, capsys):
+    from pumhil.offline.identify.spec import DEFAULT_SPEC
+
+    spec = tmp_path / "mine.yaml"
+    spec.write_text(DEFAULT_SPEC.read_text().replace("window_mm: 5.0", "window_mm: -1"))
+    code = main(["identify", "--spec", str(spec), "--sim", "--out", str(tmp_path / "id")])
+    err = capsys.readouterr().err
+    assert code == 2 and str(spec) in err and "window_mm" in err and "-1" in err, err
