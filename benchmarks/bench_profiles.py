@@ -44,24 +44,24 @@ def run_one(experiment: str, controller: str, profile: str, out: Path, tries: in
     """One lockstep run; again (up to ``tries``) if a cycle missed its samples: a stall of the
     shared machine longer than loop.lockstep_sample_timeout_s makes a lockstep run differ."""
     for k in range(tries):
-        doc = _run_once(experiment, controller, profile, out.with_name(f"{out.name}-{k}"))
-        missing = doc["timing"]["missing_sample_cycles"]
+        doc, code, text = _run_once(experiment, controller, profile, out.with_name(f"{out.name}-{k}"))
+        missing = doc.get("timing", {}).get("missing_sample_cycles", 0)
         if not missing:
+            if code != 0:
+                raise SystemExit(text)
             return doc
-        print(f"  ({experiment} {profile}: {missing} cycles without samples, run again)", flush=True)
-    return doc
+        print(f"  ({experiment} {profile}: {missing} cycles without samples, exit {code}: run again)", flush=True)
+    raise SystemExit(f"{experiment} {profile}: cycles without samples in {tries} runs: the machine is too loaded")
 
 
-def _run_once(experiment: str, controller: str, profile: str, out: Path) -> dict:
+def _run_once(experiment: str, controller: str, profile: str, out: Path) -> tuple[dict, int, str]:
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     cmd = [sys.executable, "-m", "pumhil", "run", experiment, "--controller", controller, "--sim",
            "--lockstep", "--no-dashboard", "--no-report", "--out", str(out),
            "--set", f"drives.profile={profile}"]
     p = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
     doc = json.loads((out / "metrics.json").read_text()) if (out / "metrics.json").exists() else {}
-    if p.returncode != 0:
-        raise SystemExit(f"{' '.join(cmd)}: exit {p.returncode}\n{p.stdout[-2000:]}\n{p.stderr[-2000:]}")
-    return doc
+    return doc, p.returncode, f"{' '.join(cmd)}: exit {p.returncode}\n{p.stdout[-2000:]}\n{p.stderr[-2000:]}"
 
 
 def metric(doc: dict, axis: str, name: str | None) -> float:

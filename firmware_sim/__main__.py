@@ -35,6 +35,8 @@ _OVERRIDES = (("interface", "bus.interface"), ("host", "bus.host"),
               ("bitrate", "bus.bitrate"), ("lockstep", "clock.mode"), ("seed", "seed"),
               ("node_x", "drives.node_ids.x"), ("node_y", "drives.node_ids.y"),
               ("profile", "drives.profile"), ("eds_x", "drives.eds.x"), ("eds_y", "drives.eds.y"),
+              ("encoder_node_x", "drives.encoder_node_ids.x"), ("encoder_node_y", "drives.encoder_node_ids.y"),
+              ("eds_encoder_x", "drives.encoder_eds.x"), ("eds_encoder_y", "drives.encoder_eds.y"),
               ("od_value", "drives.od_values"), ("sdo_abort", "drives.sdo_aborts"))
 
 
@@ -74,6 +76,12 @@ def _parser() -> argparse.ArgumentParser:
                         "cia402, cia401+cia406: standard CANopen nodes built from their EDS)")
     p.add_argument("--eds-x", metavar="FILE", help="the X node's EDS (default: the profile's)")
     p.add_argument("--eds-y", metavar="FILE", help="the Y node's EDS (default: the profile's)")
+    p.add_argument("--encoder-node-x", type=int, metavar="N",
+                   help="cia401+cia406, two nodes per axis: the X encoder module's node id")
+    p.add_argument("--encoder-node-y", type=int, metavar="N",
+                   help="cia401+cia406, two nodes per axis: the Y encoder module's node id")
+    p.add_argument("--eds-encoder-x", metavar="FILE", help="the X encoder module's EDS")
+    p.add_argument("--eds-encoder-y", metavar="FILE", help="the Y encoder module's EDS")
     p.add_argument("--od-value", action="append", default=[], metavar="NODE:INDEX:SUB=VALUE",
                    help="set a value in a node's object dictionary at power-on (repeatable)")
     p.add_argument("--sdo-abort", action="append", default=[], metavar="NODE:INDEX:SUB=CODE",

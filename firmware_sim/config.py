@@ -73,6 +73,12 @@ class EdsFiles:
 
 
 @dataclass(frozen=True)
+class EncoderNodeIds:
+    x: int | None = None
+    y: int | None = None
+
+
+@dataclass(frozen=True)
 class DrivesConfig:
     node_ids: NodeIds = field(default_factory=NodeIds)
     heartbeat_ms: int = 100
@@ -83,6 +89,10 @@ class DrivesConfig:
     profile: str = "pumhil-bridge"
     #: each axis's EDS (null: the profile's file in configs/devices)
     eds: EdsFiles = field(default_factory=EdsFiles)
+    #: cia401+cia406 with two nodes per axis: the encoder module's node id (null: one node,
+    #: node_ids has both) and its EDS (null: cia406-encoder.eds)
+    encoder_node_ids: EncoderNodeIds = field(default_factory=EncoderNodeIds)
+    encoder_eds: EdsFiles = field(default_factory=EdsFiles)
     #: values set in a node's dictionary at power-on: ``"NODE:INDEX:SUB=VALUE"`` (e.g. another
     #: vendor id in 0x1018:01, for a wrong-device test)
     od_values: tuple = ()
@@ -212,9 +222,18 @@ def validate(cfg: SimConfig) -> SimConfig:
     _check_float(s, "drives.limit_switch_mm", d.limit_switch_mm, gt=0.0)
     _check_choice(s, "drives.profile", d.profile, PROFILES)
     for axis in ("x", "y"):
-        e = getattr(d.eds, axis)
-        if e is not None and (not isinstance(e, str) or not Path(e).is_file()):
-            raise _err(s, f"drives.eds.{axis}", e, "no such EDS file")
+        for key, files in (("eds", d.eds), ("encoder_eds", d.encoder_eds)):
+            e = getattr(files, axis)
+            if e is not None and (not isinstance(e, str) or not Path(e).is_file()):
+                raise _err(s, f"drives.{key}.{axis}", e, "no such EDS file")
+        enc = getattr(d.encoder_node_ids, axis)
+        if enc is not None:
+            _check_int(s, f"drives.encoder_node_ids.{axis}", enc, 1, 127)
+            if d.profile != "cia401+cia406":
+                raise _err(s, f"drives.encoder_node_ids.{axis}", enc, "only with profile cia401+cia406")
+    ids = [nx, ny] + [n for n in (d.encoder_node_ids.x, d.encoder_node_ids.y) if n is not None]
+    if len(set(ids)) != len(ids):
+        raise _err(s, "drives.encoder_node_ids", ids, "every node needs its own id")
     for key in ("od_values", "sdo_aborts"):
         for item in getattr(d, key):
             try:
@@ -292,6 +311,8 @@ _NESTED: dict[tuple[type, str], type] = {
     (SimConfig, "clock"): ClockConfig,
     (DrivesConfig, "node_ids"): NodeIds,
     (DrivesConfig, "eds"): EdsFiles,
+    (DrivesConfig, "encoder_node_ids"): EncoderNodeIds,
+    (DrivesConfig, "encoder_eds"): EdsFiles,
 }
 
 

@@ -246,19 +246,36 @@ class SimulatedStage:
         self._ios = [_NodeIO(self), _NodeIO(self)]
         self.nodes = [DriveNode(d.node_ids.x, 0, params, self._ios[0], self._dictionary(0)),
                       DriveNode(d.node_ids.y, 1, params, self._ios[1], self._dictionary(1))]
-        self._nodes_by_id = sorted(self.nodes, key=lambda n: n.node_id)
+        #: cia401+cia406 with two nodes per axis: the encoder modules (the axis's sample)
+        self.encoders: list[DriveNode] = []
+        for axis in (0, 1):
+            enc = getattr(d.encoder_node_ids, "xy"[axis])
+            if enc is not None:
+                io = _NodeIO(self)
+                self._ios.append(io)
+                self.encoders.append(DriveNode(enc, axis, params, io, self._dictionary(axis, enc)))
+        self._io_of = {id(n): io for n, io in zip(self.nodes + self.encoders, self._ios)}
+        self._nodes_by_id = sorted(self.nodes + self.encoders, key=lambda n: n.node_id)
 
-    def _dictionary(self, axis: int) -> Any:
-        """A standard profile's node: its object dictionary from its EDS, with the values and
-        refusals the configuration injects; None for the bridge."""
+    def _dictionary(self, axis: int, encoder: int | None = None) -> Any:
+        """A standard profile's node (``encoder``: the axis's encoder module, that node id):
+        its object dictionary from its EDS, with the values and refusals the configuration
+        injects; None for the bridge."""
         d = self.config.drives
         if d.profile == "pumhil-bridge":
             return None
         from .config import PROFILE_EDS, parse_od_item
         from .od import DEVICES_DIR, NodeDictionary
 
-        node_id = (d.node_ids.x, d.node_ids.y)[axis]
-        eds = getattr(d.eds, "xy"[axis]) or DEVICES_DIR / PROFILE_EDS[d.profile]
+        a = "xy"[axis]
+        if encoder is not None:
+            node_id = encoder
+            eds = getattr(d.encoder_eds, a) or DEVICES_DIR / "cia406-encoder.eds"
+        else:
+            node_id = (d.node_ids.x, d.node_ids.y)[axis]
+            two = getattr(d.encoder_node_ids, a) is not None
+            eds = getattr(d.eds, a) or DEVICES_DIR / (
+                "cia401-analog-output.eds" if two else PROFILE_EDS[d.profile])
         od = NodeDictionary(eds, node_id)
         for item in d.od_values:
             n, index, sub, value = parse_od_item(item)
@@ -296,7 +313,7 @@ class SimulatedStage:
         self._clock_att = self.hub.attach("stage-clock", self._on_clock_frame,
                                           accept=frozenset((0x080,)))
         for node in self._nodes_by_id:
-            io = self._ios[node.axis]
+            io = self._io_of[id(node)]
             # The acceptance filter drops what the sibling drive produces (its TPDO,
             # EMCY and heartbeat) and the host's RPDO to it: nothing for this node, and
             # half the frames at 1 kHz.
@@ -319,7 +336,7 @@ class SimulatedStage:
             self.reactor.after_events(self._look_ahead)  # after the hub's flush
 
     def stop(self) -> None:
-        for node in self.nodes:
+        for node in self.nodes + self.encoders:
             node.shutdown()
         for t in (self._tick, self._catch_up):
             if t is not None:
@@ -706,6 +723,7 @@ class SimulatedStage:
             "latency_us": {"xy"[a]: s.summary() for a, s in self.lat_stats.items()},
             "host_time_us": self.host_stats.summary(),
             "nodes": {"xy"[n.axis]: n.snapshot() for n in self.nodes},
+            **({"encoder_nodes": {"xy"[n.axis]: n.snapshot() for n in self.encoders}} if self.encoders else {}),
         }
 
 

@@ -83,12 +83,15 @@ class CommissionPlan:
 
 def sim_args(plan: CommissionPlan | None) -> list[str]:
     """``python -m firmware_sim`` flags for nodes of ``plan``'s profile built from the same EDS
-    files (none for the bridge). The simulator has one node per axis: the output module's."""
+    files (none for the bridge), an axis's encoder module on a node of its own where it has one."""
     if plan is None:
         return []
     out = ["--profile", plan.profile]
     for axis in ("x", "y"):
-        out += [f"--eds-{axis}", str(plan.axis_nodes(axis)[0].eds.resolve())]
+        first, *more = plan.axis_nodes(axis)
+        out += [f"--eds-{axis}", str(first.eds.resolve())]
+        for enc in more:  # two nodes per axis: the encoder module
+            out += [f"--encoder-node-{axis}", str(enc.node_id), f"--eds-encoder-{axis}", str(enc.eds.resolve())]
     return out
 
 

@@ -38,19 +38,27 @@ def _metrics(doc: dict) -> list[float]:
     return [m["x"]["rms_um"], m["x"]["max_um"], m["y"]["rms_um"], m["y"]["max_um"], m["ae_um"]]
 
 
-@pytest.mark.parametrize("profile", ["cia402", "cia401+cia406"])
-def test_profile_within_5_percent_of_the_bridge(tmp_path, bridge, profile):
-    code, doc, text = _run(tmp_path / "run", profile)
+@pytest.mark.parametrize("profile, sets", [
+    ("cia402", ()), ("cia401+cia406", ()),
+    ("cia401+cia406", ("drives.x.encoder_node_id=3", "drives.y.encoder_node_id=4")),  # two nodes per axis
+])
+def test_profile_within_5_percent_of_the_bridge(tmp_path, bridge, profile, sets):
+    code, doc, text = _run(tmp_path / "run", profile, *(a for s in sets for a in ("--set", s)))
     assert code == 0, text
+    if sets:
+        assert "commissioned node 4 (axis y, encoder): TPDO1 0x184 on SYNC: 0x6004:00 Position value" in text
+        sim = (tmp_path / "run" / "sim.log").read_text()
+        assert '"encoder_nodes": {"x": {"node_id": 3, "nmt": "STOPPED"' in sim  # started, then stopped
     ratios = [a / b for a, b in zip(_metrics(doc), _metrics(bridge))]
     assert max(abs(r - 1.0) for r in ratios) <= 0.05, (ratios, text)
     assert "pumhil: commissioned node 1 (axis x" in text
-    _check_sdo_trace(tmp_path / "run" / "trace.log", profile)
+    _check_sdo_trace(tmp_path / "run" / "trace.log", profile, 3 if sets else 1)
 
 
-def _check_sdo_trace(trace: Path, profile: str) -> None:
-    """Every SDO exchange of node 1 in the trace, decoded with canopen's SDO constants and the
-    EDS's data types: the identity read, the TPDO mapping and transmission type written."""
+def _check_sdo_trace(trace: Path, profile: str, node: int) -> None:
+    """Every SDO exchange of ``node`` (X's sample) in the trace, decoded with canopen's SDO
+    constants and the EDS's data types: the identity read, the TPDO mapping and transmission
+    type written."""
     import canopen
     from canopen.sdo.constants import (
         EXPEDITED,
@@ -60,12 +68,13 @@ def _check_sdo_trace(trace: Path, profile: str) -> None:
         SIZE_SPECIFIED,
     )
 
-    eds = "cia402-drive.eds" if profile == "cia402" else "cia401-406-io.eds"
-    od = canopen.objectdictionary.import_od(str(REPO_CONFIGS / "devices" / eds), 1)
+    eds = ("cia402-drive.eds" if profile == "cia402" else "cia401-406-io.eds" if node == 1
+           else "cia406-encoder.eds")
+    od = canopen.objectdictionary.import_od(str(REPO_CONFIGS / "devices" / eds), node)
     written: dict[tuple[int, int], int] = {}
     read: dict[tuple[int, int], int] = {}
     for msg in can.LogReader(str(trace)):
-        if msg.arbitration_id not in (0x601, 0x581):
+        if msg.arbitration_id not in (0x600 + node, 0x580 + node):
             continue
         command, index, sub = SDO_STRUCT.unpack_from(msg.data)
         if command & 0xE0 not in (REQUEST_DOWNLOAD, RESPONSE_UPLOAD):
@@ -73,15 +82,15 @@ def _check_sdo_trace(trace: Path, profile: str) -> None:
         var = od[index] if not hasattr(od[index], "subindices") else od[index][sub]
         size = 4 - ((command >> 2) & 0x3) if command & SIZE_SPECIFIED else len(var) // 8
         value = var.decode_raw(bytes(msg.data[4:4 + size]))
-        if msg.arbitration_id == 0x601 and command & 0xE0 == REQUEST_DOWNLOAD and command & EXPEDITED:
+        if msg.arbitration_id == 0x600 + node and command & 0xE0 == REQUEST_DOWNLOAD and command & EXPEDITED:
             written[(index, sub)] = value
-        elif msg.arbitration_id == 0x581 and command & 0xE0 == RESPONSE_UPLOAD and command & EXPEDITED:
+        elif msg.arbitration_id == 0x580 + node and command & 0xE0 == RESPONSE_UPLOAD and command & EXPEDITED:
             read[(index, sub)] = value
     assert read[(0x1018, 1)] == 0xACE
     tpdo = [0x60640020, 0x60410010] if profile == "cia402" else [0x60040020]
     assert [written[(0x1A00, i + 1)] for i in range(len(tpdo))] == tpdo
     assert written[(0x1A00, 0)] == len(tpdo) and written[(0x1800, 2)] == 1
-    assert written[(0x1800, 1)] == 0x181 and read[(0x1A00, 1)] == tpdo[0]  # enabled, read back
+    assert written[(0x1800, 1)] == 0x180 + node and read[(0x1A00, 1)] == tpdo[0]  # enabled, read back
 
 
 def test_an_sdo_abort_stops_the_run_before_anything_moves(tmp_path):
