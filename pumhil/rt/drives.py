@@ -186,24 +186,30 @@ class Drives:
         #: the simulated clock, so their timeouts count simulated periods (None: arrival time)
         self.event_clock: Callable[[], int] | None = None
         self._sock = _socketcand_socket(bus)
+        self._send_batch = getattr(bus, "send_batch", None)
 
     # ------------------------------------------------------------------ sending
     def _send(self, msg: can.Message) -> None:
         try:
             self.bus.send(msg)
         except (can.CanError, OSError) as exc:
-            self.send_errors += 1
-            self.last_error = f"send failed: {first_line(exc)}"
-            self.last_error_detail = f"send failed: {type(exc).__name__}: {exc}"
-            if (self._send_error_run < self.transient_send_errors
-                    and transient_send_error(exc)):
-                self._send_error_run += 1
-                self.frames_dropped += 1
-                return
-            raise BusLost(self.last_error) from None
+            self._send_failed(exc, 1)
+            return
         self._send_error_run = 0
         self.frames_sent += 1
         self.bits_sent += _BITS[msg.dlc]
+
+    def _send_failed(self, exc: BaseException, frames: int) -> None:
+        """A send that failed: its ``frames`` dropped if the error is transient and the run
+        of them short enough, else the bus is lost."""
+        self.send_errors += 1
+        self.last_error = f"send failed: {first_line(exc)}"
+        self.last_error_detail = f"send failed: {type(exc).__name__}: {exc}"
+        if self._send_error_run < self.transient_send_errors and transient_send_error(exc):
+            self._send_error_run += 1
+            self.frames_dropped += frames
+            return
+        raise BusLost(self.last_error) from None
 
     def send_sync(self, counter: int) -> None:
         self._sync.data[0] = counter
@@ -212,12 +218,24 @@ class Drives:
         clock[0] = (clock[0] + self._sample_period_us) & 0xFFFF
 
     def send_rpdos(self, cw_x: int, u_x: float, cw_y: int, u_y: float) -> None:
-        """Both RPDOs, X first (its id wins arbitration anyway)."""
+        """Both RPDOs, X first (its id wins arbitration anyway); in one write where the bus
+        can (``send_batch``: pumhil's unixcan interface to the simulator, one system call
+        and one wake-up of the simulator for both)."""
         mx, my = self._rpdo
         mx.data[:] = self._encode_x(cw_x, u_x)
         my.data[:] = self._encode_y(cw_y, u_y)
-        self._send(mx)
-        self._send(my)
+        if self._send_batch is None:
+            self._send(mx)
+            self._send(my)
+            return
+        try:
+            self._send_batch(self._rpdo)
+        except (can.CanError, OSError) as exc:
+            self._send_failed(exc, 2)
+            return
+        self._send_error_run = 0
+        self.frames_sent += 2
+        self.bits_sent += _BITS[mx.dlc] + _BITS[my.dlc]
 
     def send_rpdo(self, axis: int, cw: int, u: float) -> None:
         m = self._rpdo[axis]

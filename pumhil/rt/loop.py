@@ -393,12 +393,15 @@ def _cycles(spec: LoopSpec, res: LoopResult, sup: Supervisor, drives: Drives, st
         if t_next_sync:
             t_deadline = t_sync = t_next_sync
             t_next_sync = 0
+            # the window from now: the loop's own recording since that SYNC (it may wait for
+            # the CSV writer, _RoomForARow) must not count against the simulator's answer
+            t_window = _mono()
         else:
             drives.drain()
-            t_sync = _mono()
+            t_window = t_sync = _mono()
             drives.send_sync(counter)
             counter = next_sync_counter(counter)
-        drives.receive_samples(t_sync + win_ns)
+        drives.receive_samples(t_window + win_ns)
         t_now = clock.now()
         if not (fresh[0] and fresh[1]) and drives.closed():
             raise BusLost("the bus connection was closed by the other end")
