@@ -148,3 +148,18 @@ def test_the_parser_offers_the_executors_there_are():
     from pumhil.offline.campaign import cli, executors
 
     assert cli.EXECUTORS == executors.EXECUTORS
+
+
+def test_without_dask_the_dask_executor_says_what_to_install(tiny, tmp_path, capsys, monkeypatch):
+    import sys
+
+    from pumhil.cli import main
+
+    spec, _, _ = tiny
+    monkeypatch.setitem(sys.modules, "distributed", None)  # import distributed: ImportError
+    out = tmp_path / "o"
+    assert main(["campaign", str(spec), "--executor", "dask", "--scheduler", "tcp://127.0.0.1:8786",
+                 "--out", str(out)]) == 2
+    assert "--executor: dask: needs dask.distributed, an optional extra: pip install 'pumhil[dask]'" in \
+        capsys.readouterr().err
+    assert not out.exists()
