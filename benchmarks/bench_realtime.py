@@ -1,7 +1,7 @@
 """The 1 kHz loop in real time on the simulated drives, with and without SCHED_FIFO.
 
     python benchmarks/bench_realtime.py [--seconds 60] [--controller asmc] [--only fifo|normal|plain]
-                                        [--tolerant] [--set KEY=VALUE ...]
+                                        [--repeat N] [--tolerant] [--set KEY=VALUE ...]
 
 Runs ``pumhil run --sim`` on a 10 Hz, 1 mm circle of ``--seconds`` (the paper's Table 1
 experiment, made longer), twice: with the stage config's real-time settings (loop SCHED_FIFO
@@ -16,8 +16,11 @@ lockstep run of the same experiment is the reference for the tracking.
 
 Prints per run: cycle lateness (SYNC sent - deadline) p50/p99/p99.9/max, overrun share, host
 time (last TPDO received -> both RPDOs sent) p50/p99, missing-sample cycles, dropped records,
-and X/Y RMS against the lockstep run. Targets: lateness p99 < 50 us with FIFO (< 150 us
-without), p99.9 < 500 us, overruns < 0.1 %, host time p99 < 200 us, RMS within 1.5x lockstep.
+X/Y RMS against the lockstep run, and for a run that lateness stopped its kind (metrics.json's
+``stop.kind``: the loop late, the simulator late, a sample late, with the numbers). Targets:
+lateness p99 < 50 us with FIFO (< 150 us without), p99.9 < 500 us, overruns < 0.1 %, host time
+p99 <= 100 us (issue 13), RMS within 1.5x lockstep. ``--repeat N``: each mode N times in a row,
+then one line per run (how it ended).
 
 ``--tolerant``: sample window 0.9 ms and 4 missing samples in a row (the defaults are 0.6 ms
 and 3; the drives' watchdog trips at 5 SYNCs without an RPDO either way). A Python simulator
@@ -61,6 +64,7 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--controller", default="asmc")
     ap.add_argument("--only", choices=("fifo", "normal", "plain"))
+    ap.add_argument("--repeat", type=int, default=1, help="runs of each mode in a row")
     ap.add_argument("--tolerant", action="store_true",
                     help="sample window 0.9 ms, 4 missing samples in a row (see the doc)")
     ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
@@ -88,10 +92,11 @@ def main() -> int:
               f"real time)")
         modes = [("fifo", []), ("normal", ["--set", "loop.scheduler=other"]),
                  ("plain", ["--set", "loop.realtime=false", "--set", "loop.sim_realtime=false"])]
-        for name, extra in modes:
+        ends: list[str] = []
+        for name, extra, k in [(n, e, k) for n, e in modes for k in range(args.repeat)]:
             if (args.only and name != args.only) or (name == "plain" and not args.only):
                 continue
-            code, m, err = run(exp, Path(tmp) / name, args.controller, extra + common, env)
+            code, m, err = run(exp, Path(tmp) / f"{name}-{k}", args.controller, extra + common, env)
             label = {"fifo": "SCHED_FIFO", "normal": "no SCHED_FIFO (loop.scheduler: other)",
                      "plain": "nothing real-time (loop.realtime: false)"}[name]
             if not m:
@@ -101,7 +106,11 @@ def main() -> int:
             lat, host = t["lateness_us"], t["host_us"]
             p99_target = 50.0 if name == "fifo" else 150.0
             share = t["overrun_share"]
-            print(f"\n{label}: exit {code} ({m['status']}{': ' + m['stop_reason'] if m.get('stop_reason') else ''})")
+            why = f": {m['stop_reason']}" if m.get("stop_reason") else ""
+            print(f"\n{label}, run {k + 1}: exit {code} ({m['status']}{why})")
+            if m.get("stop_kind"):
+                print(f"  timing: {m['stop_kind']}")
+            ends.append(f"{name} run {k + 1}: exit {code}, {t_end(m)}")
             for w in m.get("warnings", []):
                 print(f"  warning: {w}")
             print(f"  cycles {t['cycles']} in {t['wall_s']:.1f} s, missing-sample cycles "
@@ -112,13 +121,27 @@ def main() -> int:
                   f" p99.9 < 500: {verdict(lat['p99_9'] is not None and lat['p99_9'] < 500)}]")
             print(f"  overruns {t['overruns']} ({share * 100:.4f} %)   [< 0.1 %: {verdict(share < 0.001)}]")
             print(f"  host time us: p50 {host['p50']}  p99 {host['p99']}  max {host['max']}"
-                  f"   [p99 < 200: {verdict(host['p99'] is not None and host['p99'] < 200)}]")
+                  f"   [p99 <= 100: {verdict(host['p99'] is not None and host['p99'] <= 100)}]")
             if m["x"]["rms_um"] is not None:
                 rx = m["x"]["rms_um"] / ref["x"]["rms_um"]
                 ry = m["y"]["rms_um"] / ref["y"]["rms_um"]
                 print(f"  rms x {m['x']['rms_um']:.3f} um ({rx:.2f}x lockstep), y {m['y']['rms_um']:.3f} um "
                       f"({ry:.2f}x)   [within 1.5x: {verdict(max(rx, ry) <= 1.5)}]")
+        if len(ends) > 1:
+            print("\nhow each run ended:")
+            for e in ends:
+                print(f"  {e}")
     return 0
+
+
+def t_end(m: dict) -> str:
+    """How a run ended: its cycles and, if it stopped, the reason and the kind of lateness."""
+    t = m["timing"]
+    if not m.get("stop_reason"):
+        return f"{t['cycles']} cycles, completed"
+    kind = (m.get("stop") or {}).get("kind") or {}
+    return (f"{t['cycles']} cycles, {m['stop_reason']}"
+            + (f"; {kind['kind']}: {kind['text']}" if kind else "; no lateness before it"))
 
 
 if __name__ == "__main__":
