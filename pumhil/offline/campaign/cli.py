@@ -1,7 +1,7 @@
 """``pumhil campaign SPEC.yaml``: validate, run on the executor, write the table and figures.
 
 Its parser is built with every ``pumhil`` command's: this module imports only the standard
-library at the top, the simulation when the command runs.
+library at the top (not even the config loader), the rest when the command runs.
 """
 
 from __future__ import annotations
@@ -13,8 +13,6 @@ import time
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
-
-from pumhil.config.schema import ConfigError
 
 if TYPE_CHECKING:
     from pumhil.offline.campaign.plan import Plan
@@ -48,6 +46,8 @@ def out_dir(given: str | None, spec_path: str, now: datetime) -> Path:
     """``--out``, or ``runs/campaigns/<UTC time>-<spec name>`` (``-2``, ... when taken). It
     is created now, before any run: a folder that cannot be written is exit 2, not an error
     at the end. An existing folder must be empty: results are never overwritten."""
+    from pumhil.config.schema import ConfigError
+
     if given is not None:
         p = Path(given)
         if p.exists() and (not p.is_dir() or any(p.iterdir())):
