@@ -6,7 +6,7 @@ from __future__ import annotations
 from typing import Any
 
 from pumhil.ops.commission.plan import CommissionError, CommissionPlan, NodePlan
-from pumhil.ops.commission.sdo import SDO_TIMEOUT_S, _check_identity, _Sdo
+from pumhil.ops.commission.sdo import SDO_TIMEOUT_S, SdoAccess, check_identity
 from pumhil.protocol.eds import object_name
 
 __all__ = ["inspect"]
@@ -14,7 +14,7 @@ __all__ = ["inspect"]
 Line = tuple[str, str, str, str]
 
 
-def _mapping(sdo: _Sdo, index: int) -> tuple[int, ...]:
+def _mapping(sdo: SdoAccess, index: int) -> tuple[int, ...]:
     n = sdo.read(index, 0)
     return tuple(sdo.read(index, i) for i in range(1, n + 1))
 
@@ -24,10 +24,10 @@ def _names(node: NodePlan, entries: tuple[int, ...]) -> str:
 
 
 def _node(remote: Any, node: NodePlan) -> list[Line]:
-    sdo = _Sdo(remote, node)
+    sdo = SdoAccess(remote, node)
     out: list[Line] = []
     try:
-        ident = _check_identity(sdo, node)
+        ident = check_identity(sdo, node)
         out.append(("ok", f"identity {node.who}", f"{node.who}: {node.eds.name}, {ident or 'not checked'}", ""))
     except CommissionError as exc:
         return [("error", f"identity {node.who}", str(exc),

@@ -19,7 +19,7 @@ from pumhil.protocol.eds import object_name
 from pumhil.protocol.pdo_layout import AxisLayout, MappingError, rpdo_layout, tpdo_layout
 from pumhil.protocol.sdo_abort import abort_text
 
-__all__ = ["Commissioned", "commission", "restore", "SDO_TIMEOUT_S"]
+__all__ = ["Commissioned", "commission", "restore", "check_identity", "SdoAccess", "SDO_TIMEOUT_S"]
 
 #: One SDO answer's wait: a device answers within a few ms; a simulator on a loaded machine
 #: (the CI's two CPU hogs) took over 0.5 s now and then. Only a failure waits this long.
@@ -45,7 +45,7 @@ def _sdo_var(remote: Any, node: NodePlan, index: int, sub: int) -> Any:
     return obj[sub] if hasattr(obj, "__getitem__") and not hasattr(obj, "raw") else obj
 
 
-class _Sdo:
+class SdoAccess:
     """Reads and writes of one node, every failure named."""
 
     def __init__(self, remote: Any, node: NodePlan):
@@ -74,7 +74,7 @@ class _Sdo:
         self._call(w.index, w.sub, do)
 
 
-def _check_identity(sdo: _Sdo, node: NodePlan) -> str:
+def check_identity(sdo: SdoAccess, node: NodePlan) -> str:
     got = []
     for sub, (name, want) in enumerate((("vendor id", node.identity.vendor_id),
                                         ("product code", node.identity.product_code),
@@ -90,9 +90,9 @@ def _check_identity(sdo: _Sdo, node: NodePlan) -> str:
     return ", ".join(got)
 
 
-def _node(sdo: _Sdo, node: NodePlan, saved: list[tuple[int, Write]], keep: bool) -> tuple[tuple[int, ...],
+def _node(sdo: SdoAccess, node: NodePlan, saved: list[tuple[int, Write]], keep: bool) -> tuple[tuple[int, ...],
                                                                                           tuple[int, ...], str]:
-    ident = _check_identity(sdo, node)
+    ident = check_identity(sdo, node)
     for w in node.writes:
         if keep:
             saved.append((node.node_id, Write(w.index, w.sub, sdo.read(w.index, w.sub))))
@@ -130,7 +130,7 @@ def commission(plan: CommissionPlan, bus: Any) -> Commissioned:
             remote = canopen.RemoteNode(node.node_id, node.od)
             remote.sdo.RESPONSE_TIMEOUT = SDO_TIMEOUT_S
             net.add_node(remote)
-            tpdo, rpdo, ident = _node(_Sdo(remote, node), node, saved, plan.restore)
+            tpdo, rpdo, ident = _node(SdoAccess(remote, node), node, saved, plan.restore)
             lines.append(f"{node.who}: {node.eds.name}, identity {ident or '(not checked)'}")
             if tpdo:
                 maps[(node.axis, "tpdo")] = (node.node_id, tpdo)
@@ -171,7 +171,7 @@ def restore(plan: CommissionPlan, done: Commissioned, bus: Any) -> list[str]:
                 remotes[node_id].sdo.RESPONSE_TIMEOUT = SDO_TIMEOUT_S
                 net.add_node(remotes[node_id])
             try:
-                _Sdo(remotes[node_id], node).write(w)
+                SdoAccess(remotes[node_id], node).write(w)
             except CommissionError as exc:
                 problems.append(str(exc))
     finally:
