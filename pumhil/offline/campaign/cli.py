@@ -125,7 +125,7 @@ def main(args: Any) -> int:
     (out / "summary.md").write_text(_summary_md(spec.source, spec.description, n, wall_s, text, figures))
     print(text, end="")
     print(f"{n} runs in {wall_s:.1f} s ({args.executor}); wrote {out}/results.csv, campaign.json, summary.md"
-          + (f" and {len(figures)} figures" if figures else ""))
+          + (f" and {len(figures)} figure{'s' if len(figures) > 1 else ''}" if figures else ""))
     sys.stdout.flush()
     return 0
 

@@ -1,7 +1,8 @@
 """The results table of a campaign: one row per run, written as CSV.
 
-CSV, not Parquet: a campaign's table is small (a row per simulation, ~0.3 s of CPU each: a
-million-run campaign would be days of a cluster and ~300 MB of text, a typical one a few MB),
+CSV, not Parquet: a campaign's table is small (a row of ~200 bytes per simulation, ~0.2 s of
+CPU each: a million-run campaign would be days of a cluster and ~200 MB of text, a typical one
+a few MB),
 so Parquet's compression and column pruning buy nothing here, while it would add pyarrow
 (~40 MB) to the dependencies. CSV is read by pandas, polars, R and a spreadsheet as it is, diffs
 and greps as text, and with ``repr`` floats round-trips every number bit for bit - which is
