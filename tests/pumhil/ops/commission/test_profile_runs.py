@@ -6,6 +6,7 @@ the run with exit 4 before anything is enabled."""
 from __future__ import annotations
 
 import json
+import struct
 from pathlib import Path
 
 import can
@@ -104,3 +105,30 @@ def test_an_sdo_abort_stops_the_run_before_anything_moves(tmp_path):
     assert doc["exit_code"] == 4
     ids = {m.arbitration_id for m in can.LogReader(str(out / "trace.log"))}
     assert not ids & {0x201, 0x202, 0x080}, sorted(hex(i) for i in ids)
+
+
+def test_a_wrong_eds_is_exit_2_before_anything_starts(tmp_path):
+    p = pumhil("run", *_RUN, "--out", str(tmp_path / "run"), "--set", "drives.profile=cia402",
+               "--set", "drives.x.eds=cia406-encoder.eds")
+    stdout, stderr = p.communicate(timeout=120)
+    assert p.returncode == 2, stdout + stderr
+    assert "node 1 (axis x, drive)" in stderr and "object 0x6064:00 is not in the EDS" in stderr
+    assert not (tmp_path / "run" / "trace.log").exists()
+
+
+def test_restore_on_exit_writes_back_after_the_run(tmp_path):
+    """drives.restore_on_exit: after the loop's NMT stop, the nodes pre-operational, what
+    commissioning found written back (last change first), stopped again."""
+    out = tmp_path / "run"
+    code, doc, text = _run(out, "cia402", "--set", "drives.restore_on_exit=true")
+    assert code == 0, text
+    assert "pumhil: restored 42 objects on nodes 1, 2" in text
+    frames = [(m.arbitration_id, bytes(m.data)) for m in can.LogReader(str(out / "trace.log"))]
+    last_rpdo = max(i for i, (cid, _) in enumerate(frames) if cid == 0x201)
+    after = frames[last_rpdo:]
+    nmt = [d for cid, d in after if cid == 0x000]
+    assert nmt[:2] == [bytes([0x02, 1]), bytes([0x02, 2])]           # the loop's stop
+    assert bytes([0x80, 1]) in nmt and nmt[-2:] == [bytes([0x02, 1]), bytes([0x02, 2])]
+    # the first write back is the last change: 0x6072 (max torque) to its EDS default 1000
+    first = next(d for cid, d in after if cid == 0x601 and d[0] & 0xE0 == 0x20)
+    assert struct.unpack_from("<HB", first, 1) == (0x6072, 0) and struct.unpack_from("<H", first, 4)[0] == 1000
