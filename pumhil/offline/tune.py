@@ -9,8 +9,9 @@
 3. Each candidate simulated on the identified stage over the bus model (``compare.simulate``
    with ``BusLockstep``: a ``pumhil run --sim --lockstep`` cycle for cycle) on the target
    experiment; per axis the bandwidth with the lowest RMS error (eq (33)). Then, at those
-   bandwidths, ASMC's friction adaptation rates (``FRICTION_RATES``, the f_x1/f_y1 entries of
-   Gamma, eqs (18), (20)) or SMC-ESO's observer bandwidth (``ESO_BANDWIDTHS_HZ``).
+   bandwidths, ASMC's friction adaptation rate (``FRICTION_RATES``, the f_x1/f_y1 entries of
+   Gamma, eqs (18), (20)) and then its a1/a0 rates (``MODEL_RATES``), or SMC-ESO's observer
+   bandwidth (``ESO_BANDWIDTHS_HZ``).
 4. The chosen gains' prediction of every experiment's errors.
 
 The identified stage is a simulator truth made of the fit (identification.json of ``pumhil
@@ -35,12 +36,15 @@ from pumhil.offline import budget
 from pumhil.offline.compare import BusLockstep, simulate, stage_truth
 
 __all__ = ["TuneResult", "tune", "identified_truth_overrides", "gains_section", "FRACTIONS",
-           "FRICTION_RATES", "ESO_BANDWIDTHS_HZ"]
+           "FRICTION_RATES", "MODEL_RATES", "ESO_BANDWIDTHS_HZ"]
 
 #: shares of the largest stable bandwidth tried
 FRACTIONS = (0.5, 0.6, 0.7, 0.8, 0.9)
 #: ASMC's friction adaptation rates tried (the stated range: 300 to 3000; the paper's 1000)
 FRICTION_RATES = (300.0, 1000.0, 3000.0)
+#: ASMC's a1 and a0 adaptation rates tried (the stated range: 0 to 10; the paper's 10): with an
+#: identified model there is less to adapt
+MODEL_RATES = (0.0, 1.0, 10.0)
 #: SMC-ESO's observer bandwidths tried, Hz (the paper's 150)
 ESO_BANDWIDTHS_HZ = (100.0, 150.0, 250.0, 400.0)
 
@@ -127,28 +131,43 @@ def tune(stage_path: str, overrides: list[str], controller: str, *, fit: dict[st
     return res
 
 
-def _second_stage(stage_path: str, overrides: list[str], controller: str, exp, truth, bus: BusLockstep,
-                  res: TuneResult, say) -> list[str]:
-    """ASMC's friction rates or SMC-ESO's observer bandwidth at the chosen bandwidths."""
-    stage = load_stage(stage_path, overrides)
-    if controller == "asmc":
-        gx, gy = stage.controllers.asmc.gamma_x, stage.controllers.asmc.gamma_y
-        options = [[f"controllers.asmc.gamma_x=[{','.join(f'{v:g}' for v in (*gx[:2], g, *gx[3:]))}]",
-                    f"controllers.asmc.gamma_y=[{','.join(f'{v:g}' for v in (*gy[:2], g, *gy[3:]))}]"]
-                   for g in FRICTION_RATES]
-        labels = [f"friction rate {g:g}" for g in FRICTION_RATES]
-    elif controller == "smc_eso":
-        options = [[f"controllers.smc_eso.observer_bandwidth_hz={hz:g}"] for hz in ESO_BANDWIDTHS_HZ]
-        labels = [f"observer {hz:g} Hz" for hz in ESO_BANDWIDTHS_HZ]
-    else:
-        return []
+def _gammas(gx: tuple[float, ...], gy: tuple[float, ...], model: float | None, friction: float) -> list[str]:
+    """Gamma_x and Gamma_y as --set lines: the friction entry (f1) set, and the a1, a0 entries
+    too unless ``model`` is None."""
+    def one(g: tuple[float, ...]) -> str:
+        head = g[:2] if model is None else (model, model)
+        return "[" + ",".join(f"{v:g}" for v in (*head, friction, *g[3:])) + "]"
+
+    return [f"controllers.asmc.gamma_x={one(gx)}", f"controllers.asmc.gamma_y={one(gy)}"]
+
+
+def _best(stage_path: str, overrides: list[str], controller: str, exp, truth, bus: BusLockstep,
+          res: TuneResult, say, options: list[tuple[str, list[str]]]) -> list[str]:
+    """The option with the lowest RMS error over both axes (their root sum of squares)."""
     scored = []
-    for label, sets in zip(labels, options):
+    for label, sets in options:
         rx, ry = _rms(load_stage(stage_path, overrides + sets), controller, exp, truth, bus)
         res.tried.append((label, rx, ry))
         say(f"  tried {label}: RMS X {rx:.2f} Y {ry:.2f} µm")
         scored.append((math.hypot(rx, ry), sets))
     return min(scored, key=lambda s: s[0])[1]
+
+
+def _second_stage(stage_path: str, overrides: list[str], controller: str, exp, truth, bus: BusLockstep,
+                  res: TuneResult, say) -> list[str]:
+    """At the chosen bandwidths: ASMC's friction rate, then its a1/a0 rates at that friction
+    rate; or SMC-ESO's observer bandwidth."""
+    stage = load_stage(stage_path, overrides)
+    run = (stage_path, overrides, controller, exp, truth, bus, res, say)
+    if controller == "smc_eso":
+        return _best(*run, [(f"observer {hz:g} Hz", [f"controllers.smc_eso.observer_bandwidth_hz={hz:g}"])
+                            for hz in ESO_BANDWIDTHS_HZ])
+    if controller != "asmc":
+        return []
+    gx, gy = stage.controllers.asmc.gamma_x, stage.controllers.asmc.gamma_y
+    sets = _best(*run, [(f"friction rate {g:g}", _gammas(gx, gy, None, g)) for g in FRICTION_RATES])
+    g = float(sets[0].split("=", 1)[1].strip("[]").split(",")[2])
+    return _best(*run, [(f"a1/a0 rates {m:g} (friction {g:g})", _gammas(gx, gy, m, g)) for m in MODEL_RATES])
 
 
 def predict(stage_path: str, overrides: list[str], controller: str, fit: dict[str, Any] | None,

@@ -113,17 +113,23 @@ def _frf(q: np.ndarray, u: np.ndarray, f: AxisFit, period_s: float, lines_hz: np
 
 def identify_axis(axis: str, q_mm: np.ndarray, u_v: np.ndarray, period_s: float, settings: FitSettings,
                   holdout_share: float, lines_hz: np.ndarray, excitation_period_s: float,
-                  estimate_dead_zone: bool = False) -> AxisIdentification:
+                  estimate_dead_zone: bool = False, gaps: np.ndarray | None = None) -> AxisIdentification:
     """Fit on the first ``1 - holdout_share`` of the samples, validate on the rest; the dead
-    zone lumped into F+- unless ``estimate_dead_zone``."""
+    zone lumped into F+- unless ``estimate_dead_zone``. ``gaps``: samples after a lost one,
+    left out with the smoothing kernel's reach on either side."""
     q = np.asarray(q_mm, dtype=float)
     u = np.asarray(u_v, dtype=float)
     n = len(q)
     cut = int(round(n * (1 - holdout_share)))
-    train = np.arange(n) < cut
+    ok = np.ones(n, dtype=bool)
+    if gaps is not None and np.any(gaps):
+        reach = int(math.ceil(7 * settings.smoothing_s / period_s)) + 2
+        for i in np.flatnonzero(gaps):
+            ok[max(0, i - reach):i + reach] = False
+    train = (np.arange(n) < cut) & ok
     f, identified, halves = _dead_zone(q, u, period_s, settings, train, estimate_dead_zone)
     r = regressors(q, u, period_s, f.settings)
-    hold_rows = r.rows & ~train
+    hold_rows = r.rows & (np.arange(n) >= cut) & ok
     model = r.matrix(f.dead_zone_v) @ f.theta
     if hold_rows.sum() < 50:
         raise ValueError(f"only {int(hold_rows.sum())} held-out samples move: lengthen the experiment")

@@ -74,7 +74,7 @@ def main(args: argparse.Namespace) -> int:
         try:
             r = identify_axis(plan.axis, rec.q_mm, rec.u_v, rec.period_s, settings, sp.fit.holdout_share,
                               plan.multisine.frequencies_hz, plan.multisine.period_s,
-                              estimate_dead_zone=sp.fit.dead_zone == "estimate")
+                              estimate_dead_zone=sp.fit.dead_zone == "estimate", gaps=rec.gaps)
         except ValueError as exc:
             print(f"pumhil: identify: {plan.axis.upper()}: {exc}: the excitation did not break friction; "
                   f"raise {plan.axis}.peak_v (now {getattr(sp, plan.axis).peak_v:g} V) in the spec")

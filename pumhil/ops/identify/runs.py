@@ -28,6 +28,9 @@ class AxisRecord:
     u_v: np.ndarray
     period_s: float
     saturated_share: float
+    #: True at each sample that follows a cycle without fresh samples (left out of the fit
+    #: with the kernel's reach around it: what the stage did then is not on record)
+    gaps: np.ndarray
 
 
 def run_axis(plan: AxisPlan, args: argparse.Namespace, out: Path) -> tuple[int, Path]:
@@ -60,7 +63,13 @@ def read_axis(folder: Path, axis: str, transient_s: float, command_v: float) -> 
     exp_code = [int(k) for k, v in phases.items() if v == "experiment"][0]
     # a cycle without fresh samples repeats the last sample and the command the drives hold:
     # left out, the rest is still the drives' 1 kHz grid (checked below)
-    rows = (data[:, c["phase"]] == exp_code) & (data[:, c["missing"]] == 0)
+    exp_rows = data[:, c["phase"]] == exp_code
+    missing = data[exp_rows, c["missing"]] != 0
+    rows = exp_rows.copy()
+    rows[exp_rows] = ~missing
+    after_gap = np.zeros(int(exp_rows.sum()), dtype=bool)
+    after_gap[1:] = missing[:-1]
+    after_gap = after_gap[~missing]
     t = data[rows, c["t_s"]]
     keep = t >= transient_s - 1e-9
     dt = np.diff(t[keep])
@@ -70,4 +79,4 @@ def read_axis(folder: Path, axis: str, transient_s: float, command_v: float) -> 
                          f"against {period * 1e3:.2f} ms): the fit needs a steady 1 kHz")
     u = np.round(data[rows, c[f"u_{axis}_v"]][keep] * 1000.0) / 1000.0
     sat = float(np.mean(np.abs(u) >= command_v - 1e-3)) if len(u) else 0.0
-    return AxisRecord(data[rows, c[f"pos_{axis}_mm"]][keep], u, period, sat)
+    return AxisRecord(data[rows, c[f"pos_{axis}_mm"]][keep], u, period, sat, after_gap[keep])

@@ -131,3 +131,18 @@ def test_too_little_motion_is_an_error():
     q = np.zeros(3000)
     with pytest.raises(ValueError, match="too few to fit"):
         fit_axis(q, np.zeros(3000), T, FitSettings())
+
+
+def test_samples_around_a_gap_are_left_out():
+    q, u, ms = _simulate({"plant.x.stribeck_enabled": False}, 16.0)
+    bad = u.copy()
+    i = 14000  # in the held-out quarter: a command that is not what acted
+    bad[i] += 3.0
+    gaps = np.zeros(len(q), dtype=bool)
+    gaps[i] = True
+    args = (T, FitSettings(latency_s=0.0005), 0.25, np.asarray(ms.frequencies_hz), ms.period_s)
+    clean = identify_axis("x", q, u, *args)
+    hurt = identify_axis("x", q, bad, *args)
+    left_out = identify_axis("x", q, bad, *args, gaps=gaps)
+    assert hurt.vaf_holdout < clean.vaf_holdout - 1e-4
+    assert left_out.vaf_holdout == pytest.approx(clean.vaf_holdout, abs=2e-5)

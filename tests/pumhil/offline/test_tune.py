@@ -33,6 +33,7 @@ def test_the_identified_truth_is_the_fit():
 def test_tune_picks_the_best_tried_within_the_stable_range(monkeypatch, tmp_path):
     monkeypatch.setattr(tune, "FRACTIONS", (0.6, 0.8))
     monkeypatch.setattr(tune, "FRICTION_RATES", (1000.0, 3000.0))
+    monkeypatch.setattr(tune, "MODEL_RATES", (0.0, 10.0))
     stage_file = tmp_path / "stage.yaml"
     stage_file.write_text(set_values(DEFAULT_STAGE.read_text(), {
         ("axes", "x", "b0"): "2964", ("axes", "y", "b0"): "1839"}, "test"))
@@ -49,7 +50,9 @@ def test_tune_picks_the_best_tried_within_the_stable_range(monkeypatch, tmp_path
     rates = [t for t in res.tried if t[0].startswith("friction")]
     assert len(rates) == 2
     chosen = min(rates, key=lambda t: math.hypot(t[1], t[2]))
-    assert any(chosen[0].split()[-1] in s for s in res.overrides if "gamma_x" in s)
+    model = [t for t in res.tried if t[0].startswith("a1/a0")]
+    assert len(model) == 2 and all(f"(friction {chosen[0].split()[-1]})" in t[0] for t in model)
+    best_model = float(min(model, key=lambda t: math.hypot(t[1], t[2]))[0].split()[2])
     # the gains as the stage file's keys, and written into it
     doc = yaml.safe_load(tune.gains_section(res, "test"))
     assert doc["controllers"]["feedback"]["bandwidth_hz"] == {"x": res.bandwidth_hz[0], "y": res.bandwidth_hz[1]}
@@ -58,6 +61,7 @@ def test_tune_picks_the_best_tried_within_the_stable_range(monkeypatch, tmp_path
     st = load_stage(out)
     assert (st.controllers.feedback.bandwidth_hz.x, st.controllers.feedback.bandwidth_hz.y) == res.bandwidth_hz
     assert st.controllers.asmc.gamma_x[2] == float(chosen[0].split()[-1])
+    assert st.controllers.asmc.gamma_y[:2] == (best_model, best_model)
 
 
 def test_a_controller_the_check_does_not_model_is_refused():
