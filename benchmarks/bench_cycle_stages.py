@@ -16,7 +16,11 @@ it, the timer's own cost (measured on an empty call in the same run) taken off:
 * safety: the supervisor's sample, heartbeat, motion, status and command-limit checks;
 * reference, velocity, controller: the trajectory, the velocity estimate, the controller update;
 * step, other: the rest of :meth:`ControlStep.cycle` (phases, positions, disturbance, ramp);
-* encode: ``Drives.send_rpdos`` without its two ``bus.send`` calls; send: those;
+* encode: ``Drives.send_rpdos`` without its bus writes; send: those (two ``bus.send``, or one
+  ``send_batch`` where the client has it: unixcan);
+* look-ahead: :meth:`ControlStep.look_ahead`, the next cycle's reference (after the RPDOs, as
+  in the loop: not in the host time; a cycle whose sample came a period on finds its
+  reference ready, and its "reference" stage is then only the lookup);
 * record push: ``step.fields()`` and the ring push (after the RPDOs: not in the host time).
 
 Host time is what ``pumhil run`` records as ``host_us``: the last TPDO received to both RPDOs
@@ -55,7 +59,7 @@ from pumhil.rt.step import ControlStep  # noqa: E402
 
 _pc = time.perf_counter_ns
 STAGES = ("receive", "decode", "safety", "reference", "velocity", "controller", "step, other",
-          "encode", "send", "record push")
+          "encode", "send", "look-ahead", "record push")
 HOST = ("decode", "safety", "reference", "velocity", "controller", "step, other", "encode",
         "send")
 
@@ -123,6 +127,8 @@ def timer_cost_ns(n: int = 20000) -> float:
 def _instrument(tm: Timers, drives: Drives, step: ControlStep) -> None:
     tm.wrap(drives, "_dispatch", "decode")
     tm.wrap(drives.bus, "send", "send")
+    if drives._send_batch is not None:  # both RPDOs in one write (unixcan): that write is the send
+        tm.wrap(drives, "_send_batch", "send")
     for name in ("check_samples", "check_heartbeats", "check_motion", "check_status",
                  "limit_command"):
         tm.wrap(step.sup, name, "safety")
@@ -218,6 +224,11 @@ def _cycles(stage: Any, exp: Any, controller: str, bus: can.BusABC, ring: ShmRin
         if step.send:
             drives.send_rpdos(step.cw_x, step.u_x_v, step.cw_y, step.u_y_v)
         t_sent = _pc()
+        # the loop's look-ahead, after the RPDOs; its trajectory call is not this cycle's
+        ref_ns, ref_calls = tm.ns["reference"], tm.calls["reference"]
+        step.look_ahead()
+        t_ahead = _pc()
+        tm.ns["reference"], tm.calls["reference"] = ref_ns, ref_calls
         tel = tuple(tel_fn().values()) if step.tel_due and tel_fn is not None else (0.0,) * ntel
         t_rec = _pc()
         ring.push(step.fields() + pad + tel)
@@ -234,6 +245,7 @@ def _cycles(stage: Any, exp: Any, controller: str, bus: can.BusABC, ring: ShmRin
         ns["step, other"] = ((t_step - t_rx) - sum(ns[k] for k in inner)
                              - cost_ns * sum(calls[k] for k in inner))
         ns["encode"] = (t_sent - t_step) - ns["send"] - cost_ns * calls["send"]
+        ns["look-ahead"] = t_ahead - t_sent
         ns["record push"] = t_end - t_rec
         for k in STAGES:
             out[k].append(ns[k] * 1e-3)

@@ -12,7 +12,8 @@ One cycle (:func:`_cycles`; times are ``time.monotonic_ns``, all recorded in the
 3. receive both TPDOs within ``sample_timeout_s``;
 4. the control step (pumhil/rt/step.py): samples to positions, phases, safety, controller,
    limits - the same code ``pumhil compare`` runs against the plant;
-5. both RPDOs (X first); the row to the recorder ring; every ~1/15 s a snapshot.
+5. both RPDOs (X first); the next cycle's reference (:meth:`ControlStep.look_ahead`); the row
+   to the recorder ring; every ~1/15 s a snapshot.
 
 A late cycle is counted and timestamped; the next deadline is then the first future multiple
 of the period (no burst of catch-up cycles). With ``lockstep`` there is no waiting at all: the
@@ -416,7 +417,9 @@ def _cycles(spec: LoopSpec, res: LoopResult, sup: Supervisor, drives: Drives, st
             except BusLost as exc:
                 lost, t_next_sync = exc, 0
             counter = next_sync_counter(counter)
-        if step.tel_due and tel_fn is not None:  # after the RPDOs: off the sample-to-command path
+        # after the RPDOs: off the sample-to-command path
+        step.look_ahead()
+        if step.tel_due and tel_fn is not None:
             tel = tuple(tel_fn().values())
         late = clock.finish(t_deadline, t_sync, t_rpdo or _mono())
         if not spec.lockstep:

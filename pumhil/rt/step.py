@@ -124,6 +124,7 @@ class ControlStep:
         self.sample_us = (0, 0)
         self.disabled_confirmed = False
         self._warned_fault = [False, False]
+        self._ahead: tuple[int, Reference, float | None, float | None] | None = None
 
     # ------------------------------------------------------------------ the cycle
     def cycle(self, s: Samples, t_ns: int) -> None:
@@ -264,6 +265,9 @@ class ControlStep:
             self.phase, self.t_ph_us = _RAMP_DOWN, self.t_ph_us - self.duration_us
         t_ph = self.t_ph_us * 1e-6
         if self.phase == _EXPERIMENT:
+            ahead = self._ahead
+            if ahead is not None and ahead[0] == self.t_ph_us:
+                return ahead[1]
             return self.traj.at(t_ph)
         if self.phase == _LEAD_IN:
             return Reference(*min_jerk(self.lead_from, self.start_pos, t_ph,
@@ -287,12 +291,16 @@ class ControlStep:
         if tr is None:
             self.uc_x_v, self.uc_y_v = self.ctrl.update(q, (self.v_x, self.v_y), ref, self.dt_s)
             ux, uy = self.uc_x_v, self.uc_y_v
-            t_ph = self.t_ph_us * 1e-6
             if self.phase == _EXPERIMENT:
-                if self.dist_x is not None:
-                    ux += self.dist_x.at(t_ph)
-                if self.dist_y is not None:
-                    uy += self.dist_y.at(t_ph)
+                ahead = self._ahead
+                if ahead is not None and ahead[0] == self.t_ph_us:
+                    dx, dy = ahead[2], ahead[3]
+                else:
+                    dx, dy = self._disturbance(self.t_ph_us * 1e-6)
+                if dx is not None:
+                    ux += dx
+                if dy is not None:
+                    uy += dy
                 self.experiment_cycles += 1
             elif ramping:
                 k = 1.0 - self.t_ph_us / self.ramp_us if self.ramp_us > 0 else 0.0
@@ -303,6 +311,23 @@ class ControlStep:
             self.u_x_v, self.u_y_v = sup.limit_command(t_ns, ux, uy, self.dt_s)
             self.tel_due = True
         self.cw_x = self.cw_y = _CW_ENABLED
+
+    def _disturbance(self, t_ph: float) -> tuple[float | None, float | None]:
+        """The experiment's input disturbance per axis at phase time ``t_ph`` (s), V."""
+        dx, dy = self.dist_x, self.dist_y
+        return (None if dx is None else dx.at(t_ph)), (None if dy is None else dy.at(t_ph))
+
+    def look_ahead(self) -> None:
+        """The reference and disturbance of the next cycle, for a sample a period on (the
+        drives' clock nearly always gives one): the loop calls this after the RPDOs, so that
+        the trajectory is off the sample-to-command path. A cycle whose phase time differs
+        computes its own; the results are the same either way."""
+        self._ahead = None
+        if self.phase == _EXPERIMENT and self.entry_done:
+            t_us = self.t_ph_us + self.period_us
+            if t_us <= self.exp_end_us:
+                t_ph = t_us * 1e-6
+                self._ahead = (t_us, self.traj.at(t_ph), *self._disturbance(t_ph))
 
     def _end_of_run(self, t_ns: int) -> None:
         if self.phase == _RAMP_DOWN and self.t_ph_us >= self.ramp_us:

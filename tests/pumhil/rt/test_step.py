@@ -145,3 +145,47 @@ def test_the_enable_times_out_on_the_step_clock():
     assert sup.trip is not None and sup.trip.reason is Reason.ENABLE_TIMEOUT
     assert 10 <= k <= 11  # the 10 ms, counted in the caller's clock
     assert math.isnan(step.fields()[2])  # no experiment time outside the experiment
+
+
+def _run_with_jitter(look_ahead: bool, cycles: int = 400):
+    """robustness-5hz (a reference and an input disturbance) on a sample clock that runs 1.1 ms
+    every 7th period; returns every cycle's fields and the trajectory calls made in cycle()."""
+    stage = load_stage(None, [])
+    exp = load_experiment("robustness-5hz", stage.limits)
+    sup = Supervisor(stage.limits, stage.safety, stage.loop.period_s)
+    step = ControlStep(stage, exp, build_controller("asmc", stage),
+                       build_velocity_estimator(stage), sup, exp.duration_s)
+    at, calls = step.traj.at, [0]
+
+    def counted(t_s):
+        calls[0] += 1
+        return at(t_s)
+
+    step.traj.at = counted
+    d, rows, in_cycle = Drives(), [], 0
+    for k in range(cycles):
+        before = calls[0]
+        step.sup.on_heartbeat(k * MS, 0, 0x05)
+        step.sup.on_heartbeat(k * MS, 1, 0x05)
+        step.cycle(d, k * MS)
+        in_cycle += calls[0] - before
+        rows.append(step.fields())
+        if step.send:
+            d.receive(step.cw_x, step.cw_y)
+        if look_ahead:
+            step.look_ahead()
+        if not math.isnan(step.ref[0]):  # the stage follows the reference, 0.2-0.4 um off
+            d.counts = [round((step.ref[i] - ax.offset_mm) / ax.mm_per_count) + 2 + k % 3
+                        for i, ax in enumerate((stage.axes.x, stage.axes.y))]
+        d.tick(1100 if k % 7 == 6 else 1000)
+    return rows, in_cycle, step
+
+
+def test_the_look_ahead_changes_no_cycle_and_takes_the_trajectory_off_it():
+    plain, calls_plain, s0 = _run_with_jitter(False)
+    ahead, calls_ahead, s1 = _run_with_jitter(True)
+    assert s0.experiment_cycles > 300 and s0.dist_x is not None
+    assert ahead == plain
+    # with the look-ahead the cycle computes the reference only after a 1.1 ms period
+    assert calls_plain == s0.experiment_cycles
+    assert 0 < calls_ahead <= calls_plain // 6
