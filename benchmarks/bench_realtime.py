@@ -2,6 +2,7 @@
 
     python benchmarks/bench_realtime.py [--seconds 60] [--controller asmc] [--only fifo|normal|plain]
                                         [--repeat N] [--tolerant] [--set KEY=VALUE ...]
+                                        [--transport unixcan,socketcand]
 
 Runs ``pumhil run --sim`` on a 10 Hz, 1 mm circle of ``--seconds`` (the paper's Table 1
 experiment, made longer), twice: with the stage config's real-time settings (loop SCHED_FIFO
@@ -20,7 +21,12 @@ X/Y RMS against the lockstep run, and for a run that lateness stopped its kind (
 ``stop.kind``: the loop late, the simulator late, a sample late, with the numbers). Targets:
 lateness p99 < 50 us with FIFO (< 150 us without), p99.9 < 500 us, overruns < 0.1 %, host time
 p99 <= 100 us (issue 13), RMS within 1.5x lockstep. ``--repeat N``: each mode N times in a row,
-then one line per run (how it ended).
+then one line per run (how it ended). ``--transport``: the loop's bus clients to run each mode
+with (``loop.sim_transport``, default unixcan); with both, the runs alternate, and the modelled
+sample-to-actuation latency per axis (``pumhil.protocol.timing.lockstep_latency_s``, the model
+of ``--lockstep`` and ``compare --bus-model``) is printed with each client's measured host time
+p99 (median over its runs) as ``loop.host_time_s``: what the model's latency would come down
+by if the host time saved were the budget's.
 
 ``--tolerant``: sample window 0.9 ms and 4 missing samples in a row (the defaults are 0.6 ms
 and 3; the drives' watchdog trips at 5 SYNCs without an RPDO either way). A Python simulator
@@ -69,7 +75,10 @@ def main() -> int:
                     help="sample window 0.9 ms, 4 missing samples in a row (see the doc)")
     ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                     help="stage config override for the real-time runs")
+    ap.add_argument("--transport", default="unixcan",
+                    help="comma-separated loop.sim_transport values to run (unixcan, socketcand)")
     args = ap.parse_args()
+    transports = [t.strip() for t in args.transport.split(",") if t.strip()]
     common: list[str] = []
     sets = list(args.sets)
     if args.tolerant:
@@ -93,12 +102,17 @@ def main() -> int:
         modes = [("fifo", []), ("normal", ["--set", "loop.scheduler=other"]),
                  ("plain", ["--set", "loop.realtime=false", "--set", "loop.sim_realtime=false"])]
         ends: list[str] = []
-        for name, extra, k in [(n, e, k) for n, e in modes for k in range(args.repeat)]:
+        host_p99: dict[str, list[float]] = {t: [] for t in transports}
+        runs = [(n, e, k, tr) for n, e in modes for k in range(args.repeat) for tr in transports]
+        for name, extra, k, tr in runs:
             if (args.only and name != args.only) or (name == "plain" and not args.only):
                 continue
-            code, m, err = run(exp, Path(tmp) / f"{name}-{k}", args.controller, extra + common, env)
+            extra = extra + ["--set", f"loop.sim_transport={tr}"]
+            code, m, err = run(exp, Path(tmp) / f"{name}-{tr}-{k}", args.controller,
+                               extra + common, env)
             label = {"fifo": "SCHED_FIFO", "normal": "no SCHED_FIFO (loop.scheduler: other)",
                      "plain": "nothing real-time (loop.realtime: false)"}[name]
+            label = f"{label}, {tr}"
             if not m:
                 print(f"{label}: no metrics (exit {code}): {err.strip()[-400:]}")
                 continue
@@ -110,7 +124,9 @@ def main() -> int:
             print(f"\n{label}, run {k + 1}: exit {code} ({m['status']}{why})")
             if m.get("stop_kind"):
                 print(f"  timing: {m['stop_kind']}")
-            ends.append(f"{name} run {k + 1}: exit {code}, {t_end(m)}")
+            ends.append(f"{name} {tr} run {k + 1}: exit {code}, {t_end(m)}")
+            if host["p99"] is not None:
+                host_p99[tr].append(host["p99"])
             for w in m.get("warnings", []):
                 print(f"  warning: {w}")
             print(f"  cycles {t['cycles']} in {t['wall_s']:.1f} s, missing-sample cycles "
@@ -131,7 +147,28 @@ def main() -> int:
             print("\nhow each run ended:")
             for e in ends:
                 print(f"  {e}")
+        modelled_latency(host_p99, sets)
     return 0
+
+
+def modelled_latency(host_p99: dict[str, list[float]], sets: list[str]) -> None:
+    """The lockstep model's latency per axis with each client's measured host time p99."""
+    sys.path.insert(0, str(ROOT))
+    from pumhil.config import load_stage
+    from pumhil.protocol.timing import lockstep_latency_s
+
+    base = load_stage(None, sets)
+    lx, ly = lockstep_latency_s(base)
+    print(f"\nmodelled latency per axis (lockstep_latency_s), the config's loop.host_time_s "
+          f"{base.loop.host_time_s * 1e6:.0f} us: x {lx * 1e6:.0f} us, y {ly * 1e6:.0f} us")
+    for tr, xs in host_p99.items():
+        if not xs:
+            continue
+        h = sorted(xs)[len(xs) // 2]
+        st = load_stage(None, sets + [f"loop.host_time_s={min(h, 1000.0) * 1e-6}"])
+        hx, hy = lockstep_latency_s(st)
+        print(f"  {tr}: host time p99 {h:.1f} us (median of {len(xs)} runs): x {hx * 1e6:.0f} us, "
+              f"y {hy * 1e6:.0f} us")
 
 
 def t_end(m: dict) -> str:
