@@ -378,7 +378,10 @@ def test_pumhil_runs_last_line_after_a_real_time_stall_is_the_hint(tmp_path):
     if m["stop"]["reason"] not in STALL_REASONS:   # the loaded machine stopped it another way first
         raise RunEndedEarly(f"{m['stop_reason']}\n{r.stderr[-800:]}")
     lines = r.stderr.strip().splitlines()
-    assert lines[-2].startswith(f"pumhil: fault: {m['stop']['reason']}: ")
+    # the fault, its kind of lateness where the loop could tell one (README), then the hint
+    between = lines[-3:-1] if lines[-2].startswith("pumhil: timing: ") else lines[-2:-1]
+    assert between[0].startswith(f"pumhil: fault: {m['stop']['reason']}: ")
+    assert (len(between) == 2) == bool(m.get("stop_kind"))
     assert lines[-1] == ("pumhil: hint: the host or the simulator stalled (a loaded machine?): --lockstep "
                          "runs the simulator without deadlines; pumhil check tells whether this machine is ready")
 
