@@ -8,7 +8,11 @@ Classic CAN, worst-case bit stuffing, including the 3-bit intermission::
     11-bit id: bits = 47 + 8*DLC + floor((34 + 8*DLC - 1) / 4)
     29-bit id: bits = 67 + 8*DLC + floor((54 + 8*DLC - 1) / 4)
 
-(SYNC DLC 1: 65 bits, RPDO DLC 4: 95, TPDO DLC 8: 135, heartbeat DLC 1: 65.)
+(SYNC DLC 1: 65 bits, heartbeat DLC 1: 65; the bridge's RPDO DLC 4: 95 and TPDO DLC 8: 135, a
+CiA 402 TPDO of 6 bytes 115, a CiA 406 TPDO of 4 bytes 95 and a CiA 401 RPDO of 2 bytes 75.)
+
+The PDOs are timed by their own lengths: a node's mapping (its object dictionary, as SDO writes
+left it) gives its frames' DLC, so the stage hands the model the frames as they were on the bus.
 
 CAN FD is a *timing model* only (the socketcand transport carries classic frames): the
 arbitration phase, CRC delimiter, ACK, EOF and intermission run at the nominal bitrate, the
@@ -17,7 +21,7 @@ Dynamic stuffing (SOF to end of data) is counted worst case, floor((L - 1) / 4),
 between the two phases by where the stuffed bits fall.
 
 Sample-to-actuation latency of node n in one cycle (the decisions doc): the bus time of the
-cycle's TPDOs in id order + the host time + the bus time of the RPDOs up to and including n's.
+cycle's TPDOs + the host time + the bus time of the RPDOs (id order) up to and including n's.
 :class:`CycleModel` computes it on a :class:`BusTimeline`, which serialises frames the way a
 CAN bus does: when the bus goes idle, of the frames ready the lowest id goes next, and a frame
 on the bus is never pre-empted. With both RPDOs ready at once (the configured host time of the
@@ -44,9 +48,6 @@ __all__ = [
     "fd_payload_len",
     "sample_to_actuation_latency_s",
 ]
-
-TPDO_BYTES = 8
-RPDO_BYTES = 4
 
 #: Payload lengths a CAN FD frame can carry (DLC 0..15).
 FD_LENGTHS: tuple[int, ...] = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
@@ -145,12 +146,14 @@ class BusTiming:
 
 
 def sample_to_actuation_latency_s(timing: BusTiming, node_ids: Iterable[int],
-                                  host_time_s: float) -> dict[int, float]:
-    """The decisions doc's formula, per node: all TPDOs (id order) + host time + the RPDOs up to
-    and including that node's (id order). Every node sends one TPDO and gets one RPDO."""
+                                  host_time_s: float, *, tpdo_bytes: int,
+                                  rpdo_bytes: int) -> dict[int, float]:
+    """The decisions doc's formula, per node: all TPDOs + host time + the RPDOs up to and
+    including that node's (id order). Every node sends one TPDO of ``tpdo_bytes`` and gets one
+    RPDO of ``rpdo_bytes`` (the bridge: 8 and 4)."""
     ids = sorted(node_ids)
-    t_tpdo = len(ids) * timing.frame_time_s(TPDO_BYTES)
-    t_rpdo = timing.frame_time_s(RPDO_BYTES)
+    t_tpdo = len(ids) * timing.frame_time_s(tpdo_bytes)
+    t_rpdo = timing.frame_time_s(rpdo_bytes)
     return {n: t_tpdo + host_time_s + (i + 1) * t_rpdo for i, n in enumerate(ids)}
 
 
@@ -211,38 +214,39 @@ class BusTimeline:
 
 
 class CycleModel:
-    """One control cycle on the virtual bus: SYNC sample, TPDOs in id order, RPDOs.
+    """One control cycle on the virtual bus: SYNC sample, TPDOs, RPDOs.
 
-    ``begin(t_sample_s, tpdo_ids)`` opens the cycle. ``add_rpdo(node_id, host_time_s)`` offers
-    an RPDO ready at (end of the TPDOs + host time) and returns the modelled end of every RPDO of
-    the cycle, ``{key: t_end_s}``: the moment its command acts. Later offers can move earlier
-    RPDOs that had not yet started (arbitration), so callers re-read all keys.
+    ``begin(t_sample_s, tpdo_bytes)`` opens the cycle. ``add_rpdo(node_id, host_time_s,
+    n_bytes)`` offers an RPDO ready at (end of the TPDOs + host time) and returns the modelled
+    end of every RPDO of the cycle, ``{key: t_end_s}``: the moment its command acts. Later offers
+    can move earlier RPDOs that had not yet started (arbitration), so callers re-read all keys.
     """
 
-    __slots__ = ("timing", "t_sample_s", "tpdo_ids", "tpdo_end_s", "_tl", "_rpdo_node")
+    __slots__ = ("timing", "t_sample_s", "tpdo_end_s", "_tl", "_rpdo_node")
 
     def __init__(self, timing: BusTiming):
         self.timing = timing
         self.t_sample_s = 0.0
-        self.tpdo_ids: tuple[int, ...] = ()
         self.tpdo_end_s = 0.0
         self._tl = BusTimeline(timing)
         self._rpdo_node: dict[int, int] = {}
 
-    def begin(self, t_sample_s: float, tpdo_ids: Sequence[int]) -> None:
+    def begin(self, t_sample_s: float, tpdo_bytes: Sequence[int]) -> None:
+        """``tpdo_bytes``: the data bytes of each TPDO the SYNC brought. They are all ready at
+        the sample and go back to back, so their order does not move the end of the last."""
         self.t_sample_s = t_sample_s
-        self.tpdo_ids = tuple(sorted(tpdo_ids))
-        self.tpdo_end_s = t_sample_s + len(self.tpdo_ids) * self.timing.frame_time_s(TPDO_BYTES)
+        self.tpdo_end_s = t_sample_s + sum(self.timing.frame_time_s(n) for n in tpdo_bytes)
         self._tl = BusTimeline(self.timing, start_s=self.tpdo_end_s)
         self._rpdo_node = {}
 
-    def add_rpdo(self, node_id: int, host_time_s: float, *, now_s: float | None = None
-                 ) -> dict[int, float]:
-        """Offer node ``node_id``'s RPDO; ``now_s``: frames started by then are history."""
+    def add_rpdo(self, node_id: int, host_time_s: float, n_bytes: int, *,
+                 now_s: float | None = None) -> dict[int, float]:
+        """Offer node ``node_id``'s RPDO of ``n_bytes``; ``now_s``: frames started by then are
+        history."""
         if now_s is not None:
             self._tl.freeze(now_s)
         key = self._tl.offer(self.tpdo_end_s + max(0.0, host_time_s), 0x200 + node_id,
-                             RPDO_BYTES)
+                             n_bytes)
         self._rpdo_node[key] = node_id
         return {k: end for k, (_, end) in self._tl.schedule().items()}
 

@@ -429,6 +429,12 @@ class DriveNode:
         return sw
 
     @property
+    def rpdo_dlc(self) -> int:
+        """The data bytes of the RPDO1 this node takes: its mapping's as compiled at NMT start
+        (the bridge's 4); an RPDO of another length is malformed."""
+        return self._rpdo_dlc
+
+    @property
     def clock_us(self) -> int:
         """The drive's free-running us clock since its last reset, mod 65536."""
         return (self.io.now_us() - self.boot_us) & 0xFFFF

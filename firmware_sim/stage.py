@@ -14,7 +14,8 @@ Real-time clock (``clock.mode: realtime``)
     only ever goes up to the present, so nothing received later could have acted
     earlier: the result is the same as stepping lazily at the SYNC. An RPDO does not act
     when it arrives over TCP but at its modelled action time: sample time + TPDO bus
-    time (id order) + host time + RPDO bus time up to this node, with the host time
+    time + host time + RPDO bus time up to this node (each frame timed by its own
+    length, which its node's PDO mapping gives), with the host time
     *measured* (wall time from the flush of the cycle's last TPDO to the RPDO's
     arrival). So a late RPDO acts late, a lost one never, and the watchdog trips on the
     wall clock when RPDOs stop.
@@ -30,7 +31,7 @@ Lockstep clock (``clock.mode: lockstep``)
     and the same frames back, in the same order, on every run: SYNC, the TPDOs in id
     order, then any heartbeats in id order. Look-ahead: once a SYNC's TPDOs are out,
     nothing the host sends in reply can act before the earliest modelled RPDO end (TPDO
-    bus time + host time + one RPDO). The plant is stepped up to the last sub-step grid
+    bus time + host time + the shortest RPDO a node takes). The plant is stepped up to the last sub-step grid
     point before that while the host computes, instead of after the next SYNC arrives:
     the same steps, off the critical path of the cycle. A frame that acts at once (NMT,
     a fault) therefore acts at that horizon at the earliest - where a host's reaction to
@@ -48,7 +49,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from .bustime import RPDO_BYTES, TPDO_BYTES, BusTiming, CycleModel
+from .bustime import BusTiming, CycleModel
 from .config import SimConfig
 from .drive import CanFrame, DriveNode, DriveParams
 from .hub import Attachment, Frame, Hub
@@ -109,14 +110,15 @@ class _Action:
 class _Cycle:
     """One SYNC's worth of the latency model."""
 
-    __slots__ = ("t_sample_us", "sync_seq", "tpdo_ids", "tpdos", "model", "begun",
+    __slots__ = ("t_sample_us", "sync_seq", "tpdo_bytes", "tpdos", "model", "begun",
                  "actions", "t_ref_wall", "has_tpdo", "timing", "offers")
 
     def __init__(self, timing: BusTiming, t_sample_us: int, sync_seq: int,
                  t_ref_wall: float):
         self.t_sample_us = t_sample_us
         self.sync_seq = sync_seq
-        self.tpdo_ids: list[int] = []
+        #: the data bytes of each TPDO the SYNC brought (its node's mapping): the model's
+        self.tpdo_bytes: list[int] = []
         self.tpdos: list[Frame] = []
         self.model: CycleModel | None = None
         self.timing = timing
@@ -125,7 +127,7 @@ class _Cycle:
         self.t_ref_wall = t_ref_wall
         self.has_tpdo = False
         #: Lockstep: the RPDOs so far, (node, host_s, now - sample).
-        self.offers: list[tuple[int, float, int]] = []
+        self.offers: list[tuple[int, float, int, int]] = []
 
 
 def _not_attached(can_id: int, data: bytes) -> Frame:
@@ -197,8 +199,6 @@ class SimulatedStage:
         self._ticked_seq = -1
         self._lookahead_seq = -1
         self._ends_memo: dict[tuple, dict[int, int]] = {}
-        self._t_rpdo_us = self.timing.frame_time_s(RPDO_BYTES) * 1e6
-        self._t_tpdo_us = self.timing.frame_time_s(TPDO_BYTES) * 1e6
         self._sample_seq = -1
         self._samples: tuple[int, int] = (0, 0)
         self._tick: Timer | None = None
@@ -397,9 +397,8 @@ class SimulatedStage:
         if c is None or c.sync_seq == self._lookahead_seq or not self.started:
             return
         self._lookahead_seq = c.sync_seq
-        n = len(c.tpdos)
-        host_us = self.host_time_s * 1e6 if n else 0.0
-        horizon = c.t_sample_us + n * self._t_tpdo_us + host_us + self._t_rpdo_us
+        host_us = self.host_time_s * 1e6 if c.tpdos else 0.0
+        horizon = c.t_sample_us + self._earliest_action_us(c, host_us)
         h = self._h_us
         target = int(horizon) - int(horizon) % h if h else int(horizon)
         # floor, and one us of margin for the model's float rounding of the end time
@@ -412,6 +411,15 @@ class SimulatedStage:
         if self._lockstep_spin:
             now = _perf()
             self.reactor.spin_window(now, now + _LOCKSTEP_SPIN_S)
+
+    def _earliest_action_us(self, c: _Cycle, host_us: float) -> float:
+        """From the sample, the earliest an RPDO of this cycle can act: the TPDOs the SYNC
+        brought, the host time, then the shortest RPDO a node takes (its mapping's length:
+        an RPDO of another length is dropped and never acts)."""
+        ft = self.timing.frame_time_s
+        tpdos_s = sum(ft(n) for n in c.tpdo_bytes)
+        rpdo_s = min(ft(node.rpdo_dlc) for node in self.nodes)
+        return (tpdos_s + rpdo_s) * 1e6 + host_us
 
     # ------------------------------------------------------------------ plant stepping
     def advance_to(self, target_us: int) -> None:
@@ -608,7 +616,7 @@ class SimulatedStage:
     def _tpdo_sent(self, axis: int, sync: CanFrame, tpdo: Frame) -> None:
         c = self._cycle
         if c is not None and c.sync_seq == sync.seq and not c.begun:
-            c.tpdo_ids.append(self.nodes[axis].node_id)
+            c.tpdo_bytes.append(len(tpdo.data))
             c.tpdos.append(tpdo)
             c.has_tpdo = True
 
@@ -637,13 +645,13 @@ class SimulatedStage:
         node_id = self.nodes[axis].node_id
         if self.lockstep:
             host_s = self.host_time_s if c.has_tpdo else 0.0
-            ends = self._lockstep_ends(c, node_id, host_s)
+            ends = self._lockstep_ends(c, node_id, host_s, len(f.data))
         else:
             model = c.model
             assert model is not None  # made by _begin_rpdos
             host_s = max(0.0, f.t - c.t_ref_wall)
             ends = {k: int(round(e * 1e6)) for k, e in
-                    model.add_rpdo(node_id, host_s, now_s=self._t_us * 1e-6).items()}
+                    model.add_rpdo(node_id, host_s, len(f.data), now_s=self._t_us * 1e-6).items()}
         self.host_stats.add(host_s * 1e6)
         key = max(ends)  # the newest offer has the highest key
         a = _Action(0, volts, key, c.t_sample_us)
@@ -661,7 +669,7 @@ class SimulatedStage:
         c.begun = True
         if not self.lockstep:
             c.model = CycleModel(c.timing)
-            c.model.begin(c.t_sample_us * 1e-6, c.tpdo_ids)
+            c.model.begin(c.t_sample_us * 1e-6, c.tpdo_bytes)
         if c.tpdos:
             c.t_ref_wall = max(tp.t_out or tp.t for tp in c.tpdos)
         else:
@@ -688,19 +696,19 @@ class SimulatedStage:
                 if p[i].t_us < p[i - 1].t_us:
                     p[i].t_us = p[i - 1].t_us
 
-    def _lockstep_ends(self, c: _Cycle, node_id: int, host_s: float) -> dict[int, int]:
+    def _lockstep_ends(self, c: _Cycle, node_id: int, host_s: float, n_bytes: int) -> dict[int, int]:
         """The action time (us) of every RPDO of a lockstep cycle after this offer. In
         lockstep the host time is a constant, so a cycle's offers repeat from cycle to
         cycle: the bus model runs once per distinct sequence (on times relative to the
         sample) and is looked up after that."""
-        c.offers.append((node_id, host_s, self._t_us - c.t_sample_us))
-        key = (tuple(c.tpdo_ids), tuple(c.offers))
+        c.offers.append((node_id, host_s, n_bytes, self._t_us - c.t_sample_us))
+        key = (tuple(c.tpdo_bytes), tuple(c.offers))
         rel = self._ends_memo.get(key)
         if rel is None:
             model = CycleModel(c.timing)
-            model.begin(0.0, c.tpdo_ids)
-            for n, hs, now_rel_us in c.offers:
-                ends = model.add_rpdo(n, hs, now_s=now_rel_us * 1e-6)
+            model.begin(0.0, c.tpdo_bytes)
+            for n, hs, nb, now_rel_us in c.offers:
+                ends = model.add_rpdo(n, hs, nb, now_s=now_rel_us * 1e-6)
             rel = {k: int(round(e * 1e6)) for k, e in ends.items()}
             if len(self._ends_memo) >= 256:
                 self._ends_memo.clear()

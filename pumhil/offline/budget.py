@@ -1,10 +1,10 @@
 """Do the configured gains survive the configured bus? Answered before any run.
 
-The bus gives a sample-to-actuation latency per axis (``pumhil.protocol.timing.cycle_budget``:
-bus time of the cycle's frames plus the host time). The sampled loop of the controllers'
-linear part on the host's *nominal* model (the only model the host has) is then checked
-exactly (``loop_spectral_radius``): a spectral radius below 1 is stable. The largest latency
-that keeps it below 1 is the margin.
+The bus gives a sample-to-actuation latency per axis (``pumhil.protocol.timing.stage_cycle_budget``:
+bus time of the cycle's frames, as long as the stage's profile maps them, plus the host time).
+The sampled loop of the controllers' linear part on the host's *nominal* model (the only model
+the host has) is then checked exactly (``loop_spectral_radius``): a spectral radius below 1 is
+stable. The largest latency that keeps it below 1 is the margin.
 
 This is the host's own verdict and it is deliberately conservative: it knows nothing of the
 real stage's gain (the simulated stage has 0.6 of the nominal gain on X, and is stable with
@@ -72,8 +72,7 @@ def verdict(stage: StageConfig, controller: str, *, bitrate_bps: float = 1_000_0
     if fam is None:
         raise ValueError(f"the latency check models the built-in controllers' linear parts only, "
                          f"not {controller!r}")
-    budget = timing.cycle_budget(bitrate_bps, n_axes=2, host_time_s=host_time_s, fd=fd,
-                                 data_bitrate_bps=data_bitrate_bps)
+    budget = timing.stage_cycle_budget(stage, bitrate_bps, host_time_s, fd, data_bitrate_bps)
     out = []
     for i, (name, axis_cfg) in enumerate((("x", stage.axes.x), ("y", stage.axes.y))):
         wc = 2 * math.pi * (stage.controllers.feedback.bandwidth_hz.x if name == "x"
@@ -167,8 +166,8 @@ def main(args) -> int:
     stage = load_stage(args.stage, args.overrides)
     # the stage's host time by default: check and budget then judge the same loop
     host_time_s = stage.loop.host_time_s if args.host_time_us is None else args.host_time_us * 1e-6
-    b = timing.cycle_budget(args.bitrate, n_axes=2, host_time_s=host_time_s, fd=args.fd,
-                            data_bitrate_bps=args.data_bitrate if args.fd else None)
+    b = timing.stage_cycle_budget(stage, args.bitrate, host_time_s, args.fd,
+                                  args.data_bitrate if args.fd else None)
     print(timing.render_markdown([b]))
     label = (f"CAN FD {args.bitrate / 1e6:g}/{args.data_bitrate / 1e6:g} Mbit/s" if args.fd
              else f"classic CAN {args.bitrate / 1e6:g} Mbit/s")

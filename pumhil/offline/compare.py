@@ -34,7 +34,9 @@ from pumhil.controllers.assembly import build_controller, build_velocity_estimat
 from pumhil.motion.metrics import windowed_metrics
 from pumhil.offline.paper import CONTROLLER_NAMES, paper_cell
 from pumhil.protocol.cia402 import STATUSWORD_BASE, State, apply_controlword
-from pumhil.protocol.codec import command_mv
+from pumhil.protocol.pdo_codec import command_units
+from pumhil.protocol.pdo_layout import rpdo_layout
+from pumhil.protocol.profiles import default_command_per_v, rpdo_entries
 from pumhil.protocol.timing import lockstep_latency_s
 from pumhil.rt.phases import Phase
 from pumhil.rt.safety import Supervisor
@@ -69,7 +71,11 @@ class BusLockstep:
     * steps the plant from event to event on its own sub-step grid in integer microseconds
       (partial steps only to reach an event or a grid point), as the simulated drives do;
     * lets each axis' command act at its own latency (``latency_us``: bus time of both TPDOs
-      + host time + the RPDOs up to the axis', see ``pumhil.protocol.timing.lockstep_latency_s``);
+      + host time + the RPDOs up to the axis', each frame as long as the stage's profile maps
+      it, see ``pumhil.protocol.timing.lockstep_latency_s``);
+    * sends each command in the RPDO's set-point units (``command_per_v``, ``command_limit``
+      per axis: the bridge's 1 mV up to 10 V, a CiA 401 module's 0x7FFF = 10 V) and lets the
+      drive turn them back into volts with the same scaling;
     * starts the stage where the simulator's does (the truth's initial position).
 
     With stick-slip friction the loop is chaotic: a 1e-16 difference in one sub-step flips an
@@ -78,13 +84,32 @@ class BusLockstep:
     """
 
     latency_us: tuple[int, int]
+    command_per_v: tuple[float, float] = (1000.0, 1000.0)
+    command_limit: tuple[int, int] = (10000, 10000)
 
     @classmethod
     def for_stage(cls, stage: StageConfig) -> BusLockstep:
-        """The bus of ``pumhil run --sim --lockstep`` with this stage config: its bit rate and
-        host time give each axis' latency (``pumhil compare --bus-model``)."""
+        """The bus of ``pumhil run --sim --lockstep`` with this stage config: its bit rate,
+        host time and profile give each axis' latency, the profile and the scaling its
+        set-points (``pumhil compare --bus-model``)."""
         lat = lockstep_latency_s(stage)
-        return cls((round(lat[0] * 1e6), round(lat[1] * 1e6)))
+        d = stage.drives
+        ks, lims = [], []
+        for axis in ("x", "y"):  # as commissioning builds the RPDO layout (ops.commission.plan)
+            given = getattr(d, axis).command_per_v
+            k = given if given is not None else default_command_per_v(d.profile, d.setpoint)
+            ks.append(k)
+            lims.append(rpdo_layout(0x200, rpdo_entries(d.profile, d.setpoint), k).command_limit)
+        return cls((round(lat[0] * 1e6), round(lat[1] * 1e6)), (ks[0], ks[1]), (lims[0], lims[1]))
+
+    def command_quantizers(self) -> tuple[Callable[[float], float], Callable[[float], float]]:
+        """Per axis, volts -> the volts the drive outputs: the RPDO's set-point over the scaling."""
+        def quantizer(k: float, lim: int) -> Callable[[float], float]:
+            units = command_units(k, lim)
+            return lambda u: units(u) / k
+
+        kx, ky = self.command_per_v
+        return quantizer(kx, self.command_limit[0]), quantizer(ky, self.command_limit[1])
 
 
 class _GridStepper:
@@ -113,8 +138,8 @@ class _GridStepper:
 
 def _bus_step(plant: StagePlant, stepper: _GridStepper, bus: BusLockstep, ux: float, uy: float,
               T_us: int, lo_us: int, hi_us: int) -> None:
-    """One period of a lockstep bus cycle: each axis' 1 mV command acts at its latency."""
-    ux, uy = command_mv(ux) / 1000.0, command_mv(uy) / 1000.0
+    """One period of a lockstep bus cycle: each axis' command (as the drive outputs it, see
+    :meth:`BusLockstep.command_quantizers`) acts at its latency."""
     t0 = stepper.t
     stepper.to(t0 + lo_us)
     u_prev = plant.command_v
@@ -281,6 +306,7 @@ def _simulate_bus(exp: Experiment, controller: str, stage: StageConfig, bus: Bus
     stepper, src = _GridStepper(plant), _BusSamples()
     T_us = step.period_us
     lo_us, hi_us = min(bus.latency_us), max(bus.latency_us)
+    qx, qy = bus.command_quantizers()
     rows: list[tuple] = []
     hard = stage.limits.hard_stroke_mm
     diverged = False
@@ -297,7 +323,7 @@ def _simulate_bus(exp: Experiment, controller: str, stage: StageConfig, bus: Bus
                          step.u_x_v, step.u_y_v, *(tv[nm] for nm in names)))
         if step.send:
             src.receive(step.cw_x, step.cw_y)
-            _bus_step(plant, stepper, bus, step.u_x_v, step.u_y_v, T_us, lo_us, hi_us)
+            _bus_step(plant, stepper, bus, qx(step.u_x_v), qy(step.u_y_v), T_us, lo_us, hi_us)
         else:
             stepper.to(stepper.t + T_us)
         if abs(step.q_x) >= hard - 0.05 or abs(step.q_y) >= hard - 0.05:

@@ -89,13 +89,12 @@ def _bus_latencies_us(stage) -> list[tuple[str, str, str, tuple[float, ...]]]:
     """(short name, label, line style, latency per axis in µs) of classic CAN and CAN FD for this stage's
     bus bit rate and host time (pumhil.protocol.timing, the model of check and budget)."""
     from pumhil.protocol import definitions as d
-    from pumhil.protocol.timing import cycle_budget
+    from pumhil.protocol.timing import stage_cycle_budget
 
     br = float(stage.bus.bitrate or d.BITRATE_BPS)
-    host, period = stage.loop.host_time_s, stage.loop.period_s
     fd_br = d.FD_DATA_BITRATE_BPS
-    classic = cycle_budget(br, 2, host, period_s=period)
-    fd = cycle_budget(br, 2, host, fd=True, data_bitrate_bps=fd_br, period_s=period)
+    classic = stage_cycle_budget(stage)
+    fd = stage_cycle_budget(stage, fd=True, data_bitrate_bps=fd_br)
     return [("classic", f"classic CAN {br / 1e6:g} Mbit/s", "-", tuple(L * 1e6 for L in classic.latency_s)),
             ("CAN FD", f"CAN FD {br / 1e6:g}/{fd_br / 1e6:g} Mbit/s", "--", tuple(L * 1e6 for L in fd.latency_s))]
 

@@ -389,10 +389,10 @@ class Checker:
         data_br = (self.data_bitrate or 5_000_000) if fd else None
         label = (f"CAN FD {self.bitrate / 1e6:g}/{data_br / 1e6:g} Mbit/s" if data_br is not None
                  else f"classic CAN {self.bitrate / 1e6:g} Mbit/s")
-        from pumhil.protocol.timing import cycle_budget
+        from pumhil.protocol.timing import stage_cycle_budget
 
-        b = cycle_budget(self.bitrate, 2, lc.host_time_s, fd=fd, data_bitrate_bps=data_br,
-                         period_s=lc.period_s)
+        # the profile's PDO lengths: a cia402 TPDO is 6 bytes, not the bridge's 8
+        b = stage_cycle_budget(self.stage, self.bitrate, lc.host_time_s, fd, data_br)
         if b.schedule_s > lc.period_s:
             self.add("bus budget", ERROR, f"one cycle needs {b.schedule_s * 1e6:.0f} µs of bus and "
                      f"host time on {label}, more than the {lc.period_s * 1e6:.0f} µs period",

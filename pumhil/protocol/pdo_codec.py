@@ -15,8 +15,8 @@ from collections.abc import Callable
 from .codec import FrameError, decode_tpdo, encode_rpdo
 from .pdo_layout import RpdoLayout, TpdoLayout
 
-__all__ = ["ABSENT", "TpdoDecoder", "RpdoEncoder", "tpdo_decoder", "rpdo_encoder", "is_bridge_tpdo",
-           "is_bridge_rpdo"]
+__all__ = ["ABSENT", "TpdoDecoder", "RpdoEncoder", "tpdo_decoder", "rpdo_encoder", "command_units",
+           "is_bridge_tpdo", "is_bridge_rpdo"]
 
 #: The value a decoder returns for a statusword or sample time its TPDO does not carry.
 ABSENT = -1
@@ -58,19 +58,14 @@ def tpdo_decoder(layout: TpdoLayout) -> TpdoDecoder:
     return decode
 
 
-def rpdo_encoder(layout: RpdoLayout) -> RpdoEncoder:
-    """``(controlword, command_v) -> data``: the command scaled to set-point units, clamped to
-    the layout's limit (in volts first, so an infinite command is the limit, as in
-    :func:`~pumhil.protocol.codec.encode_rpdo`), rounded to the nearest unit (ties to even).
-    A layout without a controlword ignores it (the host keeps the state machine)."""
-    if is_bridge_rpdo(layout):
-        return encode_rpdo
-    pack = struct.Struct(layout.struct_format).pack
-    k, lim = layout.command_per_v, layout.command_limit
+def command_units(command_per_v: float, command_limit: int) -> Callable[[float], int]:
+    """``command_v -> set-point units``: scaled, clamped to ``command_limit`` (in volts first,
+    so an infinite command is the limit, as in :func:`~pumhil.protocol.codec.encode_rpdo`),
+    rounded to the nearest unit (ties to even). The RPDO's value exactly, also for the offline
+    model of a lockstep run (pumhil.offline.compare.BusLockstep)."""
+    k, lim = command_per_v, command_limit
     lim_v = lim / abs(k)
     top, bottom = (lim, -lim) if k > 0 else (-lim, lim)
-    cw_first = layout.slot("controlword") == 0
-    has_cw = layout.slot("controlword") >= 0
 
     def units(u: float) -> int:
         if u >= lim_v:
@@ -78,6 +73,20 @@ def rpdo_encoder(layout: RpdoLayout) -> RpdoEncoder:
         if u <= -lim_v:
             return bottom
         return round(u * k)  # round(nan) raises ValueError, as encode_rpdo
+
+    return units
+
+
+def rpdo_encoder(layout: RpdoLayout) -> RpdoEncoder:
+    """``(controlword, command_v) -> data``: the command in set-point units
+    (:func:`command_units`). A layout without a controlword ignores it (the host keeps the
+    state machine)."""
+    if is_bridge_rpdo(layout):
+        return encode_rpdo
+    pack = struct.Struct(layout.struct_format).pack
+    units = command_units(layout.command_per_v, layout.command_limit)
+    cw_first = layout.slot("controlword") == 0
+    has_cw = layout.slot("controlword") >= 0
 
     if not has_cw:
         return lambda cw, u: pack(units(u))

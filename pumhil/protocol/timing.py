@@ -37,6 +37,8 @@ from typing import TYPE_CHECKING, Any
 
 from . import definitions as d
 from .cobid import cob_id
+from .pdo_layout import rpdo_layout, tpdo_layout
+from .profiles import default_command_per_v, rpdo_entries, tpdo_entries
 
 if TYPE_CHECKING:  # numpy is imported where it is used: the codecs do not need it
     import numpy as np
@@ -46,7 +48,8 @@ if TYPE_CHECKING:  # numpy is imported where it is used: the codecs do not need 
 
 __all__ = [
     "INTERMISSION_BITS", "FD_LENGTHS", "FrameBits", "frame_bits", "frame_time_s",
-    "FrameTiming", "Budget", "cycle_budget", "lockstep_latency_s", "render_markdown", "loop_phase_margin_deg",
+    "FrameTiming", "Budget", "cycle_budget", "profile_pdo_dlcs", "stage_pdo_dlcs", "stage_cycle_budget",
+    "lockstep_latency_s", "render_markdown", "loop_phase_margin_deg",
     "loop_delay_margin_s", "loop_spectral_radius", "main",
 ]
 
@@ -190,8 +193,12 @@ def cycle_budget(bitrate: float = d.BITRATE_BPS, n_axes: int = 2,
                  host_time_s: float = 100e-6, fd: bool = False,
                  data_bitrate_bps: float | None = None, *,
                  period_s: float = d.CYCLE_PERIOD_S,
-                 heartbeat_period_s: float = d.HEARTBEAT_PERIOD_MS / 1000.0) -> Budget:
+                 heartbeat_period_s: float = d.HEARTBEAT_PERIOD_MS / 1000.0,
+                 tpdo_dlc: int = d.TPDO1_FRAME.dlc, rpdo_dlc: int = d.RPDO1_FRAME.dlc) -> Budget:
     """The worst-case budget of one cycle with ``n_axes`` drives (node ids 1..n_axes).
+
+    ``tpdo_dlc``/``rpdo_dlc``: the data bytes of each axis' TPDO1 and RPDO1, the bridge's 8 and 4
+    by default; a standard profile's are its mapping's (:func:`stage_cycle_budget`).
 
     Latency of axis k (the ids give the bus order: X's frames win arbitration over Y's) =
     all TPDOs + host time + RPDOs of axes 0..k. Counting each frame with its intermission is
@@ -205,15 +212,16 @@ def cycle_budget(bitrate: float = d.BITRATE_BPS, n_axes: int = 2,
     if not fd and data_bitrate_bps is not None:
         raise ValueError("data_bitrate_bps applies to CAN FD only")
 
-    def timing(frame: d.FrameDef, node: int | None, label: str) -> FrameTiming:
-        b = frame_bits(frame.dlc, fd, data_bitrate_bps)
-        return FrameTiming(label, cob_id(frame.function, node), frame.dlc, int(b),
+    def timing(frame: d.FrameDef, node: int | None, label: str, dlc: int | None = None) -> FrameTiming:
+        n = frame.dlc if dlc is None else dlc
+        b = frame_bits(n, fd, data_bitrate_bps)
+        return FrameTiming(label, cob_id(frame.function, node), n, int(b),
                            b.nominal_bits, b.data_bits, b.time_s(bitrate, data_bitrate_bps))
 
     axes = tuple(_axis_name(i) for i in range(n_axes))
     sync = timing(d.SYNC_FRAME, None, "SYNC")
-    tpdos = [timing(d.TPDO1_FRAME, i + 1, f"TPDO1_{a.upper()}") for i, a in enumerate(axes)]
-    rpdos = [timing(d.RPDO1_FRAME, i + 1, f"RPDO1_{a.upper()}") for i, a in enumerate(axes)]
+    tpdos = [timing(d.TPDO1_FRAME, i + 1, f"TPDO1_{a.upper()}", tpdo_dlc) for i, a in enumerate(axes)]
+    rpdos = [timing(d.RPDO1_FRAME, i + 1, f"RPDO1_{a.upper()}", rpdo_dlc) for i, a in enumerate(axes)]
     frames = (sync, *tpdos, *rpdos)
     cycle_time = sum(f.time_s for f in frames)
     hb = timing(d.HEARTBEAT_FRAME, 1, "HEARTBEAT")
@@ -234,16 +242,46 @@ def cycle_budget(bitrate: float = d.BITRATE_BPS, n_axes: int = 2,
     )
 
 
+def profile_pdo_dlcs(profile: str, setpoint: str = "torque") -> tuple[int, int]:
+    """Data bytes of (TPDO1, RPDO1) with the mappings commissioning gives ``profile``
+    (pumhil.protocol.profiles): the bridge 8 and 4, cia402 6 and 4 (torque) or 6 (velocity),
+    cia401+cia406 4 and 2 (the encoder's TPDO, the output module's RPDO, whether on one node or
+    two). A standard device's EDS only has to hold these objects: the mapping is pumhil's."""
+    k = default_command_per_v(profile, setpoint)  # the scaling does not change the length
+    tpdo = tpdo_layout(0x180, tpdo_entries(profile), f"{profile} TPDO1")
+    rpdo = rpdo_layout(0x200, rpdo_entries(profile, setpoint), k, f"{profile} RPDO1")
+    return tpdo.dlc, rpdo.dlc
+
+
+def stage_pdo_dlcs(stage: Any) -> tuple[int, int]:
+    """:func:`profile_pdo_dlcs` of a ``pumhil.config.StageConfig``'s ``drives.profile`` and
+    ``drives.setpoint`` (not imported: the protocol imports no other layer)."""
+    return profile_pdo_dlcs(stage.drives.profile, stage.drives.setpoint)
+
+
+def stage_cycle_budget(stage: Any, bitrate: float | None = None, host_time_s: float | None = None,
+                       fd: bool = False, data_bitrate_bps: float | None = None) -> Budget:
+    """:func:`cycle_budget` of the stage config's bus: its frame lengths (the profile's PDO
+    mappings), bit rate (``bus.bitrate``, default 1 Mbit/s), host time and period unless given."""
+    tpdo_dlc, rpdo_dlc = stage_pdo_dlcs(stage)
+    rate = float(bitrate or stage.bus.bitrate or d.BITRATE_BPS)
+    host = float(stage.loop.host_time_s if host_time_s is None else host_time_s)
+    return cycle_budget(rate, 2, host, fd, data_bitrate_bps, period_s=float(stage.loop.period_s),
+                        tpdo_dlc=tpdo_dlc, rpdo_dlc=rpdo_dlc)
+
+
 def lockstep_latency_s(stage: Any) -> tuple[float, float]:
     """Sample-to-actuation latency per axis (x, y) of a lockstep run over the bus: the bus
     time of the cycle's frames (both TPDOs, then the RPDOs up to the axis') plus the configured
-    host time. ``stage`` is a ``pumhil.config.StageConfig`` (its ``bus.bitrate``, default
-    1 Mbit/s, ``loop.host_time_s`` and ``loop.period_s``; not imported: the protocol imports no
-    other layer). The one model of ``pumhil run --sim --lockstep`` (re-exported by
-    ``pumhil.ops.run``) and of ``pumhil compare --bus-model`` (``offline.compare.BusLockstep``)."""
-    bitrate = float(stage.bus.bitrate or d.BITRATE_BPS)
-    b = cycle_budget(bitrate, 2, float(stage.loop.host_time_s), period_s=float(stage.loop.period_s))
-    return b.latency_s[0], b.latency_s[1]
+    host time, each frame as long as the profile's mapping makes it (:func:`stage_cycle_budget`;
+    with two nodes per axis still one TPDO per axis, the encoder's). The RPDOs go in the order
+    of their COB-IDs, the command nodes' (``axes.<axis>.node_id``): x first unless y's id is
+    lower. The one model of ``pumhil run --sim --lockstep`` (re-exported by ``pumhil.ops.run``)
+    and of ``pumhil compare --bus-model`` (``offline.compare.BusLockstep``)."""
+    first, second = stage_cycle_budget(stage).latency_s[:2]
+    if stage.axes.y.node_id < stage.axes.x.node_id:
+        return second, first
+    return first, second
 
 
 # ------------------------------------------------------------------------------------------

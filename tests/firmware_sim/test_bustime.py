@@ -54,11 +54,26 @@ def test_fd_lengths_and_model():
 
 
 def test_latency_formula_two_nodes():
-    lat = sample_to_actuation_latency_s(BusTiming(), (2, 1), 200e-6)
+    lat = sample_to_actuation_latency_s(BusTiming(), (2, 1), 200e-6, tpdo_bytes=8, rpdo_bytes=4)
     assert lat[1] == pytest.approx(270e-6 + 200e-6 + 95e-6)
     assert lat[2] == pytest.approx(270e-6 + 200e-6 + 190e-6)
-    lat5 = sample_to_actuation_latency_s(BusTiming(500_000), (1, 2), 0.0)
+    lat5 = sample_to_actuation_latency_s(BusTiming(500_000), (1, 2), 0.0, tpdo_bytes=8, rpdo_bytes=4)
     assert lat5[2] == pytest.approx(2 * (270e-6 + 190e-6))
+
+
+@pytest.mark.parametrize("tpdo, rpdo, bits", [
+    (8, 4, (135, 95)),   # the bridge: 47 + 64 + floor(97/4) = 135, 47 + 32 + floor(65/4) = 95
+    (6, 4, (115, 95)),   # CiA 402 torque: 47 + 48 + floor(81/4) = 115
+    (6, 6, (115, 115)),  # CiA 402 velocity (32-bit set-point)
+    (4, 2, (95, 75)),    # CiA 406 position / CiA 401 output: 47 + 16 + floor(49/4) = 75
+])
+def test_latency_formula_per_pdo_length(tpdo, rpdo, bits):
+    """A 6-byte TPDO is 20 bits (16 data, 4 worst-case stuff) shorter than an 8-byte one: 20 us
+    at 1 Mbit/s, so the formula must use each profile's own lengths."""
+    assert (classic_frame_bits(tpdo), classic_frame_bits(rpdo)) == bits
+    lat = sample_to_actuation_latency_s(BusTiming(), (1, 2), 200e-6, tpdo_bytes=tpdo, rpdo_bytes=rpdo)
+    t, r = bits[0] * 1e-6, bits[1] * 1e-6
+    assert lat == pytest.approx({1: 2 * t + 200e-6 + r, 2: 2 * t + 200e-6 + 2 * r}, abs=1e-12)
 
 
 def test_timeline_arbitration_lowest_id_first_no_preemption():
@@ -93,22 +108,37 @@ def test_timeline_frozen_frames_keep_their_slot():
 
 def test_cycle_model_matches_formula_and_measured_host_times():
     m = CycleModel(BusTiming())
-    m.begin(1.0, [2, 1])
+    m.begin(1.0, [8, 8])
     assert m.tpdo_end_s == pytest.approx(1.0 + 270e-6)
-    ends = m.add_rpdo(2, 200e-6)
-    ends = m.add_rpdo(1, 200e-6)          # same ready time, arrived later: still first
+    ends = m.add_rpdo(2, 200e-6, 4)
+    ends = m.add_rpdo(1, 200e-6, 4)       # same ready time, arrived later: still first
     assert sorted(ends.values()) == pytest.approx([1.0 + 565e-6, 1.0 + 660e-6])
     assert m.node_of(max(ends, key=ends.get)) == 2
     # measured host times 30 us apart: y ready later but the bus serialises them anyway
-    m.begin(2.0, [1, 2])
-    m.add_rpdo(1, 100e-6)
-    e = m.add_rpdo(2, 130e-6)
+    m.begin(2.0, [8, 8])
+    m.add_rpdo(1, 100e-6, 4)
+    e = m.add_rpdo(2, 130e-6, 4)
     assert sorted(e.values()) == pytest.approx([2.0 + 465e-6, 2.0 + 560e-6])
     # a late host: ready after the other RPDO finished
-    m.begin(3.0, [1, 2])
-    m.add_rpdo(1, 0.0)
-    e = m.add_rpdo(2, 500e-6)
+    m.begin(3.0, [8, 8])
+    m.add_rpdo(1, 0.0, 4)
+    e = m.add_rpdo(2, 500e-6, 4)
     assert sorted(e.values()) == pytest.approx([3.0 + 365e-6, 3.0 + 865e-6])
+
+
+def test_cycle_model_times_each_frame_by_its_own_length():
+    """Two nodes per axis (CiA 406 encoders, CiA 401 outputs): four-byte TPDOs of 95 bits,
+    two-byte RPDOs of 75; and TPDOs of different lengths add up as they are."""
+    m = CycleModel(BusTiming())
+    m.begin(0.0, [4, 4])
+    assert m.tpdo_end_s == pytest.approx(190e-6)
+    m.add_rpdo(2, 200e-6, 2)
+    e = m.add_rpdo(1, 200e-6, 2)
+    assert {m.node_of(k): t for k, t in e.items()} == pytest.approx({1: 465e-6, 2: 540e-6})
+    m.begin(0.0, [8, 6, 4])               # 135 + 115 + 95 bits
+    assert m.tpdo_end_s == pytest.approx(345e-6)
+    e = m.add_rpdo(1, 0.0, 6)             # 115 bits
+    assert list(e.values()) == pytest.approx([460e-6])
 
 
 def test_bus_load_window_and_mean():

@@ -9,6 +9,7 @@ masks, EMCY codes) and from the choices documented in firmware_sim/drive.py.
 from __future__ import annotations
 
 import io
+import struct
 import time
 
 import pytest
@@ -486,10 +487,47 @@ def test_stage_lockstep_latency_is_the_formula():
     for k in range(5):
         cycle(tester, got, (1000, -1000), k + 1)
     cycle(tester, got, None, 6)
-    lat = sample_to_actuation_latency_s(BusTiming(), (1, 2), 0.0002)
+    lat = sample_to_actuation_latency_s(BusTiming(), (1, 2), 0.0002, tpdo_bytes=8, rpdo_bytes=4)
     assert lat == pytest.approx({1: 565e-6, 2: 660e-6})
     assert st.lat_stats[0].last == 565
     assert st.lat_stats[1].last == 660
+
+
+def _rpdo_402(cw: int, units: int) -> bytes:
+    return struct.pack("<Hh", cw, units)          # 0x6040 + 0x6071: 4 bytes
+
+
+def _rpdo_401(cw: int, units: int) -> bytes:
+    return struct.pack("<h", units)               # 0x6411:01 only: 2 bytes, no controlword
+
+
+@pytest.mark.parametrize("drives, tpdo_ids, tpdo_bytes, rpdo, lat_us", [
+    # CiA 402 (its EDS's mapping: 0x6064 + 0x6041, 6 bytes, 115 bits; 0x6040 + 0x6071, 4, 95):
+    # 2 x 115 + 200 + 95 = 525 us, y one RPDO later: 620
+    ({"profile": "cia402"}, {0x181, 0x182}, 6, _rpdo_402, (525, 620)),
+    # two nodes per axis: the encoders' 4-byte TPDOs (95 bits) from 3 and 4, the output modules'
+    # 2-byte RPDOs (75 bits) to 1 and 2: 2 x 95 + 200 + 75 = 465 us, 540
+    ({"profile": "cia401+cia406", "encoder_node_ids": {"x": 3, "y": 4}}, {0x183, 0x184}, 4,
+     _rpdo_401, (465, 540)),
+])
+def test_stage_lockstep_latency_uses_each_nodes_pdo_lengths(drives, tpdo_ids, tpdo_bytes, rpdo, lat_us):
+    """The model times the frames as the nodes' mappings make them, not as the bridge's."""
+    st, tester, got, r = make_stage(host_time_s=0.0002, **drives)
+    tester.send(0x000, bytes([0x01, 0]))
+    for k in range(6):
+        n0 = len(got)
+        tester.send(0x080, bytes([k + 1]))
+        tpdos = [f for f in got[n0:] if 0x181 <= f.can_id <= 0x1FF]
+        assert {f.can_id for f in tpdos} == tpdo_ids and [len(f.data) for f in tpdos] == [tpdo_bytes] * 2
+        for node in (1, 2):
+            tester.send(0x200 + node, rpdo((0x06, 0x07, 0x0F)[min(k, 2)], 300 * (k + 1)))
+    tester.send(0x080, b"\x07")
+    assert (st.lat_stats[0].last, st.lat_stats[1].last) == lat_us
+    lat = sample_to_actuation_latency_s(BusTiming(), (1, 2), 0.0002, tpdo_bytes=tpdo_bytes,
+                                        rpdo_bytes=len(rpdo(0x0F, 0)))
+    assert lat == pytest.approx({1: lat_us[0] * 1e-6, 2: lat_us[1] * 1e-6})
+    assert st.n_late_actions == 0
+    st.stop()
 
 
 def test_stage_lockstep_arbitration_independent_of_arrival_order():

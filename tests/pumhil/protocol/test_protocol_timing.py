@@ -76,6 +76,55 @@ def test_classic_cycle_budget():
     assert b2.schedule_s < 1e-3
 
 
+@pytest.mark.parametrize("profile, setpoint, dlcs, bits", [
+    # the mappings commissioning writes (pumhil.protocol.profiles); bits 47 + 8n + floor((33 + 8n) / 4)
+    ("pumhil-bridge", "torque", (8, 4), (135, 95)),   # <iHH>, <Hh>
+    ("cia402", "torque", (6, 4), (115, 95)),          # 0x6064 + 0x6041; 0x6040 + 0x6071
+    ("cia402", "velocity", (6, 6), (115, 115)),       # 0x6040 + 0x60FF (32 bit)
+    ("cia401+cia406", "torque", (4, 2), (95, 75)),    # 0x6004; 0x6411:01
+])
+def test_pdo_lengths_per_profile_by_hand(profile, setpoint, dlcs, bits):
+    assert timing.profile_pdo_dlcs(profile, setpoint) == dlcs
+    assert (frame_bits(dlcs[0]), frame_bits(dlcs[1])) == bits
+    b = cycle_budget(1_000_000, 2, 0.0, tpdo_dlc=dlcs[0], rpdo_dlc=dlcs[1])
+    assert [(f.dlc, f.bits) for f in b.frames[1:]] == [(dlcs[0], bits[0])] * 2 + [(dlcs[1], bits[1])] * 2
+    assert b.cycle_bits == 65 + 2 * bits[0] + 2 * bits[1]
+
+
+def test_a_six_byte_tpdo_is_20_us_shorter_than_an_eight_byte_one():
+    # 16 data bits and 4 worst-case stuff bits (floor(97/4) = 24 against floor(81/4) = 20)
+    assert frame_bits(8) - frame_bits(6) == 16 + 4
+    assert timing.frame_time_s(8) - timing.frame_time_s(6) == pytest.approx(20e-6)
+
+
+@pytest.mark.parametrize("sets, lat_us", [
+    ([], (565, 660)),                                 # 2 x 135 + 200 + 95, + 95
+    (["drives.profile=cia402"], (525, 620)),          # 2 x 115 + 200 + 95, + 95
+    (["drives.profile=cia402", "drives.setpoint=velocity"], (545, 660)),  # 2 x 115 + 200 + 115, + 115
+    (["drives.profile=cia401+cia406"], (465, 540)),   # 2 x 95 + 200 + 75, + 75
+    # two nodes per axis: still one TPDO per axis (the encoder's), the RPDOs to the outputs
+    (["drives.profile=cia401+cia406", "drives.x.encoder_node_id=3", "drives.y.encoder_node_id=4"], (465, 540)),
+    (["axes.x.node_id=2", "axes.y.node_id=1"], (660, 565)),  # Y's RPDO wins arbitration
+])
+def test_lockstep_latency_from_the_stages_profile(sets, lat_us):
+    from pumhil.config import load_stage
+
+    stage = load_stage(None, sets)
+    assert stage.loop.host_time_s == 200e-6 and (stage.bus.bitrate or 1_000_000) == 1_000_000
+    assert timing.lockstep_latency_s(stage) == pytest.approx((lat_us[0] * 1e-6, lat_us[1] * 1e-6), abs=1e-12)
+
+
+def test_stage_cycle_budget_takes_the_given_bus():
+    from pumhil.config import load_stage
+
+    stage = load_stage(None, ["drives.profile=cia402"])
+    b = timing.stage_cycle_budget(stage, 500_000, 100e-6)
+    assert b.latency_s == pytest.approx((2 * 230e-6 + 100e-6 + 190e-6, 2 * 230e-6 + 100e-6 + 380e-6))
+    fd = timing.stage_cycle_budget(stage, fd=True, data_bitrate_bps=5_000_000)
+    assert [f.dlc for f in fd.frames] == [1, 6, 6, 4, 4]
+    assert fd.latency_s[0] < b.latency_s[0] / 2
+
+
 def test_fd_cycle_budget():
     b = cycle_budget(1_000_000, 2, 100e-6, fd=True, data_bitrate_bps=5_000_000)
     t_sync, t_tpdo, t_rpdo = 34e-6 + 43 / 5e6, 34e-6 + 113 / 5e6, 34e-6 + 73 / 5e6

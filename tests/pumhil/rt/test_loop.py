@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import struct
 import time
@@ -21,10 +22,10 @@ from pumhil.rt.loop import min_jerk
 # ------------------------------------------------------------------------------------------
 
 
-def lockstep_run(tmp_path, experiment: str, controller: str) -> dict:
+def lockstep_run(tmp_path, experiment: str, controller: str, sets: tuple[str, ...] = ()) -> dict:
     out = tmp_path / f"{experiment}-{controller}"
     p = pumhil("run", experiment, "--controller", controller, "--sim", "--lockstep",
-               "--no-dashboard", "--out", str(out))
+               "--no-dashboard", "--out", str(out), *(a for s in sets for a in ("--set", s)))
     _, err = p.communicate(timeout=60)
     assert p.returncode == 0, err
     return json.loads((out / "metrics.json").read_text())
@@ -35,16 +36,31 @@ def bus_model(stage) -> BusLockstep:
     return BusLockstep(latency_us=(round(lat[0] * 1e6), round(lat[1] * 1e6)))
 
 
+_TWO_NODES = ("drives.profile=cia401+cia406", "drives.x.encoder_node_id=3", "drives.y.encoder_node_id=4")
+
+
 @pytest.mark.timeout(120)
 @pytest.mark.usefixtures("no_leftover_processes")
-@pytest.mark.parametrize("experiment", ["circle-10hz", "triangle-2hz"])  # triangle: a lead-in
-def test_lockstep_bus_run_gives_the_metrics_of_compare(tmp_path, experiment):
-    stage = load_stage()
+@pytest.mark.parametrize("experiment, sets, lat_us", [
+    ("circle-10hz", (), (565, 660)),        # the bridge: 2 x 135 + 200 + 95 (+ 95) us
+    ("triangle-2hz", (), (565, 660)),       # triangle: a lead-in
+    # cia402: 6-byte TPDOs (115 bits), 4-byte RPDOs: 2 x 115 + 200 + 95 (+ 95)
+    ("circle-10hz", ("drives.profile=cia402",), (525, 620)),
+    # CiA 406 encoders on nodes 3 and 4 (4-byte TPDOs, 95 bits), CiA 401 outputs on 1 and 2
+    # (2-byte RPDOs, 75 bits, 0x7FFF = 10 V): 2 x 95 + 200 + 75 (+ 75)
+    ("triangle-2hz", _TWO_NODES, (465, 540)),
+])
+def test_lockstep_bus_run_gives_the_metrics_of_compare(tmp_path, experiment, sets, lat_us):
+    stage = load_stage(None, list(sets))
     exp = load_experiment(experiment, stage.limits)
     lat_x, lat_y = lockstep_latency_s(stage)
-    assert 500e-6 < lat_x < lat_y < 700e-6  # 2 TPDOs + 200 us host + 1 or 2 RPDOs at 1 Mbit/s
-    bus = lockstep_run(tmp_path, experiment, "asmc")
-    ref = simulate(exp, "asmc", stage, bus=bus_model(stage)).metrics
+    assert (round(lat_x * 1e6), round(lat_y * 1e6)) == lat_us  # the profile's frames at 1 Mbit/s
+    bus = lockstep_run(tmp_path, experiment, "asmc", sets)
+    model = BusLockstep.for_stage(stage)
+    assert model.latency_us == lat_us
+    if not sets:
+        assert model == bus_model(stage)  # the bridge: 1 mV steps, its own latency
+    ref = simulate(exp, "asmc", stage, bus=model).metrics
     for ax in ("x", "y"):
         for k in ("rms_um", "max_um"):
             assert bus[ax][k] == pytest.approx(ref[ax][k], rel=0.05), (ax, k)
@@ -53,8 +69,13 @@ def test_lockstep_bus_run_gives_the_metrics_of_compare(tmp_path, experiment):
     # cycle for cycle (start-up samples and lead-in included). If this fails but the 5 % holds,
     # the simulator's stepping changed (compare.BusLockstep mirrors it).
     assert bus["x"]["rms_um"] == pytest.approx(ref["x"]["rms_um"], rel=1e-9)
+    assert bus["y"]["max_um"] == pytest.approx(ref["y"]["max_um"], rel=1e-9)
     assert bus["ae_um"] == pytest.approx(ref["ae_um"], rel=1e-9)
     assert bus["evaluation"]["n_samples"] == ref["n_samples"]
+    if sets:
+        # not the bridge's bus: with the bridge's frame lengths the model gives another run
+        other = simulate(exp, "asmc", stage, bus=dataclasses.replace(model, latency_us=(565, 660))).metrics
+        assert other["x"]["rms_um"] != pytest.approx(bus["x"]["rms_um"], rel=1e-3)
     # the stepping's speed: the cycles' simulated time over their wall time, which excludes
     # connecting and the heartbeat wait and so is shorter than the loop process's life
     t = bus["timing"]
