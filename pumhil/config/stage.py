@@ -382,7 +382,8 @@ class SafetyConfig:
                                   doc="bus load above bus_load_limit for this long: safety stop, s")
     parent_timeout_s: float = spec(0.25, min=0.01, max=10.0,
                                    doc="the loop stops the drives when pumhil run's heartbeat is older than this, s (a"
-                                       " stopped or hung parent; a dead one is seen within a period)")
+                                       " stopped or hung parent; a dead one is seen within a period; before the bus is"
+                                       " opened, nothing driven yet, it may be silent 5 s)")
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -96,7 +96,8 @@ class StopWatch:
         self.timeout_ns = int(timeout_s * 1e9)
         self._n = 0
 
-    def cause(self, now_ns: int) -> tuple[int, str] | None:
+    def cause(self, now_ns: int, silence_ns: int | None = None) -> tuple[int, str] | None:
+        """``silence_ns``: how long the parent may be silent (default: the timeout)."""
         if self.stop_flag[0]:
             return int(Reason.OPERATOR), f"operator stop ({self.stop_flag[0]})"
         link = self.link
@@ -111,7 +112,7 @@ class StopWatch:
             if not link.parent_alive():
                 return int(Reason.PARENT_LOST), "pumhil run (the parent process) is gone"
         age = link.beat_age_ns(now_ns)
-        if age > self.timeout_ns:
+        if age > (self.timeout_ns if silence_ns is None else silence_ns):
             return int(Reason.PARENT_LOST), (f"pumhil run (the parent process) silent for "
                                              f"{age / 1e6:.0f} ms (safety.parent_timeout_s "
                                              f"{self.timeout_ns / 1e9:g} s): stopped, hung or "
@@ -126,11 +127,20 @@ class StopWatch:
                                 and link.beat_age_ns(now_ns) <= self.timeout_ns)
 
 
+#: Before the go the parent may be silent this long (at least its timeout): nothing is on the
+#: bus yet, and a loaded machine can keep the parent's beat thread from the interpreter lock
+#: while its main thread, niced, starts the writer and the simulator (CI under two CPU hogs:
+#: "parent_lost ... before the bus was opened" after 0.25 s).
+GO_SILENCE_S = 5.0
+
+
 def await_go(watch: StopWatch, poll_s: float = 0.002) -> tuple[int, str] | None:
     """In the loop process, before the bus is opened: wait for the parent's go. Returns the
-    cause if a stop (a signal, the parent's request, a parent gone or silent) came first."""
+    cause if a stop (a signal, the parent's request, a parent gone, or silent for
+    :data:`GO_SILENCE_S`) came first."""
+    silence_ns = max(watch.timeout_ns, int(GO_SILENCE_S * 1e9))
     while True:
-        cause = watch.cause(time.monotonic_ns())
+        cause = watch.cause(time.monotonic_ns(), silence_ns)
         if cause is not None or watch.link is None or watch.link.go_given:
             return cause
         time.sleep(poll_s)

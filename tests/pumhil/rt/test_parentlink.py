@@ -114,3 +114,18 @@ def test_a_stop_after_the_go_is_still_seen_before_the_bus_opens():
 
 def test_without_a_parent_link_nothing_is_awaited():
     assert await_go(StopWatch([None], None, timeout_s=0.25)) is None
+
+
+def test_before_the_go_a_silent_parent_is_given_longer_than_its_timeout(monkeypatch):
+    from pumhil.rt import parentlink
+
+    link = ParentLink.create(None)
+    watch = StopWatch([None], link, timeout_s=0.01)
+    link._w[1] -= 1_000_000_000           # the parent's last beat 1 s ago: 100x its timeout
+    assert watch.cause(time.monotonic_ns())[0] == Reason.PARENT_LOST   # in the cycles: lost
+    link.go()
+    assert await_go(watch) is None                                      # before the go: waited
+    link._w[2] = 0
+    monkeypatch.setattr(parentlink, "GO_SILENCE_S", 0.5)
+    code, text = await_go(watch)                                        # silent past the allowance
+    assert code == Reason.PARENT_LOST and "silent for 1" in text
