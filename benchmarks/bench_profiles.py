@@ -7,7 +7,15 @@ lockstep per profile, and the cost of the host's PDO work per cycle.
 
 Runs: ``pumhil run EXPERIMENT --sim --lockstep`` once per profile (pumhil-bridge, cia402,
 cia401+cia406) on the same simulated plant and seed, and prints eq (33)'s metrics and each
-profile's ratio to the bridge's; exit 1 if a ratio is off by more than --tolerance (5 %).
+profile's ratios to the bridge's: on the profile's own bus timing (the verdict: exit 1 if a
+ratio is off by more than --tolerance, 5 %) and on the bridge's own. A profile's PDOs are
+shorter than the bridge's (docs/hardware.md, "Bus time"), so its commands act 40-100 us sooner
+and on the bridge's bus the comparison measures the bus, not the profile. The bridge on the
+profile's timing is compare's exact model of a bridge lockstep run
+(``compare.simulate(..., bus=BusLockstep(latency_us))``, held equal to the lockstep run by
+tests/pumhil/rt/test_loop.py), with the profile's latencies. A metric over the tolerance is
+set against the bridge's range over --seeds noise seeds (5) on the same timing: a 401 module's
+0.305 mV steps, not the bridge's 1 mV, give a different sample path, as another seed does.
 
 Cost: one cycle's bus work of pumhil.rt.drives.Drives with a bus that discards what is sent
 (SYNC, both TPDOs dispatched, both RPDOs encoded and sent), median ns, for the Drives of
@@ -69,27 +77,73 @@ def metric(doc: dict, axis: str, name: str | None) -> float:
     return float(m[axis] if name is None else m[axis][name])
 
 
-def runs(experiments: list[str], controller: str, tolerance: float) -> bool:
-    ok = True
+def bridge_at(experiment: str, controller: str, profile: str, seed: int | None = None) -> list[float]:
+    """The bridge's metrics on the same plant with ``profile``'s bus timing (compare's model);
+    ``seed``: the plant's noise seed (default the stage's, as the lockstep runs)."""
+    from pumhil.config import load_experiment, load_stage
+    from pumhil.offline.compare import BusLockstep, simulate
+
+    bridge = load_stage()
+    exp = load_experiment(experiment, bridge.limits)
+    lat = BusLockstep.for_stage(load_stage(None, [f"drives.profile={profile}"])).latency_us
+    m = simulate(exp, controller, bridge, bus=BusLockstep(lat), seed=seed).metrics
+    return [metric(m, a, n) for a, n in METRICS]
+
+
+def seed_ranges(experiment: str, controller: str, profile: str, seeds: int) -> list[tuple[float, float]]:
+    """Per metric, the bridge's min and max over noise seeds 0..seeds-1 on ``profile``'s timing:
+    how far a metric moves when nothing but the encoder's noise changes."""
+    rows = [bridge_at(experiment, controller, profile, seed=k) for k in range(seeds)]
+    return [(min(col), max(col)) for col in zip(*rows)]
+
+
+def _ratios(vals: list[float], base: list[float]) -> list[float]:
+    return [v / b if b else float("nan") for v, b in zip(vals, base)]
+
+
+def runs(experiments: list[str], controller: str, tolerance: float, seeds: int) -> bool:
     worst = 0.0
+    over = in_spread = 0
     with tempfile.TemporaryDirectory(prefix="bench-profiles-") as tmp:
         print(f"{'experiment':18} {'profile':15} " + " ".join(f"{a + '.' + (n or ''):>10}" for a, n in METRICS)
-              + "   ratios to the bridge")
+              + "   ratios to the bridge: on this bus timing | on the bridge's own bus")
         for exp in experiments:
             docs = {p: run_one(exp, controller, p, Path(tmp) / f"{exp}-{p.replace('+', '-')}") for p in PROFILES}
-            base = [metric(docs[PROFILES[0]], a, n) for a, n in METRICS]
+            own = [metric(docs[PROFILES[0]], a, n) for a, n in METRICS]
             for p in PROFILES:
                 vals = [metric(docs[p], a, n) for a, n in METRICS]
-                ratios = [v / b if b else float("nan") for v, b in zip(vals, base)]
-                off = max(abs(r - 1.0) for r in ratios)
+                line = f"{exp:18} {p:15} " + " ".join(f"{v:10.3f}" for v in vals)
                 if p != PROFILES[0]:
+                    same = _ratios(vals, bridge_at(exp, controller, p))
+                    off = max(abs(r - 1.0) for r in same)
                     worst = max(worst, off)
-                    ok = ok and off <= tolerance
-                print(f"{exp:18} {p:15} " + " ".join(f"{v:10.3f}" for v in vals)
-                      + ("" if p == PROFILES[0] else "   " + " ".join(f"{r:.3f}" for r in ratios)
-                         + ("" if off <= tolerance else "  OVER")))
-    print(f"largest deviation from the bridge: {100 * worst:.2f} % (tolerance {100 * tolerance:.0f} %)")
-    return ok
+                    line += ("   " + " ".join(f"{r:.3f}" for r in same) + ("  OVER" if off > tolerance else "")
+                             + " | " + " ".join(f"{r:.3f}" for r in _ratios(vals, own)))
+                    if off > tolerance and seeds > 1:
+                        n, k, text = _spread(exp, controller, p, seeds, vals, same, tolerance)
+                        over, in_spread = over + n, in_spread + k
+                        line += "\n" + " " * 34 + text
+                print(line, flush=True)
+    print(f"largest deviation from the bridge on the same bus timing: {100 * worst:.2f} % "
+          f"(tolerance {100 * tolerance:.0f} %)")
+    if over:
+        print(f"of the {over} metrics over the tolerance, {in_spread} are within the bridge's own range "
+              f"over noise seeds 0-{seeds - 1} on the same timing (the metric's printed digits)")
+    return worst <= tolerance
+
+
+def _spread(exp: str, controller: str, profile: str, seeds: int, vals: list[float],
+            same: list[float], tolerance: float) -> tuple[int, int, str]:
+    """The metrics over the tolerance against the bridge's seed range: (over, inside, text)."""
+    ranges = seed_ranges(exp, controller, profile, seeds)
+    parts, n, k = [], 0, 0
+    for (a, name), v, r, (lo, hi) in zip(METRICS, vals, same, ranges):
+        if abs(r - 1.0) <= tolerance:
+            continue
+        inside = round(lo, 3) <= round(v, 3) <= round(hi, 3)
+        n, k = n + 1, k + inside
+        parts.append(f"{a}.{name or ''} {v:.3f} {'in' if inside else 'outside'} [{lo:.3f}, {hi:.3f}]")
+    return n, k, f"bridge over seeds 0-{seeds - 1}: " + "; ".join(parts)
 
 
 # ------------------------------------------------------------------------------ the cost
@@ -179,11 +233,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--before", default="4f5ee51", help="git revision of the Drives to compare with")
     p.add_argument("--calls", type=int, default=2000)
     p.add_argument("--repeats", type=int, default=11)
+    p.add_argument("--seeds", type=int, default=5,
+                   help="a metric over the tolerance: the bridge's range over this many noise seeds")
     a = p.parse_args(argv)
     cost(a.before, a.calls, a.repeats)
     if a.codec_only:
         return 0
-    return 0 if runs(a.experiments.split(","), a.controller, a.tolerance) else 1
+    return 0 if runs(a.experiments.split(","), a.controller, a.tolerance, a.seeds) else 1
 
 
 if __name__ == "__main__":

@@ -137,11 +137,18 @@ def _node(stage: StageConfig, axis: str, node_id: int, role: str, eds: Path, cfg
     writes = [Write(0x1017, 0, int(round(stage.safety.heartbeat_period_s * 1000))),
               Write(0x1006, 0, int(round(lc.period_s * 1e6))),
               Write(0x1007, 0, int(round(lc.sample_timeout_s * 1e6)))]
+    # A node of two per axis has one PDO of its own; the other is switched off, whatever its
+    # EDS enables: an output module's TPDO on every SYNC would delay the RPDOs past the bus
+    # model, an encoder module's RPDO would take the output module's commands.
     if tpdo:
         writes += _pdo_writes(0x1800, 0x1A00, 0x180 + node_id, tpdo, TPDO_ON_SYNC)
+    elif 0x1800 in od:
+        writes.append(Write(0x1800, 1, (0x180 + node_id) | PDO_DISABLED))
     if rpdo:
         writes += _pdo_writes(0x1400, 0x1600, 0x200 + node_id, rpdo, RPDO_ON_RECEIPT)
         writes.append(Write(0x1400, 5, d.rpdo_timeout_ms))
+    elif 0x1400 in od:
+        writes.append(Write(0x1400, 1, (0x200 + node_id) | PDO_DISABLED))
     writes += extra
     for w in writes:
         if w.index not in od:

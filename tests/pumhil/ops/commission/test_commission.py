@@ -5,6 +5,8 @@ a mapping that does not fit - named by node and object, with its exit code."""
 
 from __future__ import annotations
 
+import time
+
 import can
 import pytest
 from procs import SimServer
@@ -94,3 +96,40 @@ def test_wrong_eds_is_bad_input(tmp_path):
     with pytest.raises(CommissionError, match="node 2 .*no such EDS"):
         build_plan(missing)
 
+
+
+def test_two_nodes_per_axis_the_output_modules_own_tpdo_is_switched_off():
+    """The 401+406 I/O module's EDS enables TPDO1 (its encoder); used as an axis' output module
+    beside an encoder node, commissioning disables it, and the node sends nothing on SYNC."""
+    io = "configs/devices/cia401-406-io.eds"
+    overrides = ("drives.x.encoder_node_id=3", "drives.y.encoder_node_id=4",
+                 f"drives.x.eds={io}", f"drives.y.eds={io}")
+    stage = load_stage(overrides=["drives.profile=cia401+cia406", *overrides])
+    plan = build_plan(stage)
+    assert plan is not None
+    out_x = next(n for n in plan.nodes if n.node_id == 1)
+    assert (0x1800, 1, 0x181 | 0x8000_0000) in [(w.index, w.sub, w.value) for w in out_x.writes]
+    enc_x = next(n for n in plan.nodes if n.node_id == 3)
+    # the encoder module: an RPDO only where its EDS has one, and then switched off
+    assert [(w.sub, w.value) for w in enc_x.writes if w.index == 0x1400] == (
+        [(1, 0x203 | 0x8000_0000)] if 0x1400 in enc_x.od else [])
+    sim = SimServer("--profile", "cia401+cia406", "--eds-x", io, "--eds-y", io, "--encoder-node-x", "3",
+                    "--encoder-node-y", "4", realtime=False)
+    bus = _bus(sim)
+    try:
+        commission(plan, bus)
+        for n in (1, 2, 3, 4):
+            bus.send(can.Message(arbitration_id=0, data=[0x01, n], is_extended_id=False))  # NMT start
+        seen: set[int] = set()
+        for c in range(1, 6):
+            bus.send(can.Message(arbitration_id=0x80, data=[c], is_extended_id=False))       # SYNC
+            end = time.monotonic() + 1.0
+            while time.monotonic() < end and not {0x183, 0x184} <= seen:
+                m = bus.recv(0.2)
+                if m is not None:
+                    seen.add(m.arbitration_id)
+        assert {0x183, 0x184} <= seen            # the encoder nodes' TPDOs
+        assert not seen & {0x181, 0x182}         # none from the output modules
+    finally:
+        bus.shutdown()
+        sim.close()
