@@ -1,7 +1,7 @@
 """The loop's two ways onto the simulator's bus, in the same run: python-can's socketcand client
 (TCP, text) and pumhil's unixcan interface (a Unix socket, 16-byte binary records).
 
-    python benchmarks/bench_transport.py [--syncs 3000] [--blocks 3] [--runs 3]
+    python benchmarks/bench_transport.py [--syncs 3000] [--blocks 3] [--runs 3] [--set KEY=VALUE ...]
                                          [--experiment circle-10hz] [--controller asmc]
 
 1. Round trip on one real-time simulator serving both (``--unixcan``): SYNC sent -> both
@@ -249,10 +249,13 @@ def stages(folder: Path) -> dict[str, float]:
             "cycle": float(np.median(np.diff(c["t_sync_ns"]))) / 1e3}
 
 
-def lockstep_run(experiment: str, controller: str, transport: str, out: Path) -> dict:
+def lockstep_run(experiment: str, controller: str, transport: str, out: Path,
+                 sets: tuple[str, ...] = ()) -> dict:
+    extra = [a for kv in sets for a in ("--set", kv)]
     p = subprocess.run([sys.executable, "-m", "pumhil", "run", experiment, "--controller",
                         controller, "--sim", "--lockstep", "--no-dashboard", "--no-report",
-                        "--quiet", "--set", f"loop.sim_transport={transport}", "--out", str(out)],
+                        "--quiet", "--set", f"loop.sim_transport={transport}", *extra,
+                        "--out", str(out)],
                        cwd=ROOT, env=ENV, capture_output=True, text=True)
     if p.returncode != 0:
         raise SystemExit(f"lockstep run ({transport}) failed, exit {p.returncode}: "
@@ -264,12 +267,13 @@ def lockstep_run(experiment: str, controller: str, transport: str, out: Path) ->
             "rms": (m["x"]["rms_um"], m["y"]["rms_um"])}
 
 
-def bench_lockstep(experiment: str, controller: str, runs: int) -> dict[str, list[dict]]:
+def bench_lockstep(experiment: str, controller: str, runs: int,
+                   sets: tuple[str, ...] = ()) -> dict[str, list[dict]]:
     res: dict[str, list[dict]] = {t: [] for t in TRANSPORTS}
     with tempfile.TemporaryDirectory() as tmp:
         for i in range(runs):
             for t in TRANSPORTS:
-                res[t].append(lockstep_run(experiment, controller, t, Path(tmp) / f"{t}-{i}"))
+                res[t].append(lockstep_run(experiment, controller, t, Path(tmp) / f"{t}-{i}", sets))
     print(f"2. pumhil run {experiment} --controller {controller} --sim --lockstep, {runs} runs "
           f"per transport, alternated (metrics.json):")
     for t in TRANSPORTS:
@@ -320,13 +324,18 @@ def main() -> int:
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--experiment", default="circle-10hz")
     ap.add_argument("--controller", default="asmc")
+    ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                    help="stage config override for the lockstep runs (both clients), e.g. "
+                         "loop.sample_poll=always")
     args = ap.parse_args()
     quiet_python_can()
     print(f"bench_transport on {os.cpu_count()} CPUs, load average "
           f"{os.getloadavg()[0]:.2f} at the start")
     bench_send()
     bench_round_trip(args.syncs, args.blocks)
-    res = bench_lockstep(args.experiment, args.controller, args.runs)
+    if args.sets:
+        print("lockstep runs with --set " + " --set ".join(args.sets))
+    res = bench_lockstep(args.experiment, args.controller, args.runs, tuple(args.sets))
     offline = bench_offline(args.experiment, args.controller)
 
     def med(t: str, k: str) -> float:

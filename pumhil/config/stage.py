@@ -333,6 +333,12 @@ class LoopConfig:
         "unixcan", doc="--sim: the loop's way onto the simulator's bus: unixcan (binary records over a Unix "
                        "socket, as cheap as a kernel CAN socket) or socketcand (python-can's TCP text client); "
                        "the trace and any other tool stay on socketcand, on the same bus")
+    sample_poll: Literal["auto", "always", "never"] = spec(
+        "auto", doc="busy-poll the bus for the drives' TPDOs (at most 1 ms after the SYNC) instead of "
+                    "sleeping: a loop woken from sleep starts its step with cold caches (on this "
+                    "project's VM a 13 us step took 27); auto: where the loop runs SCHED_FIFO "
+                    "(loop.realtime) on a CPU of its own, in lockstep only where two more CPUs are "
+                    "left for the simulator and the CSV writer")
     enable_timeout_s: float = spec(0.5, doc="CiA 402 enable sequence must finish within this, s", min=0.01, max=10.0)
     lead_in_speed_mm_s: float = spec(2.0, min=0, exclusive_min=True, max=50.0,
                                      doc="mean speed of the minimum-jerk move to the trajectory's start, mm/s")

@@ -45,13 +45,6 @@ __all__ = ["Simulator", "SimulatorError", "check_sim_inputs", "input_error", "si
 SIM_BUSES = ("hub", "socketcan")
 
 
-#: Lockstep on unixcan, the loop alone on a CPU of its own: it busy-polls this long for the TPDOs
-#: before it sleeps (they come some 100-200 us after the SYNC; the simulator polls for the RPDOs
-#: alike), so that neither side pays a sleeping CPU's wake-up in the serial cycle (17-25 us a
-#: frame on a VM): 4.63x real time against 3.64x without, median of 4 alternated runs of the
-#: 10 Hz circle. Sharing a CPU (a loop without its own) the poll would slow the simulator down
-#: instead (0.92x against 2.03x), and real time does not poll: it waits as on a lab PC's SocketCAN.
-LOCKSTEP_POLL_S = 0.001
 
 
 class SimulatorError(RuntimeError):
@@ -161,7 +154,7 @@ class Simulator:
                  log_path: Path, config_dir: Path, realtime_priority: int | None = None,
                  cpus: set[int] | None = None, seed: int | None = None,
                  extra_args: list[str] | None = None, socketcan_channel: str | None = None,
-                 unixcan: bool = False, loop_poll_s: float = 0.0):
+                 unixcan: bool = False):
         self.lockstep = lockstep
         self.node_ids = node_ids
         self.host_time_s = host_time_s
@@ -176,8 +169,6 @@ class Simulator:
         #: also serve the hub on an abstract Unix socket (python-can interface unixcan,
         #: pumhil/ops/unixcan.py): :attr:`unixcan_kwargs` once started
         self.unixcan = unixcan and socketcan_channel is None
-        #: the unixcan client's busy-poll (``poll_s``, pumhil/ops/unixcan.py; 0: none)
-        self.loop_poll_s = loop_poll_s
         self.proc: subprocess.Popen | None = None
         self.bus_kwargs: dict | None = None
         self.unixcan_kwargs: dict | None = None
@@ -239,8 +230,6 @@ class Simulator:
                 if line.startswith("python-can:"):
                     self.bus_kwargs = _parse_ready(line)
                     self.unixcan_kwargs = _parse_unixcan(line)
-                    if self.unixcan_kwargs is not None and self.loop_poll_s > 0:
-                        self.unixcan_kwargs["poll_s"] = self.loop_poll_s
                     break
         finally:
             sel.close()

@@ -187,6 +187,8 @@ class Drives:
         self.event_clock: Callable[[], int] | None = None
         self._sock = _socketcand_socket(bus)
         self._send_batch = getattr(bus, "send_batch", None)
+        #: busy-poll the sample window this long before a wait sleeps (0: never)
+        self.poll_ns = 0
 
     # ------------------------------------------------------------------ sending
     def _send(self, msg: can.Message) -> None:
@@ -366,11 +368,17 @@ class Drives:
         fresh[0] = fresh[1] = False
         recv = self._recv
         dispatch = self._dispatch
+        poll_end = _mono() + self.poll_ns if self.poll_ns else 0
         while True:
             now = _mono()
             left = (until_ns - now) * 1e-9
             if left <= 0.0:
                 return self._take_queued()
+            if now < poll_end:  # the CPU stays with the loop, its caches warm for the step
+                msg = recv(0.0)
+                if msg is not None and dispatch(msg, _mono()) and fresh[0] and fresh[1]:
+                    return True
+                continue
             msg = recv(left if left < _RECV_SLICE_S else _RECV_SLICE_S)
             if msg is None:
                 if left > _RECV_SLICE_S and self.closed():

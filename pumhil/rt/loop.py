@@ -86,6 +86,12 @@ class LoopSpec:
     #: each axis's PDOs as commissioning configured them (pumhil.protocol.pdo_layout); None:
     #: docs/protocol.md's bridge
     layouts: tuple[AxisLayout, AxisLayout] | None = None
+    #: busy-poll for the TPDOs after each SYNC (loop.sample_poll, decided by pumhil run)
+    sample_poll: bool = False
+
+
+#: The longest the loop busy-polls for a cycle's TPDOs before its wait sleeps.
+SAMPLE_POLL_S = 0.001
 
 
 @dataclass
@@ -214,6 +220,8 @@ def _connect(spec: LoopSpec, res: LoopResult, sup: Supervisor) -> Drives | None:
     drives = Drives(bus, (ax.node_id, ay.node_id),
                     transient_send_errors=spec.stage.safety.missing_samples_limit,
                     layouts=spec.layouts)
+    if spec.sample_poll:
+        drives.poll_ns = int(SAMPLE_POLL_S * 1e9)
 
     def on_emcy(t_ns: int, axis: int, code: int, register: int, detail: int) -> None:
         sup.on_emcy(t_ns, axis, code, register, detail)

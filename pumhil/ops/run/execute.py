@@ -23,7 +23,7 @@ import multiprocessing as mp
 import os
 import signal
 import time
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import yaml
 
@@ -36,6 +36,9 @@ from pumhil.rt.osrt import set_threads
 from pumhil.rt.parentlink import Beater, ParentLink, encode_request
 from pumhil.rt.safety import Reason
 
+if TYPE_CHECKING:
+    from pumhil.config.stage import LoopConfig
+
 __all__ = ["execute", "STOP_GRACE_S"]
 
 #: How long the loop gets for its stop sequence (0 V, disable, NMT stop) once asked, before
@@ -47,6 +50,20 @@ STOP_GRACE_S = 5.0
 #: Lockstep's busy-poll needs this many CPUs besides the loop's: the simulator polls on one,
 #: and the CSV writer, the trace and this process need another (overridable for the A/B).
 _POLL_MIN_OTHERS = int(os.environ.get("PUMHIL_POLL_MIN_OTHERS", "2"))
+
+
+def sample_poll(lc: LoopConfig, lockstep: bool) -> bool:
+    """loop.sample_poll resolved: whether the loop busy-polls for its TPDOs. ``auto``: where
+    it runs SCHED_FIFO on a CPU of its own (real time: its CPU is the loop's alone, pumhil's
+    other threads are moved off it), in lockstep where two more CPUs are left: there the
+    simulator and the CSV writer work while the loop waits, and on two CPUs a polling loop
+    takes the writer's (its records fell 4.5 s behind)."""
+    if lc.sample_poll != "auto":
+        return lc.sample_poll == "always"
+    cpus = sorted(os.sched_getaffinity(0))
+    loop_cpu = lc.cpu if lc.cpu is not None else cpus[-1]
+    others = [c for c in cpus if c != loop_cpu]
+    return lc.realtime and len(others) >= (_POLL_MIN_OTHERS if lockstep else 1)
 
 #: The nice value of pumhil's own threads during a real-time run (see _make_way).
 _OWN_NICE = 10
@@ -182,7 +199,7 @@ class _Run:
         self._recording_ready()
 
     def _start_simulator(self) -> dict:
-        from pumhil.ops.simproc import LOCKSTEP_POLL_S, Simulator, SimulatorError
+        from pumhil.ops.simproc import Simulator, SimulatorError
 
         plan, lc = self.plan, self.plan.stage.loop
         cpus = sorted(os.sched_getaffinity(0))
@@ -198,12 +215,7 @@ class _Run:
                              cpus=others if lc.realtime else None, seed=plan.stage.simulation.seed,
                              extra_args=(["--truth", truth] if truth else []) + list(plan.sim_args),
                              socketcan_channel=plan.sim_channel,
-                             unixcan=lc.sim_transport == "unixcan",
-                             # lockstep: the loop, alone on its CPU, polls for the TPDOs,
-                             # where a CPU is left for the CSV writer and this process
-                             loop_poll_s=(LOCKSTEP_POLL_S if plan.lockstep and lc.realtime
-                                          and others and len(others) >= _POLL_MIN_OTHERS
-                                          else 0.0))
+                             unixcan=lc.sim_transport == "unixcan")
         try:
             bus_kwargs = self.sim.start()
         except SimulatorError as exc:
@@ -339,7 +351,8 @@ class _Run:
                                  controller=plan.controller, bus_kwargs=loop_bus,
                                  record_ring=self.rec_ring.name, snapshot_ring=self.snap_ring.name,
                                  lockstep=plan.lockstep, duration_s=plan.duration_s,
-                                 parent=self.link, layouts=self.layouts)
+                                 parent=self.link, layouts=self.layouts,
+                                 sample_poll=sample_poll(lc, plan.lockstep))
         r_conn, w_conn = ctx.Pipe(duplex=False)
         self.conn = r_conn
         self.proc = ctx.Process(target=loop_mod.process_main, args=(spec, w_conn),

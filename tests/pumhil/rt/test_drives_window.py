@@ -41,3 +41,57 @@ def test_a_tpdo_not_there_at_the_window_s_end_is_missing():
     finally:
         drive.shutdown()
         d.bus.shutdown()
+
+
+def _recording(d: Drives) -> list[float | None]:
+    """Wrap the Drives' receive: the timeout of every call, in order."""
+    timeouts: list[float | None] = []
+    recv = d._recv
+
+    def recorded(timeout: float | None = None) -> can.Message | None:
+        timeouts.append(timeout)
+        return recv(timeout)
+
+    d._recv = recorded
+    return timeouts
+
+
+def test_with_a_poll_the_window_reads_without_waiting_then_waits():
+    d, drive = _drives("window-poll")
+    try:
+        timeouts = _recording(d)
+        d.poll_ns = 3_000_000                   # polls the whole window: never a wait
+        drive.send(_tpdo(1))
+        assert d.receive_samples(_mono() + 2_000_000) is False
+        assert len(timeouts) >= 2 and set(timeouts) == {0.0}
+        timeouts.clear()
+        d.poll_ns = 1_000_000                   # polls 1 ms of a 30 ms window, then waits
+        drive.send(_tpdo(1))
+        assert d.receive_samples(_mono() + 30_000_000) is False
+        # reads without waiting, then waits, then the window's end takes what is queued
+        first_wait = next(i for i, t in enumerate(timeouts) if t != 0.0)
+        last_wait = max(i for i, t in enumerate(timeouts) if t != 0.0)
+        assert first_wait >= 1 and all(t and t > 0.0 for t in timeouts[first_wait:last_wait + 1])
+        timeouts.clear()
+        d.poll_ns = 0                           # no poll: the first read waits
+        drive.send(_tpdo(1))
+        drive.send(_tpdo(2))
+        assert d.receive_samples(_mono() + 2_000_000) is True
+        assert timeouts[0] > 0.0 and d.fresh == [True, True]
+    finally:
+        drive.shutdown()
+        d.bus.shutdown()
+
+
+def test_with_a_poll_both_tpdos_end_the_window_at_once():
+    d, drive = _drives("window-poll-both")
+    try:
+        d.poll_ns = 1_000_000
+        drive.send(_tpdo(1))
+        drive.send(_tpdo(2))
+        t0 = _mono()
+        assert d.receive_samples(t0 + 500_000_000) is True and d.fresh == [True, True]
+        assert d.t_rx_ns[0] >= t0 and d.t_rx_ns[1] >= d.t_rx_ns[0]
+    finally:
+        drive.shutdown()
+        d.bus.shutdown()
