@@ -279,11 +279,15 @@ def _pct(a: np.ndarray, qs: tuple[float, ...]) -> list[float | None]:
 
 def compute_metrics(columns: tuple[str, ...] | None, data: np.ndarray | None, *, evaluation_start_s: float,
                     evaluation_end_s: float | None, loop_result: dict, records_written: int,
-                    records_dropped: int, lockstep: bool, bitrate: float,
+                    records_dropped: int, lockstep: bool, bitrate: float, pdo_dlcs: tuple[int, int],
                     period_s: float = 0.001, host_time_s: float = 200e-6,
                     exit_code: int | None = None, running: RunningMetrics | None = None) -> dict:
     """metrics.json from the loop's result and either the recorded rows (``columns``, ``data``:
-    a records.csv read back) or the :class:`RunningMetrics` a run kept (``running``)."""
+    a records.csv read back) or the :class:`RunningMetrics` a run kept (``running``).
+
+    ``pdo_dlcs``: the data bytes of each axis' (TPDO1, RPDO1) on this run's bus
+    (``pumhil.protocol.timing.stage_pdo_dlcs`` of the stage, as ``pumhil check`` counts them);
+    no default, so that no caller counts the bridge's 8 and 4 for another profile."""
     from pumhil.protocol.timing import cycle_budget
 
     doc: dict[str, Any] = {}
@@ -352,7 +356,8 @@ def compute_metrics(columns: tuple[str, ...] | None, data: np.ndarray | None, *,
         if lockstep:
             doc["timing"]["lockstep_speed_x"] = round(cycles * period_s / t_cyc, 3)
     bus = dict(loop_result.get("bus") or {})
-    budget = cycle_budget(bitrate, 2, host_time_s, period_s=period_s)
+    budget = cycle_budget(bitrate, 2, host_time_s, period_s=period_s,
+                          tpdo_dlc=pdo_dlcs[0], rpdo_dlc=pdo_dlcs[1])
     errors = sum(int(bus.get(k, 0)) for k in ("malformed", "send_errors"))
     sent = int(bus.get("frames_sent", 0))
     received = int(bus.get("frames_received", 0))
@@ -364,8 +369,9 @@ def compute_metrics(columns: tuple[str, ...] | None, data: np.ndarray | None, *,
         "frames_other": int(bus.get("frames_other", 0)),
         "bitrate": bitrate,
         "load_estimate": round(budget.total_load, 4),
-        "load_estimate_note": "worst-case bits of the 1 kHz cycle + heartbeats / bit rate "
-                              "(pumhil.protocol.timing.cycle_budget)",
+        "load_estimate_note": (f"worst-case bits of the 1 kHz cycle (TPDO1 {pdo_dlcs[0]} and RPDO1 "
+                               f"{pdo_dlcs[1]} bytes per axis, the profile's mapping) + heartbeats / "
+                               "bit rate (pumhil.protocol.timing.cycle_budget)"),
         "last_error": bus.get("last_error", ""),
     }
     # the traffic actually seen (sent + received, every id) over the cycles' time: simulated

@@ -375,7 +375,8 @@ def _estimated(st: DashState) -> tuple[float | None, float | None]:
     sp, rate = st.spec, _bus_rate(st)
     if not rate:
         return None, None
-    b = cycle_budget(sp.bitrate, 2, 0.0, period_s=sp.period_s)
+    b = cycle_budget(sp.bitrate, 2, 0.0, period_s=sp.period_s,
+                     tpdo_dlc=sp.pdo_dlcs[0], rpdo_dlc=sp.pdo_dlcs[1])
     # a cycle: SYNC and two RPDOs out, the TPDOs that came back in (two until records tell)
     fps = rate * (3.0 + (st.tpdos / st.cycles_rec if st.cycles_rec else 2.0)) + _HEARTBEATS_PER_S
     return fps, (rate * b.cycle_bits + b.heartbeat_load * sp.bitrate) / sp.bitrate

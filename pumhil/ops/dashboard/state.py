@@ -36,6 +36,8 @@ class DashSpec:
     evaluation_end_s: float | None
     node_ids: tuple[int, int]
     bitrate: float
+    pdo_dlcs: tuple[int, int]
+    """Data bytes of each axis' (TPDO1, RPDO1): the profile's mapping, for the load estimate."""
     period_s: float = 0.001
     lockstep: bool = False
     following_error_um: float = 200.0

@@ -155,7 +155,7 @@ def test_metrics_use_the_evaluation_window_and_the_compare_function():
                           loop_result={"cycles": len(rows), "overruns": 3, "status": "ok",
                                        "exit_code": 0, "bus": {"frames_sent": 10}},
                           records_written=len(rows), records_dropped=2, lockstep=False,
-                          bitrate=1e6)
+                          bitrate=1e6, pdo_dlcs=(8, 4))
     ref = windowed_metrics(t, ex, ey, 1.0)
     assert doc["x"]["rms_um"] == pytest.approx(ref["x"]["rms_um"], rel=1e-9)
     assert doc["ae_um"] == pytest.approx(ref["ae_um"], rel=1e-9)
@@ -168,13 +168,42 @@ def test_metrics_use_the_evaluation_window_and_the_compare_function():
     assert doc["status"] == "ok" and doc["exit_code"] == 0
 
 
+#: Worst-case bits of a classic frame with n data bytes, 11-bit id (firmware_sim/bustime.py):
+#: 47 + 8n + floor((34 + 8n - 1) / 4). SYNC (its 1-byte counter) and a heartbeat 65, 2 bytes 75,
+#: 4 bytes 95, 6 bytes 115, 8 bytes 135. Two heartbeats per 100 ms: 130 bits / 0.1 s = 0.0013 of
+#: 1 Mbit/s. A cycle: SYNC + two TPDO1 + two RPDO1 per 1 ms period.
+HAND_WORKED_LOAD = {
+    "pumhil-bridge": (65 + 2 * 135 + 2 * 95) / 1000 + 0.0013,     # 8/4 bytes: 525 bits, 0.5263
+    "cia402": (65 + 2 * 115 + 2 * 95) / 1000 + 0.0013,            # 6/4 bytes: 485 bits, 0.4863
+    "cia401+cia406": (65 + 2 * 95 + 2 * 75) / 1000 + 0.0013,      # 4/2 bytes: 405 bits, 0.4063
+}
+
+
+@pytest.mark.parametrize("profile", sorted(HAND_WORKED_LOAD))
+def test_the_load_estimate_counts_the_profiles_frames_not_the_bridges(profile):
+    """metrics.json's bus.load_estimate with the stage's PDO lengths, as pumhil check's
+    (timing.stage_cycle_budget): a cia402 cycle is 40 bits shorter than the bridge's."""
+    from pumhil.config import load_stage
+    from pumhil.protocol.timing import stage_cycle_budget, stage_pdo_dlcs
+
+    stage = load_stage(None, [f"drives.profile={profile}"])
+    doc = compute_metrics(record_columns(()), np.empty((0, len(record_columns(())))),
+                          evaluation_start_s=1.0, evaluation_end_s=None,
+                          loop_result={"cycles": 0, "status": "ok", "exit_code": 0},
+                          records_written=0, records_dropped=0, lockstep=True, bitrate=1e6,
+                          pdo_dlcs=stage_pdo_dlcs(stage))
+    assert doc["bus"]["load_estimate"] == pytest.approx(HAND_WORKED_LOAD[profile], abs=1e-9)
+    assert doc["bus"]["load_estimate"] == round(stage_cycle_budget(stage, 1e6).total_load, 4)
+
+
 def test_metrics_of_a_run_that_ended_before_the_window_are_null_not_missing():
     cols = record_columns(())
     data = np.array([_row(k, t=k * 1e-3, n_tel=0) for k in range(100)])
     doc = compute_metrics(cols, data, evaluation_start_s=2.0, evaluation_end_s=None,
                           loop_result={"cycles": 100, "status": "fault", "exit_code": 3,
                                        "stop": {"reason": "soft_limit", "text": "x out"}},
-                          records_written=100, records_dropped=0, lockstep=True, bitrate=1e6)
+                          records_written=100, records_dropped=0, lockstep=True, bitrate=1e6,
+                          pdo_dlcs=(8, 4))
     assert doc["x"] == {"rms_um": None, "max_um": None} and doc["ae_um"] is None
     assert doc["stop_reason"] == "soft_limit: x out" and doc["exit_code"] == 3
 
@@ -195,7 +224,7 @@ def test_running_metrics_equal_the_metrics_from_the_whole_csv(tmp_path):
         rec.close()
         header, full = load_records(tmp_path / "records.csv")
         kw = dict(evaluation_start_s=1.0, evaluation_end_s=None, loop_result={"cycles": 3000},
-                  records_written=3000, records_dropped=0, lockstep=True, bitrate=1e6)
+                  records_written=3000, records_dropped=0, lockstep=True, bitrate=1e6, pdo_dlcs=(8, 4))
         ours = compute_metrics(None, None, running=rec.running, **kw)
         ref = compute_metrics(header, full, **kw)
         for axis in ("x", "y"):

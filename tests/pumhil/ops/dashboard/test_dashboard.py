@@ -30,7 +30,7 @@ def spec(**kw) -> DashSpec:
 
     base = dict(snapshot_ring="none", loop_pid=0, run_dir="/nonexistent", experiment="circle-10hz",
                 controller="asmc", mode="simulator, real time", duration_s=4.0, evaluation_start_s=2.0,
-                evaluation_end_s=None, node_ids=(1, 2), bitrate=1e6,
+                evaluation_end_s=None, node_ids=(1, 2), bitrate=1e6, pdo_dlcs=(8, 4),
                 initial_estimates=initial_estimates("asmc", load_stage()))
     base.update(kw)
     return DashSpec(**base)
@@ -255,6 +255,31 @@ def test_bus_load_is_the_loops_measurement():
     st.on_snapshot(snapshot(cycle=1000, bus_load=float("nan")), 10.0)
     st.on_snapshot(snapshot(cycle=2000, bus_load=float("nan")), 11.0)
     assert re.search(r"load\s+5\d % of 1 Mbit/s \(estimate, worst-case bits\)", recorded(st)[0])
+
+
+@pytest.mark.parametrize("profile, shown", [
+    # per 1 ms cycle SYNC (1 byte, 65 bits) + 2 TPDO1 + 2 RPDO1, 47 + 8n + floor((33 + 8n) / 4)
+    # bits for n bytes, + two 65-bit heartbeats per 100 ms (0.13 %), at 1 Mbit/s
+    ("pumhil-bridge", 53),   # 8/4 bytes: 65 + 270 + 190 = 525 bits, 52.63 %
+    ("cia402", 49),          # 6/4 bytes: 65 + 230 + 190 = 485 bits, 48.63 %
+    ("cia401+cia406", 41),   # 4/2 bytes: 65 + 190 + 150 = 405 bits, 40.63 %
+])
+def test_the_estimated_bus_load_counts_the_profiles_frames(profile, shown):
+    """Before the loop's first measured window the dashboard estimates the load from the
+    frames of the run's profile (spec_for takes them from the stage, as pumhil check does)."""
+    from types import SimpleNamespace
+
+    from pumhil.config import load_experiment, load_stage
+    from pumhil.ops.dashboard.handle import spec_for
+
+    stage = load_stage(None, [f"drives.profile={profile}"])
+    plan = SimpleNamespace(stage=stage, experiment=load_experiment("circle-10hz", stage.limits),
+                           duration_s=4.0, sim=True, lockstep=True, out_dir="/nonexistent",
+                           bitrate=1e6, controller="asmc", telemetry_names=())
+    st = DashState(spec_for(plan, "none", 0))  # type: ignore[arg-type]
+    st.on_snapshot(snapshot(cycle=1000, bus_load=float("nan")), 10.0)
+    st.on_snapshot(snapshot(cycle=2000, bus_load=float("nan")), 11.0)
+    assert re.search(rf"load\s+{shown} % of 1 Mbit/s \(estimate, worst-case bits\)", recorded(st)[0])
 
 
 def test_the_loop_publishes_its_bus_load_in_the_snapshots(tmp_path, no_leftover_processes):
