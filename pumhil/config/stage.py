@@ -336,9 +336,9 @@ class LoopConfig:
     sample_poll: Literal["auto", "always", "never"] = spec(
         "auto", doc="busy-poll the bus for the drives' TPDOs (at most 1 ms after the SYNC) instead of "
                     "sleeping: a loop woken from sleep starts its step with cold caches (on this "
-                    "project's VM a 13 us step took 27); auto: where the loop runs SCHED_FIFO "
-                    "(loop.realtime) on a CPU of its own, in lockstep only where two more CPUs are "
-                    "left for the simulator and the CSV writer")
+                    "project's VM a 13 us step took 27); auto: in lockstep, where the loop runs "
+                    "SCHED_FIFO (loop.realtime) on a CPU of its own and two more are left for the "
+                    "simulator and the CSV writer; not in real time (docs/benchmarks.md)")
     enable_timeout_s: float = spec(0.5, doc="CiA 402 enable sequence must finish within this, s", min=0.01, max=10.0)
     lead_in_speed_mm_s: float = spec(2.0, min=0, exclusive_min=True, max=50.0,
                                      doc="mean speed of the minimum-jerk move to the trajectory's start, mm/s")

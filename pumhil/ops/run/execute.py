@@ -53,17 +53,18 @@ _POLL_MIN_OTHERS = int(os.environ.get("PUMHIL_POLL_MIN_OTHERS", "2"))
 
 
 def sample_poll(lc: LoopConfig, lockstep: bool) -> bool:
-    """loop.sample_poll resolved: whether the loop busy-polls for its TPDOs. ``auto``: where
-    it runs SCHED_FIFO on a CPU of its own (real time: its CPU is the loop's alone, pumhil's
-    other threads are moved off it), in lockstep where two more CPUs are left: there the
-    simulator and the CSV writer work while the loop waits, and on two CPUs a polling loop
-    takes the writer's (its records fell 4.5 s behind)."""
+    """loop.sample_poll resolved: whether the loop busy-polls for its TPDOs. ``auto``: in
+    lockstep, where the loop runs SCHED_FIFO on a CPU of its own and two more are left (the
+    simulator and the CSV writer work while the loop waits; on two CPUs a polling loop takes
+    the writer's, whose records fell 4.5 s behind). Not in real time: on this project's VM a
+    polling loop took its host time p50 down 2-17 % but its simulator's TPDOs came late more
+    often (late TPDOs 22 against 2 in three alternated 20 s pairs, docs/benchmarks.md)."""
     if lc.sample_poll != "auto":
         return lc.sample_poll == "always"
     cpus = sorted(os.sched_getaffinity(0))
     loop_cpu = lc.cpu if lc.cpu is not None else cpus[-1]
     others = [c for c in cpus if c != loop_cpu]
-    return lc.realtime and len(others) >= (_POLL_MIN_OTHERS if lockstep else 1)
+    return lockstep and lc.realtime and len(others) >= _POLL_MIN_OTHERS
 
 #: The nice value of pumhil's own threads during a real-time run (see _make_way).
 _OWN_NICE = 10
