@@ -149,6 +149,11 @@ class Drives:
         # what a layout lacks is filled in by its decoder/encoder, so the hot path is the
         # bridge's whatever the profile
         self._decode = [self._decoder(a, lay) for a, lay in enumerate(layouts)]
+        # A TPDO without a sample time cannot show that it is late: a window that ended
+        # without it leaves it owed, and the next one of that axis is taken as that late one
+        # (lockstep's drives answer every SYNC). The next SYNC's drain settles the count.
+        self._untimed = [lay.tpdo.slot("sample_time") < 0 for lay in layouts]
+        self._owed = [0, 0]
         self._encode_x, self._encode_y = (self._encoder(a, lay) for a, lay in enumerate(layouts))
         # frames only this host may send: one on these ids that arrives was sent by another
         # master (the loop never receives its own frames: socketcand and SocketCAN send a
@@ -307,6 +312,10 @@ class Drives:
         try:
             if kind == TPDO:
                 counts, sw, st = self._decode[axis](data)
+                if self._owed[axis]:
+                    self._owed[axis] -= 1
+                    self.late_tpdos += 1
+                    return 0
                 if (self._have_sample[axis] and (st - self.sample_us[axis]) & 0xFFFF >= 0x8000
                         and t_ns - self.t_rx_ns[axis] < _OLDER_WITHIN_NS):
                     # older than the sample already taken: a TPDO delayed past its cycle
@@ -356,10 +365,12 @@ class Drives:
         while True:
             msg = self._recv(0.0)
             if msg is None:
-                return
+                break
             if self._dispatch(msg, _mono()):
                 self.late_tpdos += 1
                 self.fresh[0] = self.fresh[1] = False
+        # what was owed and is not here by the next SYNC is lost, not late
+        self._owed[0] = self._owed[1] = 0
 
     def receive_samples(self, until_ns: int) -> bool:
         """Start a cycle's sample window (call right after the SYNC): wait until both TPDOs
@@ -373,7 +384,12 @@ class Drives:
             now = _mono()
             left = (until_ns - now) * 1e-9
             if left <= 0.0:
-                return self._take_queued()
+                if self._take_queued():
+                    return True
+                for axis in (0, 1):
+                    if self._untimed[axis] and not fresh[axis]:
+                        self._owed[axis] += 1
+                return False
             if now < poll_end:  # the CPU stays with the loop, its caches warm for the step
                 msg = recv(0.0)
                 if msg is not None and dispatch(msg, _mono()) and fresh[0] and fresh[1]:

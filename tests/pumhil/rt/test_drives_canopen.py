@@ -98,3 +98,43 @@ def test_layouts_reach_the_loops_drives_through_its_spec():
         assert Drives(bus, (1, 2)).layouts[0].nodes == (1,)  # the bridge by default
     finally:
         bus.shutdown()
+
+
+def _enc_tpdo(node: int, counts: int) -> can.Message:
+    return can.Message(arbitration_id=0x180 + node, data=struct.pack("<i", counts), is_extended_id=False)
+
+
+def test_an_untimed_tpdo_after_its_window_is_late_not_the_next_cycles_sample():
+    """A 406 encoder's TPDO has no sample time: one that missed its window (a stall) is taken
+    as that late one when it comes, in lockstep's next window (no drain between), so the
+    loop does not run a cycle behind from then on."""
+    d, drive = _pair("canopen-owed", (_module(1, 3), _module(2, 4)))
+    try:
+        drive.send(_enc_tpdo(3, 100))                         # cycle k: Y's is late
+        assert d.receive_samples(_mono() + 2_000_000) is False
+        drive.send(_enc_tpdo(4, 200))                         # Y's of cycle k, late
+        drive.send(_enc_tpdo(3, 101))                         # cycle k+1
+        drive.send(_enc_tpdo(4, 201))
+        assert d.receive_samples(_mono() + 500_000_000) is True
+        assert d.counts == [101, 201] and d.late_tpdos == 1
+        drive.send(_enc_tpdo(3, 102))                         # in step again
+        drive.send(_enc_tpdo(4, 202))
+        assert d.receive_samples(_mono() + 500_000_000) is True and d.counts == [102, 202]
+    finally:
+        drive.shutdown()
+        d.bus.shutdown()
+
+
+def test_an_owed_tpdo_that_never_comes_is_settled_by_the_next_drain():
+    d, drive = _pair("canopen-owed-lost", (_module(1, 3), _module(2, 4)))
+    try:
+        drive.send(_enc_tpdo(3, 100))
+        assert d.receive_samples(_mono() + 2_000_000) is False   # Y's TPDO lost for good
+        d.drain()                                                # real time: before the SYNC
+        drive.send(_enc_tpdo(3, 101))
+        drive.send(_enc_tpdo(4, 201))
+        assert d.receive_samples(_mono() + 500_000_000) is True and d.counts == [101, 201]
+        assert d.late_tpdos == 0
+    finally:
+        drive.shutdown()
+        d.bus.shutdown()
