@@ -65,7 +65,13 @@ def verdict(ok: bool) -> str:
     return "PASS" if ok else "FAIL"
 
 
-def main() -> int:
+LABELS = {"fifo": "SCHED_FIFO", "normal": "no SCHED_FIFO (loop.scheduler: other)",
+          "plain": "nothing real-time (loop.realtime: false)"}
+MODES = [("fifo", []), ("normal", ["--set", "loop.scheduler=other"]),
+         ("plain", ["--set", "loop.realtime=false", "--set", "loop.sim_realtime=false"])]
+
+
+def parse_args() -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--controller", default="asmc")
@@ -78,13 +84,43 @@ def main() -> int:
     ap.add_argument("--transport", default="unixcan",
                     help="comma-separated loop.sim_transport values to run (unixcan, socketcand)")
     args = ap.parse_args()
-    transports = [t.strip() for t in args.transport.split(",") if t.strip()]
-    common: list[str] = []
-    sets = list(args.sets)
+    args.transports = [t.strip() for t in args.transport.split(",") if t.strip()]
     if args.tolerant:
-        sets += ["loop.sample_timeout_s=0.0009", "safety.missing_samples_limit=4"]
-    for kv in sets:
-        common += ["--set", kv]
+        args.sets += ["loop.sample_timeout_s=0.0009", "safety.missing_samples_limit=4"]
+    return args
+
+
+def report(name: str, label: str, code: int, m: dict, ref: dict) -> None:
+    """One real-time run's figures against its targets and the lockstep reference."""
+    t = m["timing"]
+    lat, host = t["lateness_us"], t["host_us"]
+    p99_target = 50.0 if name == "fifo" else 150.0
+    share = t["overrun_share"]
+    why = f": {m['stop_reason']}" if m.get("stop_reason") else ""
+    print(f"\n{label}: exit {code} ({m['status']}{why})")
+    if m.get("stop_kind"):
+        print(f"  timing: {m['stop_kind']}")
+    for w in m.get("warnings", []):
+        print(f"  warning: {w}")
+    print(f"  cycles {t['cycles']} in {t['wall_s']:.1f} s, missing-sample cycles "
+          f"{t['missing_sample_cycles']}, late TPDOs {m['bus']['late_tpdos']}, records "
+          f"dropped {m['records']['dropped']}")
+    print(f"  lateness us: p50 {lat['p50']}  p99 {lat['p99']}  p99.9 {lat['p99_9']}  max {lat['max']}"
+          f"   [p99 < {p99_target:g}: {verdict(lat['p99'] is not None and lat['p99'] < p99_target)},"
+          f" p99.9 < 500: {verdict(lat['p99_9'] is not None and lat['p99_9'] < 500)}]")
+    print(f"  overruns {t['overruns']} ({share * 100:.4f} %)   [< 0.1 %: {verdict(share < 0.001)}]")
+    print(f"  host time us: p50 {host['p50']}  p99 {host['p99']}  max {host['max']}"
+          f"   [p99 <= 100: {verdict(host['p99'] is not None and host['p99'] <= 100)}]")
+    if m["x"]["rms_um"] is not None:
+        rx = m["x"]["rms_um"] / ref["x"]["rms_um"]
+        ry = m["y"]["rms_um"] / ref["y"]["rms_um"]
+        print(f"  rms x {m['x']['rms_um']:.3f} um ({rx:.2f}x lockstep), y {m['y']['rms_um']:.3f} um "
+              f"({ry:.2f}x)   [within 1.5x: {verdict(max(rx, ry) <= 1.5)}]")
+
+
+def main() -> int:
+    args = parse_args()
+    common = [a for kv in args.sets for a in ("--set", kv)]
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     with tempfile.TemporaryDirectory() as tmp:
         exp = Path(tmp) / "circle-10hz-long.yaml"
@@ -93,61 +129,33 @@ def main() -> int:
         if code != 0:
             print(f"lockstep reference failed (exit {code}): {err.strip()[-400:]}")
             return 1
-        if sets:
-            print("real-time runs with --set " + " --set ".join(sets))
+        if args.sets:
+            print("real-time runs with --set " + " --set ".join(args.sets))
         print(f"{args.controller}, 10 Hz circle, {args.seconds:g} s, on {os.cpu_count()} CPUs; "
               f"lockstep reference: x rms {ref['x']['rms_um']:.3f} um, y rms "
               f"{ref['y']['rms_um']:.3f} um ({ref['timing']['cycles'] / 1000 / ref['timing']['wall_s']:.1f}x "
               f"real time)")
-        modes = [("fifo", []), ("normal", ["--set", "loop.scheduler=other"]),
-                 ("plain", ["--set", "loop.realtime=false", "--set", "loop.sim_realtime=false"])]
         ends: list[str] = []
-        host_p99: dict[str, list[float]] = {t: [] for t in transports}
-        runs = [(n, e, k, tr) for n, e in modes for k in range(args.repeat) for tr in transports]
-        for name, extra, k, tr in runs:
+        host_p99: dict[str, list[float]] = {t: [] for t in args.transports}
+        for name, extra, k, tr in [(n, e, k, tr) for n, e in MODES for k in range(args.repeat)
+                                   for tr in args.transports]:
             if (args.only and name != args.only) or (name == "plain" and not args.only):
                 continue
-            extra = extra + ["--set", f"loop.sim_transport={tr}"]
             code, m, err = run(exp, Path(tmp) / f"{name}-{tr}-{k}", args.controller,
-                               extra + common, env)
-            label = {"fifo": "SCHED_FIFO", "normal": "no SCHED_FIFO (loop.scheduler: other)",
-                     "plain": "nothing real-time (loop.realtime: false)"}[name]
-            label = f"{label}, {tr}"
+                               extra + ["--set", f"loop.sim_transport={tr}"] + common, env)
+            label = f"{LABELS[name]}, {tr}, run {k + 1}"
             if not m:
                 print(f"{label}: no metrics (exit {code}): {err.strip()[-400:]}")
                 continue
-            t = m["timing"]
-            lat, host = t["lateness_us"], t["host_us"]
-            p99_target = 50.0 if name == "fifo" else 150.0
-            share = t["overrun_share"]
-            why = f": {m['stop_reason']}" if m.get("stop_reason") else ""
-            print(f"\n{label}, run {k + 1}: exit {code} ({m['status']}{why})")
-            if m.get("stop_kind"):
-                print(f"  timing: {m['stop_kind']}")
+            report(name, label, code, m, ref)
             ends.append(f"{name} {tr} run {k + 1}: exit {code}, {t_end(m)}")
-            if host["p99"] is not None:
-                host_p99[tr].append(host["p99"])
-            for w in m.get("warnings", []):
-                print(f"  warning: {w}")
-            print(f"  cycles {t['cycles']} in {t['wall_s']:.1f} s, missing-sample cycles "
-                  f"{t['missing_sample_cycles']}, late TPDOs {m['bus']['late_tpdos']}, records "
-                  f"dropped {m['records']['dropped']}")
-            print(f"  lateness us: p50 {lat['p50']}  p99 {lat['p99']}  p99.9 {lat['p99_9']}  max {lat['max']}"
-                  f"   [p99 < {p99_target:g}: {verdict(lat['p99'] is not None and lat['p99'] < p99_target)},"
-                  f" p99.9 < 500: {verdict(lat['p99_9'] is not None and lat['p99_9'] < 500)}]")
-            print(f"  overruns {t['overruns']} ({share * 100:.4f} %)   [< 0.1 %: {verdict(share < 0.001)}]")
-            print(f"  host time us: p50 {host['p50']}  p99 {host['p99']}  max {host['max']}"
-                  f"   [p99 <= 100: {verdict(host['p99'] is not None and host['p99'] <= 100)}]")
-            if m["x"]["rms_um"] is not None:
-                rx = m["x"]["rms_um"] / ref["x"]["rms_um"]
-                ry = m["y"]["rms_um"] / ref["y"]["rms_um"]
-                print(f"  rms x {m['x']['rms_um']:.3f} um ({rx:.2f}x lockstep), y {m['y']['rms_um']:.3f} um "
-                      f"({ry:.2f}x)   [within 1.5x: {verdict(max(rx, ry) <= 1.5)}]")
+            if m["timing"]["host_us"]["p99"] is not None:
+                host_p99[tr].append(m["timing"]["host_us"]["p99"])
         if len(ends) > 1:
             print("\nhow each run ended:")
             for e in ends:
                 print(f"  {e}")
-        modelled_latency(host_p99, sets)
+        modelled_latency(host_p99, args.sets)
     return 0
 
 
