@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -32,6 +33,7 @@ from typing import Any
 from pumhil.config import StageConfig, list_experiments, load_experiment, load_stage
 from pumhil.config.schema import ConfigError
 from pumhil.controllers import registry
+from pumhil.exitcodes import EXIT_SAFETY_STOP
 from pumhil.offline import budget
 from pumhil.offline.compare import BusLockstep, simulate, stage_truth
 
@@ -217,12 +219,19 @@ def stage_values(res: TuneResult) -> dict[tuple[str, ...], str]:
 
 
 def read_fit(model: str, given: str | None) -> dict[str, Any] | None:
-    """identification.json: given, or beside MODEL; None when there is none."""
-    p = Path(given) if given else Path(model).parent / "identification.json"
-    if not p.exists():
-        if given:
+    """The identification: given, or beside MODEL as ``pumhil identify`` writes it
+    (identification.json) or under MODEL's own name (``simulated-stage.json`` beside
+    ``simulated-stage.yaml``); None when there is none."""
+    if given:
+        p = Path(given)
+        if not p.exists():
             raise ConfigError("--identification", given, "file not found")
-        return None
+    else:
+        beside = [Path(model).parent / "identification.json", Path(model).with_suffix(".json")]
+        found = [c for c in beside if c.exists()]
+        if not found:
+            return None
+        p = found[0]
     try:
         doc = json.loads(p.read_text())
     except ValueError as exc:
@@ -251,6 +260,14 @@ def main(args) -> int:
               f"max {p['y_max_um']:7.2f}" + ("  DIVERGED" if p["diverged"] else ""))
     print(gains_section(res, f"pumhil tune {args.model} --controller {args.controller}"), end="")
     print("as --set: " + " ".join(f"--set {s}" for s in res.overrides))
+    diverged = [name for name, p in res.predictions.items() if p["diverged"]]
+    if diverged:
+        # gains that run into the end stop in their own prediction are no recommendation
+        hint = "" if fit else " (without the fit's friction: give --identification)"
+        written = "not written, " if args.write else ""
+        print(f"pumhil tune: error: with these gains {', '.join(diverged)} diverge on the identified "
+              f"stage{hint}; {written}choose gains by hand", file=sys.stderr)
+        return EXIT_SAFETY_STOP
     if args.write:
         text = Path(args.model).read_text()
         Path(args.write).write_text(set_values(text, stage_values(res), f"pumhil tune --controller {args.controller}"))

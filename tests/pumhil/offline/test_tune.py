@@ -104,3 +104,41 @@ def test_the_shipped_simulated_stage_is_the_fit_beside_it():
     for axis in ("x", "y"):
         a = getattr(st.axes, axis)
         assert (a.b0, a.a1, a.a0) == pytest.approx(tuple(fit[axis][k] for k in ("b0", "a1", "a0")), rel=1e-4)
+
+
+def test_the_identification_is_found_beside_the_model_under_its_name(tmp_path):
+    import json
+
+    model = tmp_path / "my-stage.yaml"
+    model.write_text(DEFAULT_STAGE.read_text())
+    assert tune.read_fit(str(model), None) is None
+    (tmp_path / "my-stage.json").write_text(json.dumps(FIT))
+    assert tune.read_fit(str(model), None) == FIT
+    (tmp_path / "identification.json").write_text(json.dumps({"x": {}}))   # pumhil identify's name first
+    assert tune.read_fit(str(model), None) == {"x": {}}
+
+
+def test_gains_whose_prediction_diverges_are_refused_and_not_written(monkeypatch, tmp_path, capsys):
+    from pumhil.cli import main
+
+    def chosen(*a, **k):
+        return tune.TuneResult("asmc", (565e-6, 660e-6), (86.0, 80.0), (51.0, 48.0),
+                               overrides=["controllers.feedback.bandwidth_hz.x=51",
+                                          "controllers.feedback.bandwidth_hz.y=48"])
+
+    def predicted(stage_path, overrides, controller, fit, experiments, res):
+        for name, bad in (("circle-10hz", False), ("triangle-1hz", True)):
+            res.predictions[name] = {"x_rms_um": 1.0, "y_rms_um": 15.0 if bad else 1.0, "x_max_um": 2.0,
+                                     "y_max_um": 20.7 if bad else 2.0, "diverged": bad}
+
+    monkeypatch.setattr(tune, "tune", chosen)
+    monkeypatch.setattr(tune, "predict", predicted)
+    model = tmp_path / "stage.yaml"
+    model.write_text(DEFAULT_STAGE.read_text())
+    out = tmp_path / "tuned.yaml"
+    code = main(["tune", str(model), "--controller", "asmc", "--write", str(out)])
+    captured = capsys.readouterr()
+    assert code == 3 and not out.exists()
+    assert "triangle-1hz diverge on the identified stage (without the fit's friction: give " \
+           "--identification); not written" in captured.err
+    assert "circle-10hz" not in captured.err.split("gains")[1].split("diverge")[0]
