@@ -508,7 +508,8 @@ def test_dashboard_in_a_terminal_and_q_stops_the_run(tmp_path, no_leftover_proce
         t.wait_for("experiment · t")
         t.wait_for("(measured, last 50 cycles, simulated time)")  # the loop's own bus load, live
         t.keys("q")
-        screen = t.wait_for("EXIT=", 30)
+        t.wait_for("EXIT=", 30)
+        screen = t.wait_for("echok", 10)  # stty -a's local modes: its output is all there
         assert "EXIT=130" in screen
         final = [x for x in screen.splitlines() if x.startswith("STOPPED long-move with ASMC (exit 130)")]
         # the key, not the SIGINT the dashboard sent the loop for it; the reason code is operator's
