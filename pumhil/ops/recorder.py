@@ -288,22 +288,42 @@ def compute_metrics(columns: tuple[str, ...] | None, data: np.ndarray | None, *,
     ``pdo_dlcs``: the data bytes of each axis' (TPDO1, RPDO1) on this run's bus
     (``pumhil.protocol.timing.stage_pdo_dlcs`` of the stage, as ``pumhil check`` counts them);
     no default, so that no caller counts the bridge's 8 and 4 for another profile."""
-    from pumhil.protocol.timing import cycle_budget
-
-    doc: dict[str, Any] = {}
-    end = evaluation_end_s
-    window: dict[str, float | str | None] = {"start_s": evaluation_start_s, "end_s": end, "n_samples": 0}
     if running is not None:
         c: dict[str, int] = {}
         data = np.empty((0, 0))
         n = records_written
-        m = running.eq33()
-        exp = data
     else:
         if columns is None or data is None:
             raise ValueError("compute_metrics needs the recorded rows (columns, data) or running")
         c = {name: i for i, name in enumerate(columns)}
         n = len(data)
+    doc = _tracking(c, data, n, evaluation_start_s, evaluation_end_s, running)
+    cycles = int(loop_result.get("cycles", n))
+    doc["timing"], t_cyc = _timing(c, data, n, cycles, loop_result, lockstep, period_s, running)
+    span_s = cycles * period_s if lockstep else t_cyc
+    doc["bus"] = _bus(dict(loop_result.get("bus") or {}), bitrate, pdo_dlcs, period_s, host_time_s,
+                      span_s)
+    doc["records"] = {"written": records_written, "dropped": records_dropped}
+    doc["status"] = loop_result.get("status", "fault")
+    stop = loop_result.get("stop")
+    doc["stop_reason"] = None if not stop else f"{stop['reason']}: {stop['text']}"
+    doc["stop"] = stop
+    doc["exit_code"] = loop_result.get("exit_code") if exit_code is None else exit_code
+    doc["lead_in_s"] = loop_result.get("lead_in_s", 0.0)
+    doc["drives_disabled_confirmed"] = bool(loop_result.get("disabled_confirmed", False))
+    doc["warnings"] = list(loop_result.get("warnings", []))
+    doc["events"] = list(loop_result.get("events", []))[:200]
+    return doc
+
+
+def _tracking(c: dict[str, int], data: np.ndarray, n: int, start_s: float, end: float | None,
+              running: RunningMetrics | None) -> dict[str, Any]:
+    """Eq (33) over the evaluation window: x, y, ae_um and the window itself."""
+    window: dict[str, float | str | None] = {"start_s": start_s, "end_s": end, "n_samples": 0}
+    if running is not None:
+        m = running.eq33()
+        exp = data
+    else:
         phase = data[:, c["phase"]] if n else np.empty(0)
         exp = data[phase == EXPERIMENT_PHASE] if n else data
         m = None
@@ -311,11 +331,12 @@ def compute_metrics(columns: tuple[str, ...] | None, data: np.ndarray | None, *,
         t = exp[:, c["t_s"]]
         ex = exp[:, c["pos_x_mm"]] - exp[:, c["ref_x_mm"]]
         ey = exp[:, c["pos_y_mm"]] - exp[:, c["ref_y_mm"]]
-        mask = (t >= evaluation_start_s) & np.isfinite(ex) & np.isfinite(ey)
+        mask = (t >= start_s) & np.isfinite(ex) & np.isfinite(ey)
         if end is not None:
             mask &= t < end
         if mask.any():
-            m = windowed_metrics(t[mask], ex[mask], ey[mask], evaluation_start_s, end)
+            m = windowed_metrics(t[mask], ex[mask], ey[mask], start_s, end)
+    doc: dict[str, Any] = {}
     if m is None:
         doc["x"] = {"rms_um": None, "max_um": None}
         doc["y"] = {"rms_um": None, "max_um": None}
@@ -325,9 +346,13 @@ def compute_metrics(columns: tuple[str, ...] | None, data: np.ndarray | None, *,
         doc["x"], doc["y"], doc["ae_um"] = m["x"], m["y"], m["ae_um"]
         window["n_samples"] = m["n_samples"]
     doc["evaluation"] = window
+    return doc
 
+
+def _timing(c: dict[str, int], data: np.ndarray, n: int, cycles: int, loop_result: dict,
+            lockstep: bool, period_s: float, running: RunningMetrics | None) -> tuple[dict[str, Any], float]:
+    """The cycles' lateness, host time, overruns and wall time; and the cycles' own time, s."""
     over = int(loop_result.get("overruns", 0))
-    cycles = int(loop_result.get("cycles", n))
     if running is not None:
         lp = running.percentiles("lateness_us", (50, 99, 99.9, 100))
         hp = running.percentiles("host_us", (50, 99, 100))
@@ -336,7 +361,7 @@ def compute_metrics(columns: tuple[str, ...] | None, data: np.ndarray | None, *,
         host = data[:, c["host_us"]] if n else np.empty(0)
         lp = _pct(late, (50, 99, 99.9, 100))
         hp = _pct(host, (50, 99, 100))
-    doc["timing"] = {
+    timing: dict[str, Any] = {
         "lockstep": lockstep,
         "cycles": cycles,
         "experiment_cycles": int(loop_result.get("experiment_cycles", 0)),
@@ -352,10 +377,18 @@ def compute_metrics(columns: tuple[str, ...] | None, data: np.ndarray | None, *,
     # heartbeat period, a protocol constant): in lockstep, the speed of the stepping.
     t_cyc = (loop_result.get("t_cycles_end_ns", 0) - loop_result.get("t_cycles_start_ns", 0)) * 1e-9
     if t_cyc > 0:
-        doc["timing"]["cycles_wall_s"] = round(t_cyc, 4)
+        timing["cycles_wall_s"] = round(t_cyc, 4)
         if lockstep:
-            doc["timing"]["lockstep_speed_x"] = round(cycles * period_s / t_cyc, 3)
-    bus = dict(loop_result.get("bus") or {})
+            timing["lockstep_speed_x"] = round(cycles * period_s / t_cyc, 3)
+    return timing, t_cyc
+
+
+def _bus(bus: dict, bitrate: float, pdo_dlcs: tuple[int, int], period_s: float, host_time_s: float,
+         span_s: float) -> dict[str, Any]:
+    """The bus's counters, the load the cycle's frames imply and, over ``span_s`` (simulated
+    time in lockstep, wall time in real time), the load the traffic seen had."""
+    from pumhil.protocol.timing import cycle_budget
+
     budget = cycle_budget(bitrate, 2, host_time_s, period_s=period_s,
                           tpdo_dlc=pdo_dlcs[0], rpdo_dlc=pdo_dlcs[1])
     errors = sum(int(bus.get(k, 0)) for k in ("malformed", "send_errors"))
@@ -374,9 +407,6 @@ def compute_metrics(columns: tuple[str, ...] | None, data: np.ndarray | None, *,
                                "bit rate (pumhil.protocol.timing.cycle_budget)"),
         "last_error": bus.get("last_error", ""),
     }
-    # the traffic actually seen (sent + received, every id) over the cycles' time: simulated
-    # time in lockstep (one period per cycle), wall time in real time
-    span_s = cycles * period_s if lockstep else t_cyc
     bits = int(bus.get("bits_sent", 0)) + int(bus.get("bits_received", 0))
     if span_s > 0 and bits:
         bus_doc["frames_per_s"] = round((sent + received) / span_s, 1)
@@ -387,18 +417,7 @@ def compute_metrics(columns: tuple[str, ...] | None, data: np.ndarray | None, *,
     bus_doc["foreign_own_id_frames"] = int(bus.get("foreign_own_id_frames", 0))
     if bus.get("other_ids"):
         bus_doc["other_ids"] = dict(bus["other_ids"])
-    doc["bus"] = bus_doc
-    doc["records"] = {"written": records_written, "dropped": records_dropped}
-    doc["status"] = loop_result.get("status", "fault")
-    stop = loop_result.get("stop")
-    doc["stop_reason"] = None if not stop else f"{stop['reason']}: {stop['text']}"
-    doc["stop"] = stop
-    doc["exit_code"] = loop_result.get("exit_code") if exit_code is None else exit_code
-    doc["lead_in_s"] = loop_result.get("lead_in_s", 0.0)
-    doc["drives_disabled_confirmed"] = bool(loop_result.get("disabled_confirmed", False))
-    doc["warnings"] = list(loop_result.get("warnings", []))
-    doc["events"] = list(loop_result.get("events", []))[:200]
-    return doc
+    return bus_doc
 
 
 def write_json(path: Path, doc: dict) -> None:
