@@ -113,12 +113,9 @@ def _slot(fields: tuple[PdoField, ...], role: str) -> int:
     return -1
 
 
-@dataclass(frozen=True)
-class TpdoLayout:
-    """A TPDO as the loop reads it: ``struct_format`` and where position, statusword and
-    sample time are among the unpacked values (-1: not mapped)."""
+class _Mapped:
+    """What a PDO's mapped fields give: its struct format, its length and each role's slot."""
 
-    cob_id: int
     fields: tuple[PdoField, ...]
 
     @property
@@ -134,7 +131,16 @@ class TpdoLayout:
 
 
 @dataclass(frozen=True)
-class RpdoLayout:
+class TpdoLayout(_Mapped):
+    """A TPDO as the loop reads it: ``struct_format`` and where position, statusword and
+    sample time are among the unpacked values (-1: not mapped)."""
+
+    cob_id: int
+    fields: tuple[PdoField, ...]
+
+
+@dataclass(frozen=True)
+class RpdoLayout(_Mapped):
     """An RPDO as the loop writes it. ``command_per_v``: set-point units per volt of the
     controller's command (its sign is the command's direction); ``command_limit``: the
     largest set-point sent, in those units (the +-10 V the C-185 takes)."""
@@ -143,17 +149,6 @@ class RpdoLayout:
     fields: tuple[PdoField, ...]
     command_per_v: float
     command_limit: int
-
-    @property
-    def struct_format(self) -> str:
-        return _format(self.fields)
-
-    @property
-    def dlc(self) -> int:
-        return sum(f.bits for f in self.fields) // 8
-
-    def slot(self, role: str) -> int:
-        return _slot(self.fields, role)
 
 
 @dataclass(frozen=True)
