@@ -117,7 +117,7 @@ class Drives:
 
     def __init__(self, bus: can.BusABC, node_ids: tuple[int, int],
                  transient_send_errors: int = 0,
-                 layouts: tuple[AxisLayout, AxisLayout] | None = None):
+                 layouts: tuple[AxisLayout, AxisLayout] | None = None, poll_s: float = 0.0):
         self.bus = bus
         #: Up to this many consecutive sends may fail with a :func:`transient_send_error`:
         #: each drops its frame (counted) and the cycle goes on; one more is a lost bus.
@@ -193,7 +193,7 @@ class Drives:
         self._sock = _socketcand_socket(bus)
         self._send_batch = getattr(bus, "send_batch", None)
         #: busy-poll the sample window this long before a wait sleeps (0: never)
-        self.poll_ns = 0
+        self.poll_ns = int(poll_s * 1e9)
 
     # ------------------------------------------------------------------ sending
     def _send(self, msg: can.Message) -> None:
@@ -390,14 +390,11 @@ class Drives:
                     if self._untimed[axis] and not fresh[axis]:
                         self._owed[axis] += 1
                 return False
-            if now < poll_end:  # the CPU stays with the loop, its caches warm for the step
-                msg = recv(0.0)
-                if msg is not None and dispatch(msg, _mono()) and fresh[0] and fresh[1]:
-                    return True
-                continue
-            msg = recv(left if left < _RECV_SLICE_S else _RECV_SLICE_S)
+            # polling, the CPU stays with the loop and its caches warm for the step
+            timeout = 0.0 if now < poll_end else (left if left < _RECV_SLICE_S else _RECV_SLICE_S)
+            msg = recv(timeout)
             if msg is None:
-                if left > _RECV_SLICE_S and self.closed():
+                if timeout and left > _RECV_SLICE_S and self.closed():
                     raise BusLost("the bus connection was closed by the other end")
                 continue
             if dispatch(msg, _mono()) and fresh[0] and fresh[1]:

@@ -61,10 +61,13 @@ def sample_poll(lc: LoopConfig, lockstep: bool) -> bool:
     often (late TPDOs 22 against 2 in three alternated 20 s pairs, docs/benchmarks.md)."""
     if lc.sample_poll != "auto":
         return lc.sample_poll == "always"
-    cpus = sorted(os.sched_getaffinity(0))
-    loop_cpu = lc.cpu if lc.cpu is not None else cpus[-1]
-    others = [c for c in cpus if c != loop_cpu]
-    return lockstep and lc.realtime and len(others) >= _POLL_MIN_OTHERS
+    return lockstep and lc.realtime and len(_other_cpus(lc.cpu)) >= _POLL_MIN_OTHERS
+
+
+def _other_cpus(cpu: int | None) -> set[int]:
+    """The CPUs this process may use besides the loop's (``loop.cpu``; default the last)."""
+    cpus = set(os.sched_getaffinity(0))
+    return cpus - {max(cpus) if cpu is None else cpu}
 
 #: The nice value of pumhil's own threads during a real-time run (see _make_way).
 _OWN_NICE = 10
@@ -203,9 +206,7 @@ class _Run:
         from pumhil.ops.simproc import Simulator, SimulatorError
 
         plan, lc = self.plan, self.plan.stage.loop
-        cpus = sorted(os.sched_getaffinity(0))
-        loop_cpu = lc.cpu if lc.cpu is not None else cpus[-1]
-        others = {c for c in cpus if c != loop_cpu} or None
+        others = _other_cpus(lc.cpu) or None
         truth = plan.stage.simulation.truth
         self.sim = Simulator(lockstep=plan.lockstep,
                              node_ids=(plan.stage.axes.x.node_id, plan.stage.axes.y.node_id),
