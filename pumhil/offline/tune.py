@@ -167,8 +167,9 @@ def _second_stage(stage_path: str, overrides: list[str], controller: str, exp, t
     if controller != "asmc":
         return []
     gx, gy = stage.controllers.asmc.gamma_x, stage.controllers.asmc.gamma_y
-    sets = _best(*run, [(f"friction rate {g:g}", _gammas(gx, gy, None, g)) for g in FRICTION_RATES])
-    g = float(sets[0].split("=", 1)[1].strip("[]").split(",")[2])
+    options = [(f"friction rate {g:g}", _gammas(gx, gy, None, g)) for g in FRICTION_RATES]
+    sets = _best(*run, options)
+    g = FRICTION_RATES[[o[1] for o in options].index(sets)]
     return _best(*run, [(f"a1/a0 rates {m:g} (friction {g:g})", _gammas(gx, gy, m, g)) for m in MODEL_RATES])
 
 
