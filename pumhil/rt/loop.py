@@ -170,7 +170,7 @@ def run_loop(spec: LoopSpec, stop_flag: list[str | None]) -> LoopResult:
         pass
     except BusLost as exc:
         res.error_detail = drives.last_error_detail
-        sup.stop(Reason.BUS_LOST, f"bus lost: {exc}", _mono())
+        sup.bus_lost(f"bus lost: {exc}", _mono())
     except Exception as exc:  # noqa: BLE001 - a bug in the loop: stop the drives, report it
         _internal_error(res, sup, drives, exc)
     finally:
@@ -272,6 +272,8 @@ def _internal_error(res: LoopResult, sup: Supervisor, drives: Drives, exc: Excep
 
 
 def _shut_down(spec: LoopSpec, drives: Drives, sup: Supervisor, res: LoopResult) -> None:
+    if sup.trip is not None and drives.closed():
+        sup.bus_lost("bus lost: the bus connection was closed by the other end", _mono())
     if sup.trip is None or sup.trip.reason is not Reason.BUS_LOST:
         try:
             for n in drives.node_ids:

@@ -99,6 +99,10 @@ class Reason(enum.IntEnum):
 _BUS_OR_NODE = frozenset({Reason.MISSING_SAMPLES, Reason.STALE_SAMPLES, Reason.HEARTBEAT_LOSS,
                           Reason.NODE_STATE, Reason.BUS_LOST, Reason.NODE_MISSING,
                           Reason.ENABLE_TIMEOUT, Reason.BUS_OVERLOAD})
+#: What a lost connection looks like before its close is seen: a peer killed on a loaded
+#: machine closes its socket only when its kernel gets round to it, some cycles later.
+_SIGNS_OF_A_LOST_BUS = frozenset({Reason.MISSING_SAMPLES, Reason.STALE_SAMPLES,
+                                  Reason.HEARTBEAT_LOSS})
 
 
 @dataclass(frozen=True, slots=True)
@@ -110,15 +114,20 @@ class Trip:
     t_ns: int
     axis: str | None = None
     value: float | None = None
+    #: The reason the loop stopped on first, where a later finding explained it (bus_lost).
+    first_seen_as: Reason | None = None
 
     @property
     def exit_code(self) -> int:
         return self.reason.exit_code
 
     def as_dict(self) -> dict[str, object]:
-        return {"reason": self.reason.label, "code": int(self.reason), "text": self.text,
-                "t_ns": self.t_ns, "axis": self.axis, "value": self.value,
-                "exit_code": self.exit_code}
+        d: dict[str, object] = {"reason": self.reason.label, "code": int(self.reason),
+                                "text": self.text, "t_ns": self.t_ns, "axis": self.axis,
+                                "value": self.value, "exit_code": self.exit_code}
+        if self.first_seen_as is not None:
+            d["first_seen_as"] = self.first_seen_as.label
+        return d
 
 
 _FAULT = SW["fault"]
@@ -174,6 +183,16 @@ class Supervisor:
              value: float | None = None) -> Trip:
         """A stop the loop detected itself (bus lost, operator, node missing...)."""
         return self._set(reason, text, t_ns, axis, value)
+
+    def bus_lost(self, text: str, t_ns: int) -> Trip:
+        """The connection is gone. A stop on one of its signs (missing samples...) before is
+        this loss seen early: the trip becomes bus_lost, at the time of that first sign."""
+        trip = self.trip
+        if trip is not None and trip.reason in _SIGNS_OF_A_LOST_BUS:
+            self.trip = Trip(Reason.BUS_LOST, f"{text} (seen first as {trip.text})", trip.t_ns,
+                             trip.axis, trip.value, trip.reason)
+            return self.trip
+        return self._set(Reason.BUS_LOST, text, t_ns)
 
     def arm(self, t_ns: int) -> None:
         """The drives are enabled: from now on EMCY, drive state and heartbeat state trip."""

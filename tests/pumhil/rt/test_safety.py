@@ -185,6 +185,31 @@ def test_loop_reported_stops_and_their_exit_codes(reason, code):
                               "t_ns": 123, "axis": "y", "value": 2.0, "exit_code": code}
 
 
+def test_a_lost_bus_explains_missing_samples_seen_first_at_their_time():
+    s = armed()
+    for t in (1, 2, 3):
+        s.check_samples(t, False, True)
+    first = s.trip
+    trip = s.bus_lost("bus lost: closed", 50)
+    assert s.trip is trip and trip.reason is Reason.BUS_LOST and trip.exit_code == 4
+    assert trip.t_ns == first.t_ns == 3 and trip.axis == "x"
+    assert trip.text == f"bus lost: closed (seen first as {first.text})"
+    assert trip.as_dict()["first_seen_as"] == "missing_samples"
+    assert s.bus_lost("again", 60) is trip  # latched from then on
+
+
+@pytest.mark.parametrize("reason", [Reason.SOFT_LIMIT, Reason.OPERATOR, Reason.NODE_MISSING])
+def test_a_lost_bus_after_another_stop_leaves_that_stop(reason):
+    s = sup()
+    first = s.stop(reason, "because", 7)
+    assert s.bus_lost("bus lost: closed", 9) is first and "first_seen_as" not in first.as_dict()
+
+
+def test_a_lost_bus_with_no_stop_before_is_the_stop():
+    trip = sup().bus_lost("bus lost: closed", 9)
+    assert (trip.reason, trip.t_ns, trip.first_seen_as) == (Reason.BUS_LOST, 9, None)
+
+
 def test_every_reason_has_an_exit_code():
     for r in Reason:
         assert r.exit_code in (0, 3, 4, 5, 130)

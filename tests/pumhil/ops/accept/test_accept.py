@@ -8,7 +8,15 @@ import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import pytest
-from procs import ROOT, Listener, SimServer, pumhil
+from procs import (
+    ROOT,
+    STALL_SIGNS,
+    Listener,
+    RunEndedEarly,
+    SimServer,
+    pumhil,
+    retry_if_the_machine_stalls,
+)
 
 pytestmark = [pytest.mark.timeout(120), pytest.mark.usefixtures("no_leftover_processes")]
 
@@ -161,6 +169,7 @@ steps:
 """
 
 
+@retry_if_the_machine_stalls()
 def test_on_a_bus_the_drive_fault_is_skipped_and_a_missed_threshold_fails(tmp_path):
     script = tmp_path / "bus.yaml"
     script.write_text(SCRIPT_ON_A_BUS)
@@ -173,6 +182,9 @@ def test_on_a_bus_the_drive_fault_is_skipped_and_a_missed_threshold_fails(tmp_pa
     finally:
         lis.close()
         sim.close()
+    # the experiment runs in real time on this bus: a stall of the machine ends it early
+    if code == 4 and any(f"fault: {sign}" in err for sign in STALL_SIGNS):
+        raise RunEndedEarly(err[-1000:])
     assert code == 1, out[-3000:] + err[-2000:]
     suite, cases = junit(xml)
     assert (suite.get("tests"), suite.get("failures"), suite.get("skipped")) == ("3", "1", "1")

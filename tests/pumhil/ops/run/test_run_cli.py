@@ -294,6 +294,20 @@ def test_killing_the_simulator_is_detected_within_50_ms_exit_4(tmp_path):
     assert RUN_FILES <= {p.name for p in out.iterdir()}
 
 
+def test_silence_then_a_closed_connection_is_a_lost_bus(tmp_path):
+    # lockstep: the TPDOs stop at SYNC 1001, the connection closes at SYNC 1011, inside the
+    # stop's disable wait (20 ms): what a killed peer does where its kernel closes late
+    out = tmp_path / "run"
+    code, _, err = run("circle-10hz", "--sim", "--lockstep", "--no-dashboard", "--out", str(out),
+                       "--sim-fault", "drop:frame=tpdo,at=1.0,for=0.1",
+                       "--sim-fault", "disconnect:at=1.01")
+    assert code == 4, err
+    stop = metrics(out)["stop"]
+    assert stop["reason"] == "bus_lost" and stop["first_seen_as"] == "missing_samples", stop
+    assert "closed" in stop["text"] and "(seen first as x: no TPDO for 3 consecutive" in stop["text"]
+    assert "bus_lost" in err
+
+
 def test_a_missing_node_is_named_and_exits_4(tmp_path):
     sim = SimServer()
     lis = Listener(sim.port)
