@@ -43,20 +43,38 @@ class AxisVerdict:
         return None if self.max_latency_s is None else self.max_latency_s - self.latency_s
 
 
-def _rho(axis_cfg, wc, latency_s, family, period_s):
+#: (k1, k2, ks) over w_c: section 4.3's k1 = k2 = ks = w_c
+PAPER_SHAPE = (1.0, 1.0, 1.0)
+_GAINS = ("k1", "k2", "ks")
+
+
+def gain_shape(stage: StageConfig, axis: str) -> tuple[float, tuple[float, float, float]]:
+    """An axis' w_c (rad/s, of ``bandwidth_hz``) and its (k1, k2, ks) over w_c: the gains set
+    individually keep their ratio to w_c when the bandwidth changes."""
+    fb = stage.controllers.feedback
+    i = "xy".index(axis)
+    wc = 2 * math.pi * (fb.bandwidth_hz.x, fb.bandwidth_hz.y)[i]
+    k1, k2, ks = (g[i] / wc for g in fb.resolved())
+    return wc, (k1, k2, ks)
+
+
+def _rho(axis_cfg, wc, latency_s, family, period_s, shape=PAPER_SHAPE):
+    gains = None if shape == PAPER_SHAPE else (shape[0] * wc, shape[1] * wc, shape[2] * wc)
     return timing.loop_spectral_radius(axis_cfg.a1, axis_cfg.a0, axis_cfg.b0, wc, latency_s,
-                                       period_s=period_s, controller=family, velocity="backward")
+                                       period_s=period_s, controller=family, velocity="backward",
+                                       gains=gains)
 
 
-def _max_stable_latency(axis_cfg, wc, family, period_s, hi_s=2e-3) -> float | None:
-    if _rho(axis_cfg, wc, 0.0, family, period_s) >= 1.0:
+def _max_stable_latency(axis_cfg, wc, family, period_s, hi_s=2e-3,
+                        shape=PAPER_SHAPE) -> float | None:
+    if _rho(axis_cfg, wc, 0.0, family, period_s, shape) >= 1.0:
         return None
     lo, hi = 0.0, hi_s
-    if _rho(axis_cfg, wc, hi, family, period_s) < 1.0:
+    if _rho(axis_cfg, wc, hi, family, period_s, shape) < 1.0:
         return hi
     for _ in range(30):
         mid = 0.5 * (lo + hi)
-        if _rho(axis_cfg, wc, mid, family, period_s) < 1.0:
+        if _rho(axis_cfg, wc, mid, family, period_s, shape) < 1.0:
             lo = mid
         else:
             hi = mid
@@ -75,19 +93,20 @@ def verdict(stage: StageConfig, controller: str, *, bitrate_bps: float = 1_000_0
     budget = timing.stage_cycle_budget(stage, bitrate_bps, host_time_s, fd, data_bitrate_bps)
     out = []
     for i, (name, axis_cfg) in enumerate((("x", stage.axes.x), ("y", stage.axes.y))):
-        wc = 2 * math.pi * (stage.controllers.feedback.bandwidth_hz.x if name == "x"
-                            else stage.controllers.feedback.bandwidth_hz.y)
+        wc, shape = gain_shape(stage, name)
         L = budget.latency_s[i]
-        out.append(AxisVerdict(name, L, _rho(axis_cfg, wc, L, fam, period_s),
-                               _max_stable_latency(axis_cfg, wc, fam, period_s)))
+        out.append(AxisVerdict(name, L, _rho(axis_cfg, wc, L, fam, period_s, shape),
+                               _max_stable_latency(axis_cfg, wc, fam, period_s, shape=shape)))
     return out
 
 
-def _max_stable_bandwidth_hz(axis_cfg, latency_s, family, period_s, hi_hz) -> float | None:
+def _max_stable_bandwidth_hz(axis_cfg, latency_s, family, period_s, hi_hz,
+                             shape=PAPER_SHAPE) -> float | None:
     """The largest feedback bandwidth (Hz, up to ``hi_hz``) whose sampled loop is stable at
-    ``latency_s`` on the nominal model; None if none from 1 Hz is."""
+    ``latency_s`` on the nominal model, with the gains in ``shape`` to w_c; None if none from
+    1 Hz is."""
     def stable(hz: float) -> bool:
-        return _rho(axis_cfg, 2 * math.pi * hz, latency_s, family, period_s) < 1.0
+        return _rho(axis_cfg, 2 * math.pi * hz, latency_s, family, period_s, shape) < 1.0
 
     lo, hi = 1.0, hi_hz
     if not stable(lo):
@@ -125,10 +144,16 @@ def fixes(stage: StageConfig, controller: str, verdicts: list[AxisVerdict], *,
     for v, axis_cfg in zip(verdicts, (stage.axes.x, stage.axes.y), strict=True):
         if v.stable:
             continue
-        hz = _max_stable_bandwidth_hz(axis_cfg, v.latency_s, fam, period_s, now[v.axis])
+        _, shape = gain_shape(stage, v.axis)
+        hz = _max_stable_bandwidth_hz(axis_cfg, v.latency_s, fam, period_s, now[v.axis], shape)
         if hz is not None:
             # 5 % below the edge: the nominal model is a model
-            sets.append(f"controllers.feedback.bandwidth_hz.{v.axis}={math.floor(0.95 * hz)}")
+            new_hz = math.floor(0.95 * hz)
+            sets.append(f"controllers.feedback.bandwidth_hz.{v.axis}={new_hz}")
+            # a gain set on its own keeps its ratio to w_c
+            sets += [f"controllers.feedback.{name}.{v.axis}={k * 2 * math.pi * new_hz:.6g}"
+                     for name, k in zip(_GAINS, shape, strict=True)
+                     if getattr(stage.controllers.feedback, name) is not None]
             parts.append(f"{v.axis.upper()} stable up to {hz:.0f} Hz, now {now[v.axis]:g} Hz")
     if sets:
         proven.append("lower gains: " + " ".join(f"--set {x}" for x in sets) + f" ({'; '.join(parts)})")
@@ -143,14 +168,14 @@ def describe(stage: StageConfig, controller: str, verdicts: list[AxisVerdict], b
              bitrate_bps: float = 1_000_000, fd: bool = False, host_time_s: float = 100e-6,
              period_s: float = 1e-3) -> list[str]:
     lines = []
-    fb = stage.controllers.feedback
-    if fb.k1 is not None or fb.k2 is not None or fb.ks is not None:
-        lines.append("note: k1/k2/ks are set individually; the check assumes k1 = k2 = ks = 2 pi bandwidth_hz")
     for v in verdicts:
         m = "unstable at any latency" if v.max_latency_s is None else f"stable up to {v.max_latency_s * 1e6:.0f} µs"
         state = "ok" if v.stable else "UNSTABLE"
+        _, shape = gain_shape(stage, v.axis)
+        gains = "" if shape == PAPER_SHAPE else ("; k1, k2, ks = " + ", ".join(f"{k:.3g}" for k in shape)
+                                                 + " w_c")
         lines.append(f"{state}: {controller} axis {v.axis.upper()} on {bus_label}: latency {v.latency_s * 1e6:.0f} µs, "
-                     f"spectral radius {v.spectral_radius:.3f} (nominal model; {m})")
+                     f"spectral radius {v.spectral_radius:.3f} (nominal model{gains}; {m})")
     for i, fix in enumerate(fixes(stage, controller, verdicts, bitrate_bps=bitrate_bps, fd=fd,
                                   host_time_s=host_time_s, period_s=period_s)):
         lines.append(f"  {'fix:' if i == 0 else 'or: '} {fix}")

@@ -373,7 +373,8 @@ def _expm(m: Matrix) -> Matrix:
 
 def loop_spectral_radius(a1: float, a0: float, b0: float, wc_rad_s: float, delay_s: float,
                          period_s: float = d.CYCLE_PERIOD_S, controller: str = "smc",
-                         velocity: str = "backward") -> float:
+                         velocity: str = "backward",
+                         gains: tuple[float, float, float] | None = None) -> float:
     """Spectral radius of the sampled loop, exactly: < 1 is stable.
 
     The nominal plant ``qdd + a1 qd + a0 q = b0 u`` is discretised exactly (zero-order hold)
@@ -381,7 +382,8 @@ def loop_spectral_radius(a1: float, a0: float, b0: float, wc_rad_s: float, delay
     split where the input switches). The controller is the linear part of :func:`_loop_gain`'s
     (regulation to 0, rectangle-rule integral); ``velocity`` is ``"backward"``
     (``(q_k - q_(k-1)) / T``) or ``"ideal"`` (the true velocity at the sample, i.e. a
-    lag-free estimator).
+    lag-free estimator). ``gains``: ``(k1, k2, ks)`` of eqs (14), (15) where they are not all
+    ``wc_rad_s`` (section 4.3's choice); PID has the same linear part without the model's terms.
     """
     import numpy as np
 
@@ -390,11 +392,11 @@ def loop_spectral_radius(a1: float, a0: float, b0: float, wc_rad_s: float, delay
         raise ValueError("delay_s must be >= 0")
     if velocity not in ("backward", "ideal"):
         raise ValueError(f"velocity must be 'backward' or 'ideal', got {velocity!r}")
-    k1 = k2 = ks = wc_rad_s
+    k1, k2, ks = (wc_rad_s,) * 3 if gains is None else gains
     if controller == "smc":
         cq, cv, ci = (a0 - k2 - ks * k1) / b0, (a1 - k1 - ks) / b0, -ks * k2 / b0
-    elif controller == "pid":
-        cq, cv, ci = -(wc_rad_s**2 + wc_rad_s) / b0, -2.0 * wc_rad_s / b0, -wc_rad_s**2 / b0
+    elif controller == "pid":   # kp = k2 + ks k1, kd = k1 + ks, ki = ks k2 (PidParams)
+        cq, cv, ci = -(k2 + ks * k1) / b0, -(k1 + ks) / b0, -ks * k2 / b0
     else:
         raise ValueError(f"controller must be 'smc' or 'pid', got {controller!r}")
     A = np.array([[0.0, 1.0], [-a0, -a1]])

@@ -3,10 +3,12 @@ check and budget both print (issue 14)."""
 
 from __future__ import annotations
 
+import math
 import re
 import subprocess
 import sys
 
+import pytest
 from procs import ROOT, env
 
 from pumhil.config import load_stage
@@ -62,3 +64,25 @@ def test_check_and_budget_give_the_same_first_fix():
     c = run("check", "--controller", "asmc")
     first = re.search(r"fix: (lower gains: [^\n;]*)", b).group(1)
     assert first in " ".join(c.split())  # check wraps its lines
+
+
+def test_gains_set_one_by_one_are_the_gains_checked():
+    # Y at 60 Hz is stable at 660 µs with k1 = k2 = ks = w_c; ks at 2.5 w_c is not
+    even = ["controllers.feedback.bandwidth_hz.x=60", "controllers.feedback.bandwidth_hz.y=60"]
+    w = 2 * math.pi * 60
+    hot = even + [f"controllers.feedback.ks={{x: {w}, y: {2.5 * w}}}"]
+    assert all(v.stable for v in _verdicts(load_stage(None, even), 200e-6))
+    vs = _verdicts(load_stage(None, hot), 200e-6)
+    assert vs[0].stable and not vs[1].stable
+    wc, shape = budget.gain_shape(load_stage(None, hot), "y")
+    assert wc == w and shape == (1.0, 1.0, 2.5)
+    # the fix lowers ks with the bandwidth, keeping its ratio, and the same check passes it
+    fix = budget.fixes(load_stage(None, hot), "asmc", vs, host_time_s=200e-6, **CLASSIC)[0]
+    sets = re.findall(r"--set (\S+)", fix)
+    assert [s.split("=")[0] for s in sets] == ["controllers.feedback.bandwidth_hz.y",
+                                               "controllers.feedback.ks.y"]
+    fixed = load_stage(None, hot + sets)
+    assert budget.gain_shape(fixed, "y")[1] == pytest.approx((1.0, 1.0, 2.5))
+    assert all(v.stable for v in _verdicts(fixed, 200e-6))
+    lines = budget.describe(load_stage(None, hot), "asmc", vs, "classic CAN", host_time_s=200e-6)
+    assert any("UNSTABLE: asmc axis Y" in ln and "k1, k2, ks = 1, 1, 2.5 w_c" in ln for ln in lines)

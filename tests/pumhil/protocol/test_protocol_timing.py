@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 
 from pumhil.protocol import timing
@@ -181,3 +183,22 @@ def test_discrete_loop_stability_matches_the_doc_claims():
     assert r(a1, a0, b0, wc, 1e-3 - 1e-9) == pytest.approx(r(a1, a0, b0, wc, 1e-3), abs=1e-4)
     with pytest.raises(ValueError):
         r(a1, a0, b0, wc, -1e-6)
+
+
+def test_the_loop_check_takes_the_gains_one_by_one():
+    r = timing.loop_spectral_radius
+    a1, a0, b0, w = 184.2, 460.8, 1839.0, 2 * math.pi * 60
+    # section 4.3's gains are the default, in both families
+    for fam in ("smc", "pid"):
+        assert r(a1, a0, b0, w, 660e-6, controller=fam, gains=(w, w, w)) == r(a1, a0, b0, w, 660e-6,
+                                                                               controller=fam)
+    # on a double integrator the model's terms are zero: ASMC's linear part is PID's
+    g = (0.8 * w, 3.0 * w, 1.4 * w)
+    assert r(0.0, 0.0, b0, w, 500e-6, gains=g) == pytest.approx(r(0.0, 0.0, b0, w, 500e-6,
+                                                                   controller="pid", gains=g))
+    # a larger sliding gain ks raises the loop gain: stable at 1.0 w_c, not at 2.5 w_c
+    assert r(a1, a0, b0, w, 660e-6, gains=(w, w, w)) < 1.0 < r(a1, a0, b0, w, 660e-6,
+                                                               gains=(w, w, 2.5 * w))
+    # no delay, ideal velocity: the continuous loop s^3 + (k1+ks) s^2 + (k2+ks k1) s + ks k2 is
+    # Hurwitz for any positive gains, and its samples at 1 kHz from these gains still are
+    assert r(a1, a0, b0, w, 0.0, velocity="ideal", gains=(0.5 * w, 2.0 * w, 1.5 * w)) < 1.0
