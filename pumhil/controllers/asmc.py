@@ -67,7 +67,7 @@ from .base import (
     saturate,
     sign,
 )
-from .prediction import advance_reference, predict_state
+from .prediction import at_actuation
 
 THETA_X_NAMES = ("a1_per_s", "a0_per_s2", "f1_mm_s2", "c1_mm_s2", "f2c2_mm_s2")
 THETA_Y_NAMES = ("a1_per_s", "a0_per_s2", "f1_mm_s2", "f2_mm_s2")
@@ -277,11 +277,8 @@ class AsmcController(Controller):
         rax, ray = ref.acc_mm_s2
         lead = self._lead_s
         if lead > 0.0:
-            (bx, a1x, a0x), (by, a1y, a0y) = self._model
-            qx, vx = predict_state(qx, vx, self._u_x, bx, a1x, a0x, lead)
-            qy, vy = predict_state(qy, vy, self._u_y, by, a1y, a0y, lead)
-            rx, rvx = advance_reference(rx, rvx, rax, lead)
-            ry, rvy = advance_reference(ry, rvy, ray, lead)
+            qx, vx, qy, vy, rx, rvx, ry, rvy = at_actuation(
+                qx, vx, qy, vy, rx, rvx, rax, ry, rvy, ray, (self._u_x, self._u_y), self._model, lead)
 
         # (18), (20): explicit Euler over the period that just ended.
         tx = self._theta_x

@@ -96,7 +96,7 @@ from typing import TYPE_CHECKING, Any
 
 from .asmc import THETA_X_NAMES, THETA_Y_NAMES, AsmcController, AsmcParams, _check_bounds
 from .base import Reference, check_finite, check_vector, saturate, sign
-from .prediction import advance_reference, predict_state
+from .prediction import at_actuation
 
 if TYPE_CHECKING:  # pragma: no cover - the stage config is only read
     from pumhil.config import StageConfig
@@ -449,11 +449,8 @@ class AsmcPlusController(AsmcController):
         rax, ray = ref.acc_mm_s2
         lead = self._lead_s
         if lead > 0.0:  # the delay compensation of the feedback, as ASMC's
-            (bx, a1x, a0x), (by, a1y, a0y) = self._model
-            qx, vx = predict_state(qx, vx, self._u_x, bx, a1x, a0x, lead)
-            qy, vy = predict_state(qy, vy, self._u_y, by, a1y, a0y, lead)
-            rx, rvx = advance_reference(rx, rvx, rax, lead)
-            ry, rvy = advance_reference(ry, rvy, ray, lead)
+            qx, vx, qy, vy, rx, rvx, ry, rvy = at_actuation(
+                qx, vx, qy, vy, rx, rvx, rax, ry, rvy, ray, (self._u_x, self._u_y), self._model, lead)
         # (P7): the reference velocity as the estimator sees the stage's (matched_reference_velocity).
         if self._matched:
             if have_prev:

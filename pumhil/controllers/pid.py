@@ -46,7 +46,7 @@ from .base import (
     check_vector,
     saturate,
 )
-from .prediction import advance_reference, predict_state
+from .prediction import at_actuation
 
 
 @dataclass(frozen=True)
@@ -160,11 +160,8 @@ class PidController(Controller):
         lead = self._lead_s
         if lead > 0.0:
             rax, ray = ref.acc_mm_s2
-            (bx, a1x, a0x), (by, a1y, a0y) = self._model
-            qx, vx = predict_state(qx, vx, self._u_x, bx, a1x, a0x, lead)
-            qy, vy = predict_state(qy, vy, self._u_y, by, a1y, a0y, lead)
-            rx, rvx = advance_reference(rx, rvx, rax, lead)
-            ry, rvy = advance_reference(ry, rvy, ray, lead)
+            qx, vx, qy, vy, rx, rvx, ry, rvy = at_actuation(
+                qx, vx, qy, vy, rx, rvx, rax, ry, rvy, ray, (self._u_x, self._u_y), self._model, lead)
         kp, ki, kd = self._kp, self._ki, self._kd
         ex = qx - rx
         ey = qy - ry

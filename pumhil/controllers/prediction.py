@@ -42,3 +42,20 @@ def advance_reference(
 ) -> tuple[float, float]:
     """Reference position (mm) and velocity (mm/s) ``lead_s`` ahead, second order."""
     return pos_mm + (vel_mm_s + 0.5 * acc_mm_s2 * lead_s) * lead_s, vel_mm_s + acc_mm_s2 * lead_s
+
+
+Model2 = tuple[tuple[float, float, float], tuple[float, float, float]]
+
+
+def at_actuation(qx: float, vx: float, qy: float, vy: float, rx: float, rvx: float, rax: float,
+                 ry: float, rvy: float, ray: float, u_prev_v: tuple[float, float], model: Model2,
+                 lead_s: float) -> tuple[float, float, float, float, float, float, float, float]:
+    """Both axes ``lead_s`` ahead: the state (:func:`predict_state`, each axis on its model
+    ``(b0, a1, a0)`` and previous command) and the reference (:func:`advance_reference`), as
+    ``(qx, vx, qy, vy, rx, rvx, ry, rvy)``."""
+    (bx, a1x, a0x), (by, a1y, a0y) = model
+    qx, vx = predict_state(qx, vx, u_prev_v[0], bx, a1x, a0x, lead_s)
+    qy, vy = predict_state(qy, vy, u_prev_v[1], by, a1y, a0y, lead_s)
+    rx, rvx = advance_reference(rx, rvx, rax, lead_s)
+    ry, rvy = advance_reference(ry, rvy, ray, lead_s)
+    return qx, vx, qy, vy, rx, rvx, ry, rvy

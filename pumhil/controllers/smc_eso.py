@@ -91,7 +91,7 @@ from .base import (
     saturate,
     sign,
 )
-from .prediction import advance_reference, predict_state
+from .prediction import at_actuation
 
 ESO_METHODS = ("zoh_current", "euler")
 
@@ -352,10 +352,8 @@ class SmcEsoController(Controller):
         (bx, a1x, a0x), (by, a1y, a0y) = self._model
         lead = self._lead_s
         if lead > 0.0:
-            qx, vx = predict_state(qx, vx, self._u_x, bx, a1x, a0x, lead)
-            qy, vy = predict_state(qy, vy, self._u_y, by, a1y, a0y, lead)
-            rx, rvx = advance_reference(rx, rvx, rax, lead)
-            ry, rvy = advance_reference(ry, rvy, ray, lead)
+            qx, vx, qy, vy, rx, rvx, ry, rvy = at_actuation(
+                qx, vx, qy, vy, rx, rvx, rax, ry, rvy, ray, (self._u_x, self._u_y), self._model, lead)
         k1, k2, ks, beta = self._k1, self._k2, self._ks, self._beta
         ex = qx - rx
         ey = qy - ry

@@ -11,7 +11,7 @@ import pytest
 import scipy.linalg
 
 from pumhil.controllers import CONTROLLERS, PAPER_MODELS, PARAMS, Reference, make_controller
-from pumhil.controllers.prediction import advance_reference, predict_state
+from pumhil.controllers.prediction import advance_reference, at_actuation, predict_state
 
 MX = PAPER_MODELS[0]
 
@@ -86,3 +86,11 @@ def test_compensation_restores_tracking_under_actuation_delay(name, stage_sim, c
     compensated = rms_um(0.5e-3, 5)
     assert compensated < 1.5 * no_delay + 0.5
     assert uncompensated > 2.0 * compensated
+
+
+def test_both_axes_at_actuation_by_hand():
+    # X: qdd = 4 * 0.5 - 1 * 2 - 2 * 1 = -2; q = 1 + (2 - 0.1) 0.1, v = 2 - 0.2
+    # Y: at rest on a zero command: stays; references: 0 + (1 + 0.5) 0.1, 1 + 10 * 0.1
+    model = ((4.0, 1.0, 2.0), (3.0, 1.0, 1.0))
+    got = at_actuation(1.0, 2.0, 0.0, 0.0, 0.0, 1.0, 10.0, 0.5, 0.0, 0.0, (0.5, 0.0), model, 0.1)
+    assert got == pytest.approx((1.19, 1.8, 0.0, 0.0, 0.15, 2.0, 0.5, 0.0))
