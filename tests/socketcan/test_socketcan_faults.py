@@ -229,7 +229,9 @@ def test_enobufs_for_good_is_a_lost_bus(tmp_path):
     assert m["bus"]["frames_dropped"] == 3, m["bus"]
     assert "No buffer space available" in m["bus"]["last_error"], m["bus"]
     stopped_in_records(run.out, trip_recorded=m["stop"]["reason"] != "bus_lost")
-    # vcan (without echo) hands a frame to the local sockets as it is queued: the flood's 4
-    # that fit are on the wire, nothing else; none of pumhil's, the disable neither
+    # vcan (without echo) hands a frame to the local sockets as it is queued: the 4 that fit
+    # are on the wire, nothing else; none of pumhil's, the disable neither. They are the
+    # flood's, or the simulator's heartbeats where the loop was held past SYNC_QUIET_PERIODS
+    # (2 s: a slow guest's ip and tc) and the heartbeats went back to the wall clock first.
     late = [f for f in wire if f.t > q.t_plugged]
-    assert [f.can_id for f in late] == [0x001] * 4, late
+    assert len(late) == 4 and {f.can_id for f in late} <= {0x001, 0x701, 0x702}, late
