@@ -17,6 +17,11 @@ tests/pumhil/rt/test_loop.py), with the profile's latencies. A metric over the t
 set against the bridge's range over --seeds noise seeds (5) on the same timing: a 401 module's
 0.305 mV steps, not the bridge's 1 mV, give a different sample path, as another seed does.
 
+The verdict (exit 1 if off by more than --tolerance) is on the means over --mean-seeds noise
+seeds (20), the profile's (compare's exact model of its lockstep run) against the bridge's on
+the same timing. One run's maximum error is one sample path's, and the bridge's own maxima move
+by up to 133 % from seed to seed (printed beside them): 5 seeds' means still differ by up to 13 %.
+
 Cost: one cycle's bus work of pumhil.rt.drives.Drives with a bus that discards what is sent
 (SYNC, both TPDOs dispatched, both RPDOs encoded and sent), median ns, for the Drives of
 --before (a git revision; default the commit before issue 16's) and of the working tree, with
@@ -97,6 +102,56 @@ def seed_ranges(experiment: str, controller: str, profile: str, seeds: int) -> l
     return [(min(col), max(col)) for col in zip(*rows)]
 
 
+def seed_means(experiment: str, controller: str, profile: str,
+               seeds: int) -> tuple[list[float], list[float], list[float]]:
+    """Per metric, the mean over noise seeds 0..seeds-1 of ``profile``'s lockstep run (compare's
+    exact model of it, held equal by tests/pumhil/rt/test_loop.py) and of the bridge's on the
+    same timing, and the bridge's spread over those seeds (max / min - 1)."""
+    from pumhil.config import load_experiment, load_stage
+    from pumhil.offline.compare import BusLockstep, simulate
+
+    stage = load_stage(None, [f"drives.profile={profile}"])
+    exp = load_experiment(experiment, stage.limits)
+    own = [[metric(simulate(exp, controller, stage, bus=BusLockstep.for_stage(stage), seed=k).metrics, a, n)
+            for a, n in METRICS] for k in range(seeds)]
+    bridge = [bridge_at(experiment, controller, profile, seed=k) for k in range(seeds)]
+    spread = [max(col) / min(col) - 1.0 if min(col) else 0.0 for col in zip(*bridge)]
+    return ([statistics.fmean(col) for col in zip(*own)], [statistics.fmean(col) for col in zip(*bridge)],
+            spread)
+
+
+def model_of(experiment: str, controller: str, profile: str) -> list[float]:
+    """``profile``'s metrics by compare's model of its lockstep run, at the stage's seed."""
+    from pumhil.config import load_experiment, load_stage
+    from pumhil.offline.compare import BusLockstep, simulate
+
+    stage = load_stage(None, [f"drives.profile={profile}"])
+    m = simulate(load_experiment(experiment, stage.limits), controller, stage,
+                 bus=BusLockstep.for_stage(stage)).metrics
+    return [metric(m, a, n) for a, n in METRICS]
+
+
+def means(experiments: list[str], controller: str, tolerance: float, seeds: int) -> bool:
+    """The verdict: each standard profile's seed means against the bridge's on the same timing.
+    One run's maximum is one noise path's: the bridge's own moves by up to 133 % from seed to
+    seed (printed beside each)."""
+    print(f"means over noise seeds 0-{seeds - 1}, each profile against the bridge on its timing "
+          f"(ratios {', '.join(a + '.' + (n or '') for a, n in METRICS)}; then the bridge's own "
+          f"max / min - 1 over the seeds):")
+    worst = 0.0
+    for exp in experiments:
+        for p in PROFILES[1:]:
+            mine, base, spread = seed_means(exp, controller, p, seeds)
+            r = _ratios(mine, base)
+            off = max(abs(x - 1.0) for x in r)
+            worst = max(worst, off)
+            print(f"  {exp:18} {p:15} " + " ".join(f"{x:.3f}" for x in r) + ("  OVER" if off > tolerance else "    ")
+                  + "   bridge: " + " ".join(f"{x:.3f}" for x in spread), flush=True)
+    print(f"largest deviation of a seed mean from the bridge's: {100 * worst:.2f} % "
+          f"(tolerance {100 * tolerance:.0f} %)")
+    return worst <= tolerance
+
+
 def _ratios(vals: list[float], base: list[float]) -> list[float]:
     return [v / b if b else float("nan") for v, b in zip(vals, base)]
 
@@ -104,6 +159,7 @@ def _ratios(vals: list[float], base: list[float]) -> list[float]:
 def runs(experiments: list[str], controller: str, tolerance: float, seeds: int) -> bool:
     worst = 0.0
     over = in_spread = 0
+    exact = True
     with tempfile.TemporaryDirectory(prefix="bench-profiles-") as tmp:
         print(f"{'experiment':18} {'profile':15} " + " ".join(f"{a + '.' + (n or ''):>10}" for a, n in METRICS)
               + "   ratios to the bridge: on this bus timing | on the bridge's own bus")
@@ -114,6 +170,9 @@ def runs(experiments: list[str], controller: str, tolerance: float, seeds: int) 
                 vals = [metric(docs[p], a, n) for a, n in METRICS]
                 line = f"{exp:18} {p:15} " + " ".join(f"{v:10.3f}" for v in vals)
                 if p != PROFILES[0]:
+                    # the seed means below use this model of the run: it must be the run
+                    model = model_of(exp, controller, p)
+                    exact = exact and all(abs(m - v) <= 1e-9 * max(1.0, abs(v)) for m, v in zip(model, vals))
                     same = _ratios(vals, bridge_at(exp, controller, p))
                     off = max(abs(r - 1.0) for r in same)
                     worst = max(worst, off)
@@ -126,10 +185,11 @@ def runs(experiments: list[str], controller: str, tolerance: float, seeds: int) 
                 print(line, flush=True)
     print(f"largest deviation from the bridge on the same bus timing: {100 * worst:.2f} % "
           f"(tolerance {100 * tolerance:.0f} %)")
+    print(f"compare's model of each standard profile's run gives its metrics (to 1e-9): {exact}")
     if over:
         print(f"of the {over} metrics over the tolerance, {in_spread} are within the bridge's own range "
               f"over noise seeds 0-{seeds - 1} on the same timing (the metric's printed digits)")
-    return worst <= tolerance
+    return exact
 
 
 def _spread(exp: str, controller: str, profile: str, seeds: int, vals: list[float],
@@ -235,11 +295,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeats", type=int, default=11)
     p.add_argument("--seeds", type=int, default=5,
                    help="a metric over the tolerance: the bridge's range over this many noise seeds")
+    p.add_argument("--mean-seeds", type=int, default=20,
+                   help="the verdict: means over this many noise seeds (5 do not resolve 5 %% on "
+                        "a maximum)")
     a = p.parse_args(argv)
     cost(a.before, a.calls, a.repeats)
     if a.codec_only:
         return 0
-    return 0 if runs(a.experiments.split(","), a.controller, a.tolerance, a.seeds) else 1
+    exps = a.experiments.split(",")
+    exact = runs(exps, a.controller, a.tolerance, a.seeds)
+    return 0 if means(exps, a.controller, a.tolerance, a.mean_seeds) and exact else 1
 
 
 if __name__ == "__main__":
