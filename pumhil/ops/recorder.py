@@ -280,14 +280,15 @@ def _pct(a: np.ndarray, qs: tuple[float, ...]) -> list[float | None]:
 def compute_metrics(columns: tuple[str, ...] | None, data: np.ndarray | None, *, evaluation_start_s: float,
                     evaluation_end_s: float | None, loop_result: dict, records_written: int,
                     records_dropped: int, lockstep: bool, bitrate: float, pdo_dlcs: tuple[int, int],
-                    period_s: float = 0.001, host_time_s: float = 200e-6,
+                    heartbeats: int, period_s: float = 0.001, host_time_s: float = 200e-6,
                     exit_code: int | None = None, running: RunningMetrics | None = None) -> dict:
     """metrics.json from the loop's result and either the recorded rows (``columns``, ``data``:
     a records.csv read back) or the :class:`RunningMetrics` a run kept (``running``).
 
     ``pdo_dlcs``: the data bytes of each axis' (TPDO1, RPDO1) on this run's bus
     (``pumhil.protocol.timing.stage_pdo_dlcs`` of the stage, as ``pumhil check`` counts them);
-    no default, so that no caller counts the bridge's 8 and 4 for another profile."""
+    no default, so that no caller counts the bridge's 8 and 4 for another profile; and
+    ``heartbeats``, its nodes (``stage_heartbeats``)."""
     if running is not None:
         c: dict[str, int] = {}
         data = np.empty((0, 0))
@@ -301,8 +302,8 @@ def compute_metrics(columns: tuple[str, ...] | None, data: np.ndarray | None, *,
     cycles = int(loop_result.get("cycles", n))
     doc["timing"], t_cyc = _timing(c, data, n, cycles, loop_result, lockstep, period_s, running)
     span_s = cycles * period_s if lockstep else t_cyc
-    doc["bus"] = _bus(dict(loop_result.get("bus") or {}), bitrate, pdo_dlcs, period_s, host_time_s,
-                      span_s)
+    doc["bus"] = _bus(dict(loop_result.get("bus") or {}), bitrate, pdo_dlcs, heartbeats, period_s,
+                      host_time_s, span_s)
     doc["records"] = {"written": records_written, "dropped": records_dropped}
     doc["status"] = loop_result.get("status", "fault")
     stop = loop_result.get("stop")
@@ -383,14 +384,15 @@ def _timing(c: dict[str, int], data: np.ndarray, n: int, cycles: int, loop_resul
     return timing, t_cyc
 
 
-def _bus(bus: dict, bitrate: float, pdo_dlcs: tuple[int, int], period_s: float, host_time_s: float,
+def _bus(bus: dict, bitrate: float, pdo_dlcs: tuple[int, int], heartbeats: int, period_s: float,
+         host_time_s: float,
          span_s: float) -> dict[str, Any]:
     """The bus's counters, the load the cycle's frames imply and, over ``span_s`` (simulated
     time in lockstep, wall time in real time), the load the traffic seen had."""
     from pumhil.protocol.timing import cycle_budget
 
     budget = cycle_budget(bitrate, 2, host_time_s, period_s=period_s,
-                          tpdo_dlc=pdo_dlcs[0], rpdo_dlc=pdo_dlcs[1])
+                          tpdo_dlc=pdo_dlcs[0], rpdo_dlc=pdo_dlcs[1], heartbeats=heartbeats)
     errors = sum(int(bus.get(k, 0)) for k in ("malformed", "send_errors"))
     sent = int(bus.get("frames_sent", 0))
     received = int(bus.get("frames_received", 0))
@@ -403,8 +405,8 @@ def _bus(bus: dict, bitrate: float, pdo_dlcs: tuple[int, int], period_s: float, 
         "bitrate": bitrate,
         "load_estimate": round(budget.total_load, 4),
         "load_estimate_note": (f"worst-case bits of the 1 kHz cycle (TPDO1 {pdo_dlcs[0]} and RPDO1 "
-                               f"{pdo_dlcs[1]} bytes per axis, the profile's mapping) + heartbeats / "
-                               "bit rate (pumhil.protocol.timing.cycle_budget)"),
+                               f"{pdo_dlcs[1]} bytes per axis, the profile's mapping) + {heartbeats} "
+                               "nodes' heartbeats / bit rate (pumhil.protocol.timing.cycle_budget)"),
         "last_error": bus.get("last_error", ""),
     }
     bits = int(bus.get("bits_sent", 0)) + int(bus.get("bits_received", 0))

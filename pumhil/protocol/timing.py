@@ -48,7 +48,8 @@ if TYPE_CHECKING:  # numpy is imported where it is used: the codecs do not need 
 
 __all__ = [
     "INTERMISSION_BITS", "FD_LENGTHS", "FrameBits", "frame_bits", "frame_time_s",
-    "FrameTiming", "Budget", "cycle_budget", "profile_pdo_dlcs", "stage_pdo_dlcs", "stage_cycle_budget",
+    "FrameTiming", "Budget", "cycle_budget", "profile_pdo_dlcs", "stage_pdo_dlcs", "stage_heartbeats",
+    "stage_cycle_budget",
     "lockstep_latency_s", "render_markdown", "loop_phase_margin_deg",
     "loop_delay_margin_s", "loop_spectral_radius", "main",
 ]
@@ -161,6 +162,8 @@ class Budget:
     fd: bool
     n_axes: int
     axes: tuple[str, ...]
+    heartbeats: int
+    """Heartbeat producers: the nodes (one per axis, or two with a separate encoder module)."""
     host_time_s: float
     period_s: float
     frames: tuple[FrameTiming, ...]
@@ -194,8 +197,10 @@ def cycle_budget(bitrate: float = d.BITRATE_BPS, n_axes: int = 2,
                  data_bitrate_bps: float | None = None, *,
                  period_s: float = d.CYCLE_PERIOD_S,
                  heartbeat_period_s: float = d.HEARTBEAT_PERIOD_MS / 1000.0,
-                 tpdo_dlc: int = d.TPDO1_FRAME.dlc, rpdo_dlc: int = d.RPDO1_FRAME.dlc) -> Budget:
+                 tpdo_dlc: int = d.TPDO1_FRAME.dlc, rpdo_dlc: int = d.RPDO1_FRAME.dlc,
+                 heartbeats: int | None = None) -> Budget:
     """The worst-case budget of one cycle with ``n_axes`` drives (node ids 1..n_axes).
+    ``heartbeats``: the nodes producing one (``n_axes`` by default; :func:`stage_heartbeats`).
 
     ``tpdo_dlc``/``rpdo_dlc``: the data bytes of each axis' TPDO1 and RPDO1, the bridge's 8 and 4
     by default; a standard profile's are its mapping's (:func:`stage_cycle_budget`).
@@ -225,14 +230,17 @@ def cycle_budget(bitrate: float = d.BITRATE_BPS, n_axes: int = 2,
     frames = (sync, *tpdos, *rpdos)
     cycle_time = sum(f.time_s for f in frames)
     hb = timing(d.HEARTBEAT_FRAME, 1, "HEARTBEAT")
-    heartbeat_load = n_axes * hb.time_s / heartbeat_period_s
+    n_hb = n_axes if heartbeats is None else heartbeats
+    if n_hb < 0:
+        raise ValueError(f"heartbeats must be >= 0, got {heartbeats}")
+    heartbeat_load = n_hb * hb.time_s / heartbeat_period_s
     tpdo_chain = sum(f.time_s for f in tpdos)
     rpdo_chain = tuple(sum(f.time_s for f in rpdos[: k + 1]) for k in range(n_axes))
     latency = tuple(tpdo_chain + host_time_s + r for r in rpdo_chain)
     blocking = hb.time_s
     return Budget(
         bitrate_bps=bitrate, data_bitrate_bps=data_bitrate_bps, fd=fd, n_axes=n_axes,
-        axes=axes, host_time_s=host_time_s, period_s=period_s, frames=frames,
+        axes=axes, heartbeats=n_hb, host_time_s=host_time_s, period_s=period_s, frames=frames,
         cycle_bits=sum(f.bits for f in frames), cycle_time_s=cycle_time,
         bus_load=cycle_time / period_s, heartbeat_time_s=hb.time_s,
         heartbeat_load=heartbeat_load, total_load=cycle_time / period_s + heartbeat_load,
@@ -259,15 +267,22 @@ def stage_pdo_dlcs(stage: Any) -> tuple[int, int]:
     return profile_pdo_dlcs(stage.drives.profile, stage.drives.setpoint)
 
 
+def stage_heartbeats(stage: Any) -> int:
+    """The stage's heartbeat producers: each axis' node, and its encoder module where
+    ``drives.<axis>.encoder_node_id`` makes it a node of its own."""
+    return 2 + sum(getattr(stage.drives, a).encoder_node_id is not None for a in ("x", "y"))
+
+
 def stage_cycle_budget(stage: Any, bitrate: float | None = None, host_time_s: float | None = None,
                        fd: bool = False, data_bitrate_bps: float | None = None) -> Budget:
     """:func:`cycle_budget` of the stage config's bus: its frame lengths (the profile's PDO
-    mappings), bit rate (``bus.bitrate``, default 1 Mbit/s), host time and period unless given."""
+    mappings), bit rate (``bus.bitrate``, default 1 Mbit/s), host time and period unless given,
+    and one heartbeat per node."""
     tpdo_dlc, rpdo_dlc = stage_pdo_dlcs(stage)
     rate = float(bitrate or stage.bus.bitrate or d.BITRATE_BPS)
     host = float(stage.loop.host_time_s if host_time_s is None else host_time_s)
     return cycle_budget(rate, 2, host, fd, data_bitrate_bps, period_s=float(stage.loop.period_s),
-                        tpdo_dlc=tpdo_dlc, rpdo_dlc=rpdo_dlc)
+                        tpdo_dlc=tpdo_dlc, rpdo_dlc=rpdo_dlc, heartbeats=stage_heartbeats(stage))
 
 
 def lockstep_latency_s(stage: Any) -> tuple[float, float]:
@@ -502,7 +517,7 @@ def render_markdown(budgets: list[Budget]) -> str:
         out.append("")
         out.append(
             f"Bus load at {1 / b0.period_s:g} Hz: **{b0.bus_load * 100:.2f} %** (cycle frames) "
-            f"+ {b0.heartbeat_load * 100:.2f} % ({b0.n_axes} heartbeats of "
+            f"+ {b0.heartbeat_load * 100:.2f} % ({b0.heartbeats} heartbeats of "
             f"{_us(b0.heartbeat_time_s)} us per {d.HEARTBEAT_PERIOD_MS} ms) = "
             f"**{b0.total_load * 100:.2f} %**.")
         out.append("")

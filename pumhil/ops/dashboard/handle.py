@@ -84,7 +84,7 @@ def wanted(plan: RunPlan) -> bool:
 def spec_for(plan: RunPlan, snapshot_ring: str, loop_pid: int) -> DashSpec:
     """The dashboard's spec for a run's plan."""
     from pumhil.controllers.telemetry import initial_estimates
-    from pumhil.protocol.timing import stage_pdo_dlcs
+    from pumhil.protocol.timing import stage_heartbeats, stage_pdo_dlcs
 
     stage, exp = plan.stage, plan.experiment
     duration = exp.duration_s if plan.duration_s is None else min(plan.duration_s, exp.duration_s)
@@ -95,6 +95,7 @@ def spec_for(plan: RunPlan, snapshot_ring: str, loop_pid: int) -> DashSpec:
         evaluation_start_s=exp.evaluation.start_s, evaluation_end_s=exp.evaluation.end_s,
         node_ids=(stage.axes.x.node_id, stage.axes.y.node_id), bitrate=plan.bitrate,
         pdo_dlcs=stage_pdo_dlcs(stage),  # the frames pumhil check counts, not the bridge's
+        heartbeats=stage_heartbeats(stage),
         period_s=stage.loop.period_s, lockstep=plan.lockstep,
         following_error_um=stage.limits.following_error_mm * 1000.0,
         late_threshold_us=stage.safety.late_threshold_s * 1e6,

@@ -22,7 +22,7 @@ KEYS = "[bold]q[/] or [bold]Ctrl-C[/]: stop safely"
 PHASE_TEXT: dict[int, str] = {
     Phase.ENABLE: "enabling drives", Phase.LEAD_IN: "lead-in to the start", Phase.EXPERIMENT: "experiment",
     Phase.RAMP_DOWN: "ramp-down", Phase.DISABLE: "disabling", Phase.STOPPING: "stopping"}
-_HEARTBEATS_PER_S = 20.0          # two drives, one every 100 ms
+_HEARTBEAT_HZ = 10.0              # a node's heartbeat every 100 ms
 _DRIVE_FLAGS = ("fault", "watchdog_tripped", "internal_limit", "pos_limit_switch",
                 "neg_limit_switch", "warning")
 
@@ -376,9 +376,9 @@ def _estimated(st: DashState) -> tuple[float | None, float | None]:
     if not rate:
         return None, None
     b = cycle_budget(sp.bitrate, 2, 0.0, period_s=sp.period_s,
-                     tpdo_dlc=sp.pdo_dlcs[0], rpdo_dlc=sp.pdo_dlcs[1])
+                     tpdo_dlc=sp.pdo_dlcs[0], rpdo_dlc=sp.pdo_dlcs[1], heartbeats=sp.heartbeats)
     # a cycle: SYNC and two RPDOs out, the TPDOs that came back in (two until records tell)
-    fps = rate * (3.0 + (st.tpdos / st.cycles_rec if st.cycles_rec else 2.0)) + _HEARTBEATS_PER_S
+    fps = rate * (3.0 + (st.tpdos / st.cycles_rec if st.cycles_rec else 2.0)) + _HEARTBEAT_HZ * sp.heartbeats
     return fps, (rate * b.cycle_bits + b.heartbeat_load * sp.bitrate) / sp.bitrate
 
 

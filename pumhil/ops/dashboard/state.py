@@ -38,6 +38,8 @@ class DashSpec:
     bitrate: float
     pdo_dlcs: tuple[int, int]
     """Data bytes of each axis' (TPDO1, RPDO1): the profile's mapping, for the load estimate."""
+    heartbeats: int
+    """The nodes producing a heartbeat (two, or four with separate encoder modules)."""
     period_s: float = 0.001
     lockstep: bool = False
     following_error_um: float = 200.0

@@ -524,7 +524,7 @@ class _Run:
 
     def _metrics(self) -> dict:
         from pumhil.ops.recorder import compute_metrics
-        from pumhil.protocol.timing import stage_pdo_dlcs
+        from pumhil.protocol.timing import stage_heartbeats, stage_pdo_dlcs
 
         plan, lc, ev = self.plan, self.plan.stage.loop, self.plan.experiment.evaluation
         result = self.result or {}
@@ -535,7 +535,8 @@ class _Run:
                 evaluation_end_s=ev.end_s, loop_result=result,
                 records_written=self.recorder.written, records_dropped=self.recorder.dropped,
                 lockstep=plan.lockstep, bitrate=plan.bitrate, pdo_dlcs=stage_pdo_dlcs(plan.stage),
-                period_s=lc.period_s, host_time_s=lc.host_time_s, exit_code=exit_code)
+                heartbeats=stage_heartbeats(plan.stage), period_s=lc.period_s,
+                host_time_s=lc.host_time_s, exit_code=exit_code)
         else:
             doc = _metrics_without_records(result, exit_code)
         doc.update(mode=self.mode, experiment=plan.experiment.name, controller=plan.controller)

@@ -292,7 +292,7 @@ def test_the_dashboard_shows_any_controllers_telemetry():
 
     spec = DashSpec(snapshot_ring="none", loop_pid=0, run_dir="/nonexistent", experiment="circle-10hz",
                     controller=PLUGIN, mode="simulator, lockstep", duration_s=1.0, evaluation_start_s=2.0,
-                    evaluation_end_s=None, node_ids=(1, 2), bitrate=1e6, pdo_dlcs=(8, 4),
+                    evaluation_end_s=None, node_ids=(1, 2), bitrate=1e6, pdo_dlcs=(8, 4), heartbeats=2,
                     telemetry_names=TEL)
     st = DashState(spec)
     cols = RecordsTail.WANT + tuple(f"tel_{n}" for n in TEL)

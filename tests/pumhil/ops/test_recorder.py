@@ -155,7 +155,7 @@ def test_metrics_use_the_evaluation_window_and_the_compare_function():
                           loop_result={"cycles": len(rows), "overruns": 3, "status": "ok",
                                        "exit_code": 0, "bus": {"frames_sent": 10}},
                           records_written=len(rows), records_dropped=2, lockstep=False,
-                          bitrate=1e6, pdo_dlcs=(8, 4))
+                          bitrate=1e6, pdo_dlcs=(8, 4), heartbeats=2)
     ref = windowed_metrics(t, ex, ey, 1.0)
     assert doc["x"]["rms_um"] == pytest.approx(ref["x"]["rms_um"], rel=1e-9)
     assert doc["ae_um"] == pytest.approx(ref["ae_um"], rel=1e-9)
@@ -184,16 +184,35 @@ def test_the_load_estimate_counts_the_profiles_frames_not_the_bridges(profile):
     """metrics.json's bus.load_estimate with the stage's PDO lengths, as pumhil check's
     (timing.stage_cycle_budget): a cia402 cycle is 40 bits shorter than the bridge's."""
     from pumhil.config import load_stage
-    from pumhil.protocol.timing import stage_cycle_budget, stage_pdo_dlcs
+    from pumhil.protocol.timing import stage_cycle_budget, stage_heartbeats, stage_pdo_dlcs
 
     stage = load_stage(None, [f"drives.profile={profile}"])
     doc = compute_metrics(record_columns(()), np.empty((0, len(record_columns(())))),
                           evaluation_start_s=1.0, evaluation_end_s=None,
                           loop_result={"cycles": 0, "status": "ok", "exit_code": 0},
                           records_written=0, records_dropped=0, lockstep=True, bitrate=1e6,
-                          pdo_dlcs=stage_pdo_dlcs(stage))
+                          pdo_dlcs=stage_pdo_dlcs(stage), heartbeats=stage_heartbeats(stage))
     assert doc["bus"]["load_estimate"] == pytest.approx(HAND_WORKED_LOAD[profile], abs=1e-9)
     assert doc["bus"]["load_estimate"] == round(stage_cycle_budget(stage, 1e6).total_load, 4)
+
+
+def test_the_load_estimate_counts_a_heartbeat_per_node():
+    """CiA 401 outputs on nodes 1 and 2, CiA 406 encoders on 3 and 4: the cycle's 405 bits and
+    four heartbeats of 65 bits per 100 ms (0.0026 of 1 Mbit/s), in metrics.json and pumhil
+    check's budget alike."""
+    from pumhil.config import load_stage
+    from pumhil.protocol.timing import stage_cycle_budget, stage_heartbeats, stage_pdo_dlcs
+
+    stage = load_stage(None, ["drives.profile=cia401+cia406", "drives.x.encoder_node_id=3",
+                              "drives.y.encoder_node_id=4"])
+    assert stage_heartbeats(stage) == 4
+    doc = compute_metrics(record_columns(()), np.empty((0, len(record_columns(())))),
+                          evaluation_start_s=1.0, evaluation_end_s=None,
+                          loop_result={"cycles": 0, "status": "ok", "exit_code": 0},
+                          records_written=0, records_dropped=0, lockstep=True, bitrate=1e6,
+                          pdo_dlcs=stage_pdo_dlcs(stage), heartbeats=stage_heartbeats(stage))
+    assert doc["bus"]["load_estimate"] == pytest.approx(405 / 1000 + 0.0026, abs=1e-9)
+    assert stage_cycle_budget(stage, 1e6).total_load == pytest.approx(405 / 1000 + 0.0026)
 
 
 def test_metrics_of_a_run_that_ended_before_the_window_are_null_not_missing():
@@ -203,7 +222,7 @@ def test_metrics_of_a_run_that_ended_before_the_window_are_null_not_missing():
                           loop_result={"cycles": 100, "status": "fault", "exit_code": 3,
                                        "stop": {"reason": "soft_limit", "text": "x out"}},
                           records_written=100, records_dropped=0, lockstep=True, bitrate=1e6,
-                          pdo_dlcs=(8, 4))
+                          pdo_dlcs=(8, 4), heartbeats=2)
     assert doc["x"] == {"rms_um": None, "max_um": None} and doc["ae_um"] is None
     assert doc["stop_reason"] == "soft_limit: x out" and doc["exit_code"] == 3
 
@@ -224,7 +243,7 @@ def test_running_metrics_equal_the_metrics_from_the_whole_csv(tmp_path):
         rec.close()
         header, full = load_records(tmp_path / "records.csv")
         kw = dict(evaluation_start_s=1.0, evaluation_end_s=None, loop_result={"cycles": 3000},
-                  records_written=3000, records_dropped=0, lockstep=True, bitrate=1e6, pdo_dlcs=(8, 4))
+                  records_written=3000, records_dropped=0, lockstep=True, bitrate=1e6, pdo_dlcs=(8, 4), heartbeats=2)
         ours = compute_metrics(None, None, running=rec.running, **kw)
         ref = compute_metrics(header, full, **kw)
         for axis in ("x", "y"):

@@ -30,7 +30,7 @@ def spec(**kw) -> DashSpec:
 
     base = dict(snapshot_ring="none", loop_pid=0, run_dir="/nonexistent", experiment="circle-10hz",
                 controller="asmc", mode="simulator, real time", duration_s=4.0, evaluation_start_s=2.0,
-                evaluation_end_s=None, node_ids=(1, 2), bitrate=1e6, pdo_dlcs=(8, 4),
+                evaluation_end_s=None, node_ids=(1, 2), bitrate=1e6, pdo_dlcs=(8, 4), heartbeats=2,
                 initial_estimates=initial_estimates("asmc", load_stage()))
     base.update(kw)
     return DashSpec(**base)

@@ -54,7 +54,7 @@ def _synthetic_run_folder(out: Path, controller: str = "asmc", duration_s: float
                               loop_result={"cycles": len(sim.t_s), "experiment_cycles": len(sim.t_s),
                                            "status": "ok", "exit_code": 0},
                               records_written=rec.written, records_dropped=0, lockstep=False,
-                              bitrate=1e6, pdo_dlcs=(8, 4))
+                              bitrate=1e6, pdo_dlcs=(8, 4), heartbeats=2)
     finally:
         ring.close()
     doc.update(mode="simulator", experiment=exp.name, controller=controller)
