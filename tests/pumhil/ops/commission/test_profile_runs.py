@@ -55,8 +55,10 @@ def _bridge_at_the_bus_of(sets: list[str]) -> list[float]:
 def test_profile_within_5_percent_of_the_bridge(tmp_path, profile, sets):
     code, doc, text = _run(tmp_path / "run", profile, *(a for s in sets for a in ("--set", s)))
     assert code == 0, text
-    # the run's own frames (6/4 or 4/2 bytes: tests/pumhil/ops/test_recorder.py's hand-worked bits)
-    assert doc["bus"]["load_estimate"] == {"cia402": 0.4863, "cia401+cia406": 0.4063}[profile]
+    # the run's own frames (6/4 or 4/2 bytes: tests/pumhil/ops/test_recorder.py's hand-worked
+    # bits) and a heartbeat per node: 65 bits per 100 ms more for each of nodes 3 and 4
+    expected = {"cia402": 0.4863, "cia401+cia406": 0.4063}[profile] + (0.0013 if sets else 0.0)
+    assert doc["bus"]["load_estimate"] == pytest.approx(expected, abs=1e-9)
     if sets:
         assert "commissioned node 4 (axis y, encoder): TPDO1 0x184 on SYNC: 0x6004:00 Position value" in text
         sim = (tmp_path / "run" / "sim.log").read_text()
