@@ -102,33 +102,30 @@ def seed_ranges(experiment: str, controller: str, profile: str, seeds: int) -> l
     return [(min(col), max(col)) for col in zip(*rows)]
 
 
+def model_of(experiment: str, controller: str, profile: str, seed: int | None = None) -> list[float]:
+    """``profile``'s metrics by compare's model of its lockstep run; ``seed``: the plant's noise
+    seed (default the stage's, as the lockstep runs)."""
+    from pumhil.config import load_experiment, load_stage
+    from pumhil.offline.compare import BusLockstep, simulate
+
+    stage = load_stage(None, [f"drives.profile={profile}"])
+    m = simulate(load_experiment(experiment, stage.limits), controller, stage,
+                 bus=BusLockstep.for_stage(stage), seed=seed).metrics
+    return [metric(m, a, n) for a, n in METRICS]
+
+
 def seed_means(experiment: str, controller: str, profile: str,
                seeds: int) -> tuple[list[float], list[float], list[float]]:
     """Per metric, the mean over noise seeds 0..seeds-1 of ``profile``'s lockstep run (compare's
     exact model of it, held equal by tests/pumhil/rt/test_loop.py) and of the bridge's on the
     same timing, and the bridge's spread over those seeds (max / min - 1)."""
-    from pumhil.config import load_experiment, load_stage
-    from pumhil.offline.compare import BusLockstep, simulate
-
-    stage = load_stage(None, [f"drives.profile={profile}"])
-    exp = load_experiment(experiment, stage.limits)
-    own = [[metric(simulate(exp, controller, stage, bus=BusLockstep.for_stage(stage), seed=k).metrics, a, n)
-            for a, n in METRICS] for k in range(seeds)]
+    own = [model_of(experiment, controller, profile, seed=k) for k in range(seeds)]
     bridge = [bridge_at(experiment, controller, profile, seed=k) for k in range(seeds)]
     spread = [max(col) / min(col) - 1.0 if min(col) else 0.0 for col in zip(*bridge)]
     return ([statistics.fmean(col) for col in zip(*own)], [statistics.fmean(col) for col in zip(*bridge)],
             spread)
 
 
-def model_of(experiment: str, controller: str, profile: str) -> list[float]:
-    """``profile``'s metrics by compare's model of its lockstep run, at the stage's seed."""
-    from pumhil.config import load_experiment, load_stage
-    from pumhil.offline.compare import BusLockstep, simulate
-
-    stage = load_stage(None, [f"drives.profile={profile}"])
-    m = simulate(load_experiment(experiment, stage.limits), controller, stage,
-                 bus=BusLockstep.for_stage(stage)).metrics
-    return [metric(m, a, n) for a, n in METRICS]
 
 
 def means(experiments: list[str], controller: str, tolerance: float, seeds: int) -> bool:

@@ -385,8 +385,7 @@ def _timing(c: dict[str, int], data: np.ndarray, n: int, cycles: int, loop_resul
 
 
 def _bus(bus: dict, bitrate: float, pdo_dlcs: tuple[int, int], heartbeats: int, period_s: float,
-         host_time_s: float,
-         span_s: float) -> dict[str, Any]:
+         host_time_s: float, span_s: float) -> dict[str, Any]:
     """The bus's counters, the load the cycle's frames imply and, over ``span_s`` (simulated
     time in lockstep, wall time in real time), the load the traffic seen had."""
     from pumhil.protocol.timing import cycle_budget

@@ -45,8 +45,6 @@ __all__ = ["Simulator", "SimulatorError", "check_sim_inputs", "input_error", "si
 SIM_BUSES = ("hub", "socketcan")
 
 
-
-
 class SimulatorError(RuntimeError):
     pass
 

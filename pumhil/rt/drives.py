@@ -42,8 +42,8 @@ from pumhil.protocol.pdo_layout import AxisLayout
 from pumhil.protocol.profiles import bridge_axis_layout
 from pumhil.protocol.timing import frame_bits
 
-__all__ = ["BusLost", "first_line", "Drives", "open_bus", "quiet_python_can", "transient_send_error", "TPDO",
-           "EMCY", "HEARTBEAT"]
+__all__ = ["BusLost", "CLOSED_BY_PEER", "first_line", "Drives", "open_bus", "quiet_python_can",
+           "transient_send_error", "TPDO", "EMCY", "HEARTBEAT"]
 
 TPDO, EMCY, HEARTBEAT = 1, 2, 3
 
@@ -60,6 +60,10 @@ _OLDER_WITHIN_NS = 30_000_000
 
 
 _BITS = tuple(int(frame_bits(n)) for n in range(9))
+
+
+#: What a connection closed by the other end (socketcand, unixcan) is called in a stop's text.
+CLOSED_BY_PEER = "the bus connection was closed by the other end"
 
 
 class BusLost(Exception):
@@ -395,7 +399,7 @@ class Drives:
             msg = recv(timeout)
             if msg is None:
                 if timeout and left > _RECV_SLICE_S and self.closed():
-                    raise BusLost("the bus connection was closed by the other end")
+                    raise BusLost(CLOSED_BY_PEER)
                 continue
             if dispatch(msg, _mono()) and fresh[0] and fresh[1]:
                 return True
@@ -436,7 +440,7 @@ class Drives:
                 msg = self._recv(min(left, 0.02))
                 if msg is None:
                     if self.closed():
-                        raise BusLost("the bus connection was closed by the other end")
+                        raise BusLost(CLOSED_BY_PEER)
                     continue
                 last[0] = msg.arbitration_id
                 self._dispatch(msg, _mono())

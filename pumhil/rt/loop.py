@@ -44,7 +44,7 @@ from pumhil.motion.leadin import lead_in_us, min_jerk
 from pumhil.protocol.codec import next_sync_counter
 from pumhil.protocol.definitions import Controlword, NmtCommand
 from pumhil.protocol.pdo_layout import AxisLayout
-from pumhil.rt.drives import BusLost, BusStats, Drives, first_line, open_bus
+from pumhil.rt.drives import CLOSED_BY_PEER, BusLost, BusStats, Drives, first_line, open_bus
 from pumhil.rt.osrt import set_parent_death_signal, set_timer_slack_ns, setup_realtime
 from pumhil.rt.parentlink import ParentLink, StopWatch, await_go
 from pumhil.rt.records import BASE_COLUMNS
@@ -273,7 +273,7 @@ def _internal_error(res: LoopResult, sup: Supervisor, drives: Drives, exc: Excep
 
 def _shut_down(spec: LoopSpec, drives: Drives, sup: Supervisor, res: LoopResult) -> None:
     if sup.trip is not None and drives.closed():
-        sup.bus_lost("bus lost: the bus connection was closed by the other end", _mono())
+        sup.bus_lost(f"bus lost: {CLOSED_BY_PEER}", _mono())
     if sup.trip is None or sup.trip.reason is not Reason.BUS_LOST:
         try:
             for n in drives.node_ids:
@@ -413,7 +413,7 @@ def _cycles(spec: LoopSpec, res: LoopResult, sup: Supervisor, drives: Drives, st
         drives.receive_samples(t_window + win_ns)
         t_now = clock.now()
         if not (fresh[0] and fresh[1]) and drives.closed():
-            raise BusLost("the bus connection was closed by the other end")
+            raise BusLost(CLOSED_BY_PEER)
         meter.bus_load(cycle, t_now, drives)  # before the step: a trip zeroes this cycle's command
         step.cycle(drives, t_now)
         t_ctrl = _mono()

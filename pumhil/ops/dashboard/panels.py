@@ -11,6 +11,7 @@ from collections.abc import Iterable
 from typing import Any
 
 from pumhil.ops.dashboard.state import TELEMETRY_ROWS, DashSpec, DashState
+from pumhil.protocol.definitions import HEARTBEAT_PERIOD_MS
 from pumhil.rt.phases import Phase
 
 __all__ = ["render", "sparkline", "final_line", "final_style", "SPARK", "WIDE"]
@@ -22,7 +23,7 @@ KEYS = "[bold]q[/] or [bold]Ctrl-C[/]: stop safely"
 PHASE_TEXT: dict[int, str] = {
     Phase.ENABLE: "enabling drives", Phase.LEAD_IN: "lead-in to the start", Phase.EXPERIMENT: "experiment",
     Phase.RAMP_DOWN: "ramp-down", Phase.DISABLE: "disabling", Phase.STOPPING: "stopping"}
-_HEARTBEAT_HZ = 10.0              # a node's heartbeat every 100 ms
+_HEARTBEAT_HZ = 1000.0 / HEARTBEAT_PERIOD_MS   # a node's heartbeats per second
 _DRIVE_FLAGS = ("fault", "watchdog_tripped", "internal_limit", "pos_limit_switch",
                 "neg_limit_switch", "warning")
 

@@ -69,6 +69,7 @@ def _other_cpus(cpu: int | None) -> set[int]:
     cpus = set(os.sched_getaffinity(0))
     return cpus - {max(cpus) if cpu is None else cpu}
 
+
 #: The nice value of pumhil's own threads during a real-time run (see _make_way).
 _OWN_NICE = 10
 
