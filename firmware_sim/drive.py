@@ -517,6 +517,25 @@ class DriveNode:
         if self.state in _POWERED:
             self._fall_back()
 
+    def _watchdog_period(self) -> None:
+        """One SYNC period on the command watchdog's count (RPDOs reset it)."""
+        if self._state is _OP_ENABLED:
+            self._syncs_since_rpdo += 1
+            if self._syncs_since_rpdo >= self._wd_periods:
+                self._trip_watchdog()
+        elif not self.state_machine and self._module_rpdo_seen:
+            self._syncs_since_rpdo += 1
+            if self._syncs_since_rpdo == self._wd_periods:
+                self._emcy(EMCY_WATCHDOG, ERR_GENERIC | ERR_COMMUNICATION,
+                           self.io.now_us() - self._last_rpdo_us)
+                self.module_error()
+
+    def period_without_sync(self) -> None:
+        """Lockstep: a period whose SYNC the bus lost. The drive saw no SYNC and samples
+        nothing, but its command watchdog, a timer on the real drive, counts the period."""
+        if self.nmt is _OPERATIONAL:
+            self._watchdog_period()
+
     def _fall_back(self) -> None:
         """NMT left operational while powered: output 0, back to switch-on-disabled."""
         self.state = State.SWITCH_ON_DISABLED
@@ -545,15 +564,7 @@ class DriveNode:
         counts, t_sample_us = io.sample(self.axis, f)
         if self._state is _OP_ENABLED:
             self._sync_seen_enabled = True
-            self._syncs_since_rpdo += 1
-            if self._syncs_since_rpdo >= self._wd_periods:
-                self._trip_watchdog()
-        elif not self.state_machine and self._module_rpdo_seen:
-            self._syncs_since_rpdo += 1
-            if self._syncs_since_rpdo == self._wd_periods:
-                self._emcy(EMCY_WATCHDOG, ERR_GENERIC | ERR_COMMUNICATION,
-                           self.io.now_us() - self._last_rpdo_us)
-                self.module_error()
+        self._watchdog_period()
         if self._pdo is not None and self.tpdo_id == 0:
             return  # TPDO1 disabled by its COB-ID (0x1800:01 bit 31)
         tpdo = io.send(self.tpdo_id, self._pack_tpdo(

@@ -623,6 +623,7 @@ class FaultInjector:
             if s.kind == "bus_off":
                 if s.who == "all" or _is_client(src):
                     self.counts["refused"] += 1
+                    self._gone(f)
                     return True
             elif s.kind == "heartbeat_stop":
                 node = self.node_ids["xy".index(s.axis or "x")]
@@ -659,6 +660,7 @@ class FaultInjector:
         if s.kind == "drop":
             self.counts["dropped"] += 1
             self._event(st, "dropped", id=f"0x{cid:03X}")
+            self._gone(f)
             return True
         if s.kind == "delay":
             self.counts["delayed"] += 1
@@ -681,6 +683,11 @@ class FaultInjector:
                     _perf() + _REORDER_MAX_HOLD_S, lambda st=st: self._release(st))
             return True
         return False
+
+    def _gone(self, f: Any) -> None:
+        """A frame taken for good: a SYNC's period still passes on the stage (lockstep)."""
+        if f.can_id == 0x080 and not f.extended and len(f.data) == 1:
+            self.stage.sync_lost()
 
     def _frame_selected(self, st: _State, t: float) -> bool:
         s = st.spec

@@ -580,6 +580,18 @@ class SimulatedStage:
         for node in self._nodes_by_id:
             node.on_clock(c.t_sample_us)
 
+    def sync_lost(self) -> None:
+        """Lockstep: the host sent a SYNC that a fault took for good (dropped, refused).
+        Its period still passes: the plant moves on under the held commands and each drive's
+        watchdog counts it, but nothing is sampled. So the next sample is two periods on, as
+        a real drive's timer would show it."""
+        if not (self.lockstep and self.started):
+            return
+        self._k += 1
+        self.advance_to(self._k * self.period_us)
+        for node in self.nodes:
+            node.period_without_sync()
+
     def _on_sync(self, f: Frame) -> None:
         self.n_syncs += 1
         if self.lockstep:

@@ -349,6 +349,9 @@ def _add_identify_parser(sub) -> None:
                    help="sample-to-actuation latency the fit takes out (default: the bus model of the stage)")
     p.add_argument("--sim", action="store_true", help="against the simulated drives (started per run)")
     p.add_argument("--lockstep", action="store_true", help="--sim: the simulator advances one period per SYNC")
+    p.add_argument("--sim-fault", action="append", default=[], metavar="KIND[:KEY=VALUE,...]",
+                   help="--sim: inject a fault in each axis' run, as pumhil run's (e.g. "
+                        "drop:frame=tpdo,at=8.0,count=2: a lost sample, left out of the fit)")
     add_sim_bus_flag(p)
     _add_stage_args(p)
     add_bus_flags(p)

@@ -121,7 +121,8 @@ class Drives:
 
     def __init__(self, bus: can.BusABC, node_ids: tuple[int, int],
                  transient_send_errors: int = 0,
-                 layouts: tuple[AxisLayout, AxisLayout] | None = None, poll_s: float = 0.0):
+                 layouts: tuple[AxisLayout, AxisLayout] | None = None, poll_s: float = 0.0,
+                 lockstep: bool = False):
         self.bus = bus
         #: Up to this many consecutive sends may fail with a :func:`transient_send_error`:
         #: each drops its frame (counted) and the cycle goes on; one more is a lost bus.
@@ -158,6 +159,12 @@ class Drives:
         # (lockstep's drives answer every SYNC). The next SYNC's drain settles the count.
         self._untimed = [lay.tpdo.slot("sample_time") < 0 for lay in layouts]
         self._owed = [0, 0]
+        # Lockstep: the drives answer each SYNC with a sample one period after the one before,
+        # so a TPDO older than the newest SYNC's answer is a late answer to an earlier SYNC (a
+        # simulator that stalled past the window, a delay fault), never this cycle's sample.
+        # Counted per axis: the SYNCs sent since the one whose answer was taken last. In real
+        # time the drain before each SYNC takes late TPDOs out instead.
+        self._syncs_since: list[int] | None = [0, 0] if lockstep else None
         self._encode_x, self._encode_y = (self._encoder(a, lay) for a, lay in enumerate(layouts))
         # frames only this host may send: one on these ids that arrives was sent by another
         # master (the loop never receives its own frames: socketcand and SocketCAN send a
@@ -200,15 +207,17 @@ class Drives:
         self.poll_ns = int(poll_s * 1e9)
 
     # ------------------------------------------------------------------ sending
-    def _send(self, msg: can.Message) -> None:
+    def _send(self, msg: can.Message) -> bool:
+        """One frame; False if a transient error dropped it."""
         try:
             self.bus.send(msg)
         except (can.CanError, OSError) as exc:
             self._send_failed(exc, 1)
-            return
+            return False
         self._send_error_run = 0
         self.frames_sent += 1
         self.bits_sent += _BITS[msg.dlc]
+        return True
 
     def _send_failed(self, exc: BaseException, frames: int) -> None:
         """A send that failed: its ``frames`` dropped if the error is transient and the run
@@ -224,7 +233,9 @@ class Drives:
 
     def send_sync(self, counter: int) -> None:
         self._sync.data[0] = counter
-        self._send(self._sync)
+        if self._send(self._sync) and self._syncs_since is not None:
+            self._syncs_since[0] += 1
+            self._syncs_since[1] += 1
         clock = self._sync_us
         clock[0] = (clock[0] + self._sample_period_us) & 0xFFFF
 
@@ -320,13 +331,19 @@ class Drives:
                     self._owed[axis] -= 1
                     self.late_tpdos += 1
                     return 0
-                if (self._have_sample[axis] and (st - self.sample_us[axis]) & 0xFFFF >= 0x8000
-                        and t_ns - self.t_rx_ns[axis] < _OLDER_WITHIN_NS):
-                    # older than the sample already taken: a TPDO delayed past its cycle
-                    # that arrived in a later one's window - late, never used
-                    self.late_tpdos += 1
-                    return 0
+                if self._have_sample[axis]:
+                    newer_us = (st - self.sample_us[axis]) & 0xFFFF
+                    if newer_us >= 0x8000 and t_ns - self.t_rx_ns[axis] < _OLDER_WITHIN_NS:
+                        # older than the sample already taken: a TPDO delayed past its cycle
+                        # that arrived in a later one's window - late, never used
+                        self.late_tpdos += 1
+                        return 0
+                    if self._syncs_since is not None and self._late_in_lockstep(axis, newer_us):
+                        self.late_tpdos += 1
+                        return 0
                 self._have_sample[axis] = True
+                if self._syncs_since is not None:
+                    self._syncs_since[axis] = 0
                 if self.fresh[axis]:
                     self.duplicate_tpdos += 1
                 self.fresh[axis] = True
@@ -350,6 +367,14 @@ class Drives:
         except FrameError:
             self.malformed += 1
         return 0
+
+    def _late_in_lockstep(self, axis: int, newer_us: int) -> bool:
+        """Newer than the last sample taken by ``newer_us``, but older than the answer to the
+        newest SYNC (a period per SYNC sent since): an earlier SYNC's, late. The same sample
+        again (0) is stale, for the step to judge."""
+        assert self._syncs_since is not None
+        due_us = self._syncs_since[axis] * self._sample_period_us
+        return 0 < newer_us < due_us < 0x8000
 
     def _other(self, msg: can.Message, t_ns: int) -> None:
         cid = msg.arbitration_id

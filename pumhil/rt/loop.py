@@ -219,7 +219,8 @@ def _connect(spec: LoopSpec, res: LoopResult, sup: Supervisor) -> Drives | None:
     # missing_samples_limit of them in a row is a lost bus (the drives' watchdog trips at 5)
     drives = Drives(bus, (ax.node_id, ay.node_id),
                     transient_send_errors=spec.stage.safety.missing_samples_limit,
-                    layouts=spec.layouts, poll_s=SAMPLE_POLL_S if spec.sample_poll else 0.0)
+                    layouts=spec.layouts, poll_s=SAMPLE_POLL_S if spec.sample_poll else 0.0,
+                    lockstep=spec.lockstep)
 
     def on_emcy(t_ns: int, axis: int, code: int, register: int, detail: int) -> None:
         sup.on_emcy(t_ns, axis, code, register, detail)

@@ -79,7 +79,8 @@ def record(results: dict[str, AxisIdentification], latency_s: dict[str, float]) 
             "dead_zone_halves_v": list(r.dead_zone_halves_v),
             "ci95": {k: list(v) for k, v in f.ci.items()},
             "vaf_holdout": r.vaf_holdout, "holdout_rows": r.holdout_rows,
-            "rows": f.rows, "rows_total": f.rows_total, "rms_residual_mm_s2": f.rms_residual_mm_s2,
+            "rows": f.rows, "rows_total": f.rows_total, "lost_samples": r.lost_samples,
+            "rms_residual_mm_s2": f.rms_residual_mm_s2,
             "latency_s": latency_s[axis], "smoothing_s": f.settings.smoothing_s,
             "min_velocity_mm_s": f.settings.min_velocity_mm_s,
         }

@@ -52,6 +52,8 @@ class AxisIdentification:
     frf_f_hz: np.ndarray
     frf_measured: np.ndarray
     frf_model: np.ndarray
+    #: slots of the sample grid without a sample (lost or late TPDOs), left out
+    lost_samples: int = 0
 
 
 def model_response(f_hz: np.ndarray, b0: float, a1: float, a0: float) -> np.ndarray:
@@ -115,7 +117,7 @@ def identify_axis(axis: str, q_mm: np.ndarray, u_v: np.ndarray, period_s: float,
                   holdout_share: float, lines_hz: np.ndarray, excitation_period_s: float,
                   estimate_dead_zone: bool = False, gaps: np.ndarray | None = None) -> AxisIdentification:
     """Fit on the first ``1 - holdout_share`` of the samples, validate on the rest; the dead
-    zone lumped into F+- unless ``estimate_dead_zone``. ``gaps``: samples after a lost one,
+    zone lumped into F+- unless ``estimate_dead_zone``. ``gaps``: slots without a sample,
     left out with the smoothing kernel's reach on either side."""
     q = np.asarray(q_mm, dtype=float)
     u = np.asarray(u_v, dtype=float)
@@ -142,4 +144,5 @@ def identify_axis(axis: str, q_mm: np.ndarray, u_v: np.ndarray, period_s: float,
                               vaf_holdout=vaf, holdout_rows=int(hold_rows.sum()), holdout_t_s=t[show],
                               holdout_acc=acc_show, holdout_model=np.where(r.rows[show], model[show], np.nan),
                               frf_f_hz=np.asarray(lines_hz, dtype=float), frf_measured=frf_meas,
-                              frf_model=frf_model)
+                              frf_model=frf_model,
+                              lost_samples=0 if gaps is None else int(np.count_nonzero(gaps)))

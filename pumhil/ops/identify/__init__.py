@@ -108,8 +108,8 @@ def main(args: argparse.Namespace) -> int:
 
 def _summary(results, section: str, figures: list[Path]) -> str:
     lines = ["# Identification", "", "```yaml", section.rstrip(), "```", "",
-             "| axis | b0 | a1 | a0 | F+ mm/s^2 | F- mm/s^2 | dead zone V | VAF held out | samples used |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "| axis | b0 | a1 | a0 | F+ mm/s^2 | F- mm/s^2 | dead zone V | VAF held out | samples used | lost |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     def ci(f, k: str) -> str:
         lo, hi = f.ci[k]
         return f"{getattr(f, k):.5g} [{lo:.5g}, {hi:.5g}]"
@@ -118,7 +118,8 @@ def _summary(results, section: str, figures: list[Path]) -> str:
         f = r.fit
         dz = f"{f.dead_zone_v:.3f}" if r.dead_zone_identified else "not separable (0)"
         lines.append(f"| {axis.upper()} | {ci(f, 'b0')} | {ci(f, 'a1')} | {ci(f, 'a0')} | {f.f_pos:.0f} | "
-                     f"{f.f_neg:.0f} | {dz} | {100 * r.vaf_holdout:.2f} % | {f.rows} of {f.rows_total} |")
+                     f"{f.f_neg:.0f} | {dz} | {100 * r.vaf_holdout:.2f} % | {f.rows} of {f.rows_total} | "
+                     f"{r.lost_samples} |")
     lines.append("")
     lines += [f"![{p.stem}]({p.name})" for p in figures]
     return "\n".join(lines) + "\n"

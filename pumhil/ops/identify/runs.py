@@ -28,8 +28,8 @@ class AxisRecord:
     u_v: np.ndarray
     period_s: float
     saturated_share: float
-    #: True at each sample that follows a cycle without fresh samples (left out of the fit
-    #: with the kernel's reach around it: what the stage did then is not on record)
+    #: True at each cycle without fresh samples (left out of the fit with the kernel's reach
+    #: around it: what the stage did then is not on record)
     gaps: np.ndarray
 
 
@@ -48,35 +48,41 @@ def run_axis(plan: AxisPlan, args: argparse.Namespace, out: Path) -> tuple[int, 
     ns.out = str(folder)
     ns.no_dashboard = True
     ns.quiet = True
-    ns.sim_fault, ns.sim_faults, ns.host_fault = [], None, []
+    ns.sim_fault, ns.sim_faults, ns.host_fault = list(getattr(args, "sim_fault", [])), None, []
     return run_mod.execute(run_mod.prepare(ns)), folder
 
 
 def read_axis(folder: Path, axis: str, transient_s: float, command_v: float) -> AxisRecord:
-    """The samples of the experiment phase after the transient: the position and the command
-    sent (rounded to the drives' 1 mV), and the share of commands at the limit."""
+    """The samples of the experiment phase after the transient on the drives' 1 kHz grid:
+    the position and the command sent (rounded to the drives' 1 mV), and the share of
+    commands at the limit. A slot of the grid without a sample (a cycle whose TPDO was lost
+    or late) gets the mean of its neighbours' positions and the command the drives held (no
+    RPDO goes out in such a cycle); it is a gap, left out of the fit with the smoothing
+    kernel's reach."""
     from pumhil.ops.recorder import load_records, read_legend
 
     cols, data = load_records(folder / "records.csv")
     c = {n: i for i, n in enumerate(cols)}
     phases = read_legend(folder)["codes"]["phase"]
     exp_code = [int(k) for k, v in phases.items() if v == "experiment"][0]
-    # a cycle without fresh samples repeats the last sample and the command the drives hold:
-    # left out, the rest is still the drives' 1 kHz grid (checked below)
-    exp_rows = data[:, c["phase"]] == exp_code
-    missing = data[exp_rows, c["missing"]] != 0
-    rows = exp_rows.copy()
-    rows[exp_rows] = ~missing
-    after_gap = np.zeros(int(exp_rows.sum()), dtype=bool)
-    after_gap[1:] = missing[:-1]
-    after_gap = after_gap[~missing]
+    rows = (data[:, c["phase"]] == exp_code) & (data[:, c["missing"]] == 0)
+    rows &= data[:, c["t_s"]] >= transient_s - 1e-9
     t = data[rows, c["t_s"]]
-    keep = t >= transient_s - 1e-9
-    dt = np.diff(t[keep])
-    period = float(np.median(dt)) if len(dt) else float("nan")
-    if len(dt) and np.max(np.abs(dt - period)) > 0.05 * period:
-        raise ValueError(f"{folder}: the samples are not evenly spaced (a period of {np.max(dt) * 1e3:.2f} ms "
-                         f"against {period * 1e3:.2f} ms): the fit needs a steady 1 kHz")
-    u = np.round(data[rows, c[f"u_{axis}_v"]][keep] * 1000.0) / 1000.0
-    sat = float(np.mean(np.abs(u) >= command_v - 1e-3)) if len(u) else 0.0
-    return AxisRecord(data[rows, c[f"pos_{axis}_mm"]][keep], u, period, sat, after_gap[keep])
+    q_s, u_s = data[rows, c[f"pos_{axis}_mm"]], np.round(data[rows, c[f"u_{axis}_v"]] * 1000.0) / 1000.0
+    if len(t) < 2:
+        return AxisRecord(q_s, u_s, float("nan"), 0.0, np.zeros(len(t), dtype=bool))
+    period = float(np.median(np.diff(t)))
+    slot = np.round((t - t[0]) / period).astype(int)
+    off = t - t[0] - slot * period
+    if np.max(np.abs(off)) > 0.05 * period or np.any(np.diff(slot) < 1):
+        k = int(np.argmax(np.abs(off)))
+        raise ValueError(f"{folder}: the samples are not on a steady grid (at {t[k] * 1e3:.2f} ms, "
+                         f"{off[k] * 1e3:+.2f} ms from the {period * 1e3:.2f} ms grid): the fit needs "
+                         f"the drives' steady 1 kHz")
+    grid = np.arange(slot[-1] + 1)
+    gaps = np.ones(len(grid), dtype=bool)
+    gaps[slot] = False
+    q = np.interp(grid, slot, q_s)
+    u = u_s[np.searchsorted(slot, grid, side="right") - 1]
+    sat = float(np.mean(np.abs(u) >= command_v - 1e-3))
+    return AxisRecord(q, u, period, sat, gaps)

@@ -95,3 +95,61 @@ def test_with_a_poll_both_tpdos_end_the_window_at_once():
     finally:
         drive.shutdown()
         d.bus.shutdown()
+
+
+def _timed_tpdo(node: int, sample_us: int) -> can.Message:
+    return can.Message(arbitration_id=0x180 + node, data=encode_tpdo(1000, 0x0237, sample_us),
+                       is_extended_id=False)
+
+
+def _late_pair_then_current(lockstep: bool, channel: str) -> Drives:
+    """SYNC 1 answered at 1000 µs; SYNC 2's answers come only after SYNC 3 went out, just
+    before SYNC 3's own (a simulator stalled past the window, a delay fault)."""
+    host = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+    drive = can.Bus(interface="virtual", channel=channel)
+    d = Drives(host, (1, 2), lockstep=lockstep)
+    try:
+        d.send_sync(1)
+        drive.send(_timed_tpdo(1, 1000))
+        drive.send(_timed_tpdo(2, 1000))
+        assert d.receive_samples(_mono() + 50_000_000) is True
+        d.send_sync(2)
+        assert d.receive_samples(_mono() + 1_000_000) is False
+        d.send_sync(3)
+        for st in (2000, 3000):
+            drive.send(_timed_tpdo(1, st))
+            drive.send(_timed_tpdo(2, st))
+        assert d.receive_samples(_mono() + 50_000_000) is True
+        return d
+    finally:
+        drive.shutdown()
+        host.shutdown()
+
+
+def test_in_lockstep_a_late_answer_to_an_earlier_sync_is_not_this_cycle_s_sample():
+    d = _late_pair_then_current(True, "window-lockstep-late")
+    assert d.sample_us == [3000, 3000]
+    assert d.late_tpdos == 2 and d.duplicate_tpdos == 0
+
+
+def test_in_real_time_the_same_frames_are_taken_as_they_come():
+    # real time has no SYNC count to judge by: the drain before each SYNC removes late ones
+    d = _late_pair_then_current(False, "window-realtime-late")
+    assert d.sample_us == [2000, 2000]
+    assert d.late_tpdos == 0
+
+
+def test_in_lockstep_the_same_sample_again_is_left_to_the_stale_check():
+    host = can.Bus(interface="virtual", channel="window-lockstep-stale", receive_own_messages=False)
+    drive = can.Bus(interface="virtual", channel="window-lockstep-stale")
+    d = Drives(host, (1, 2), lockstep=True)
+    try:
+        for _ in range(2):
+            d.send_sync(1)
+            drive.send(_timed_tpdo(1, 1000))   # a frozen sample time: stale, not late
+            drive.send(_timed_tpdo(2, 1000))
+            assert d.receive_samples(_mono() + 50_000_000) is True
+        assert d.late_tpdos == 0 and d.sample_us == [1000, 1000]
+    finally:
+        drive.shutdown()
+        host.shutdown()

@@ -52,3 +52,23 @@ def test_identify_sim_recovers_the_truth(tmp_path, no_leftover_processes):
     st = yaml.safe_load(written.read_text())
     assert st["axes"]["y"]["a1"] == pytest.approx(got["y"]["a1"], rel=1e-4)
     assert "axes:" in stdout
+
+
+@pytest.mark.timeout(200)
+def test_a_lost_sample_is_left_out_and_the_fit_stands(tmp_path, no_leftover_processes):
+    # both TPDOs of one cycle lost: a slot of the grid without a sample; before the lockstep
+    # loop told a late answer from its cycle's own, such a cycle left the rest of the run a
+    # sample behind, and the fit a period off (Y's b0 -25 % on a loaded CI machine)
+    out = tmp_path / "id"
+    p = pumhil("identify", "--sim", "--lockstep", "--axes", "y", "--out", str(out),
+               "--sim-fault", "drop:frame=tpdo,at=8.0,count=2")
+    stdout, stderr = p.communicate(timeout=180)
+    assert p.returncode == 0, stdout + stderr
+    g = json.loads((out / "identification.json").read_text())["y"]
+    assert g["lost_samples"] == 1
+    want = _effective(load_truth(None).plant.y)
+    for key in ("b0", "a1", "a0"):
+        assert g[key] == pytest.approx(want[key], rel=0.005), (key, g[key], want[key])
+    assert g["vaf_holdout"] > 0.995
+    metrics = json.loads((out / "run-y" / "metrics.json").read_text())
+    assert metrics["timing"]["missing_sample_cycles"] == 1

@@ -86,6 +86,15 @@ ROWS: dict[str, Row] = {
         "a TPDO of X delayed past its cycle (8 ms)",
         ("--sim-fault", "delay:frame=tpdo,axis=x,at=1.0,ms=8"),
         "counts it missing in its cycle and late when it arrives; not used", 0, None, "continue"),
+    "tpdo-pair-late": Row(
+        "both TPDOs a cycle late (delayed 1 ms)",
+        ("--sim-fault", "delay:frame=tpdo,at=1.0,ms=1,count=2"),
+        "counts the cycle missing; in the next, counts the two late ones and takes that "
+        "cycle's own samples", 0, None, "continue"),
+    "sync-lost": Row(
+        "one SYNC lost on the bus", ("--sim-fault", "drop:frame=sync,at=1.0"),
+        "counts that cycle's samples missing; the drives' next sample is two periods on", 0,
+        None, "continue"),
     "tpdo-reordered": Row(
         "TPDO of X after TPDO of Y (every cycle for 0.5 s)",
         ("--sim-fault", "reorder:frame=tpdo,axis=x,at=0.8,for=0.5"),
@@ -403,6 +412,39 @@ def test_tpdo_delayed_counts_late_and_continues(tmp_path):
                                 f"({run.metrics['bus']['late_tpdos']} late TPDO)")
     run.figures["detection_cycles"] = 1
     record_figures("tpdo-delayed", run.figures)
+
+
+def _each_sample_answers_its_cycle(run: Run) -> None:
+    """In lockstep the drives sample one period a SYNC: the sample times the controller used
+    keep one offset to the cycle number throughout (none a cycle behind after the fault)."""
+    ok = run.col("missing") == 0
+    st = run.col("sample_time_x_us")[ok].astype(int)
+    cycle = run.col("cycle")[ok].astype(int)
+    offsets = set(((st - cycle * 1000) % 65536)[1:].tolist())
+    assert len(offsets) == 1, offsets
+
+
+def test_a_late_pair_of_tpdos_is_not_used_in_the_next_cycle(tmp_path):
+    run = run_row(tmp_path, "tpdo-pair-late")
+    assert run.metrics["timing"]["missing_sample_cycles"] == 1
+    assert run.metrics["bus"]["late_tpdos"] == 2
+    _each_sample_answers_its_cycle(run)
+    run.figures["detection"] = "missing in its cycle; the next cycle counts both late and uses its own"
+    run.figures["detection_cycles"] = 1
+    record_figures("tpdo-pair-late", run.figures)
+
+
+def test_a_lost_sync_is_one_missing_sample_and_time_goes_on(tmp_path):
+    run = run_row(tmp_path, "sync-lost")
+    assert run.metrics["timing"]["missing_sample_cycles"] == 1
+    assert run.metrics["bus"]["late_tpdos"] == 0
+    ok = run.col("missing") == 0
+    st = run.col("sample_time_x_us")[ok].astype(int)
+    assert sorted(set((np.diff(st) % 65536).tolist())) == [1000, 2000]
+    _each_sample_answers_its_cycle(run)
+    run.figures["detection"] = "counted in its cycle (records.csv missing = 1)"
+    run.figures["detection_cycles"] = 1
+    record_figures("sync-lost", run.figures)
 
 
 def test_tpdo_reordered_changes_nothing(tmp_path):
