@@ -26,8 +26,9 @@ END = "<!-- reliability-table:end -->"
 
 
 def rows_in_order() -> list[str]:
-    sys.path.insert(0, str(ROOT / "tests" / "pumhil"))
-    import test_reliability  # noqa: E402 - the test module is the list of rows
+    # the test module is the list of rows; it imports the tests' helpers (tests/pumhil/procs.py)
+    sys.path[:0] = [str(ROOT / "tests" / "pumhil" / "ops" / "run"), str(ROOT / "tests" / "pumhil")]
+    import test_reliability  # noqa: E402
 
     return list(test_reliability.ROWS)
 
