@@ -17,7 +17,10 @@ read may end inside one. No time stamps: the receiver stamps at read (here a fra
 time is when its read returned). Records with ``CAN_ERR_FLAG`` are control records: the
 server's hello (data ``b"unixcan\\x01"``) is the first record on every connection and
 tells the client that it is a member of the bus; a client beyond ``max_clients`` gets a
-refusal (``b"toomany\\x00"``) and is closed. From a client, a record with
+refusal (``b"toomany\\x00"``) and is closed. A client's echo request (``CAN_ERR_FLAG``, DLC 8,
+data ``b"echo"`` and a u32 token) is answered with the same record after every frame queued
+for that client before it: what socketcand's ``< echo >`` is for its clients, and what tells a
+lockstep host that a TPDO which has not come will not come. Any other record from a client with
 ``CAN_ERR_FLAG``/``CAN_RTR_FLAG`` or a DLC above 8 is counted as malformed and ignored (this
 bus carries classic data frames).
 
@@ -48,7 +51,7 @@ from typing import Any
 from .hub import EXIT_DRAIN_S, BusError, Frame, Hub
 from .streamserver import DEFAULT_MAX_CLIENTS, READ_BYTES, StreamClient, StreamServer
 
-__all__ = ["HELLO", "RECORD", "REFUSED", "UnixCanServer", "UnixClient", "socket_address"]
+__all__ = ["ECHO", "HELLO", "RECORD", "REFUSED", "UnixCanServer", "UnixClient", "socket_address"]
 
 log = logging.getLogger("firmware_sim.unixcan")
 
@@ -62,6 +65,7 @@ CAN_EFF_MASK = 0x1FFFFFFF
 CAN_SFF_MASK = 0x000007FF
 HELLO = b"unixcan\x01"
 REFUSED = b"toomany\x00"
+ECHO = b"echo"
 _HELLO_RECORD = RECORD.pack(CAN_ERR_FLAG, 8, HELLO)
 _REFUSED_RECORD = RECORD.pack(CAN_ERR_FLAG, 8, REFUSED)
 
@@ -194,6 +198,11 @@ class UnixCanServer(StreamServer[UnixClient]):
         for off in range(0, whole, _SIZE):
             raw, dlc, data = _unpack_from(buf, off)
             if raw & (CAN_ERR_FLAG | CAN_RTR_FLAG) or dlc > 8:
+                if raw == CAN_ERR_FLAG and dlc == 8 and data[:4] == ECHO:
+                    # after what this pass queued for the client, in the same write
+                    c.wbuf.append(buf[off:off + _SIZE])
+                    self._dirty.add(c)
+                    continue
                 c.errors += 1
                 self.n_errors += 1
                 self.n_malformed += 1

@@ -314,7 +314,8 @@ class LoopConfig:
     sample_timeout_s: float = spec(600e-6, min=50e-6, max=0.01,
                                    doc="wait this long after SYNC for both TPDOs, s (a later one counts as missing)")
     lockstep_sample_timeout_s: float = spec(0.5, min=0.001, max=10.0,
-                                            doc="--lockstep: wait this long for the simulator's TPDOs, s")
+                                            doc="--lockstep: wait this long for the simulator's TPDOs (over "
+                                                "unixcan: for its echo, asked after 2 ms), s")
     host_time_s: float = spec(200e-6, min=0, max=0.001,
                               doc="--sim --lockstep: the host time of the simulator's latency model, s")
     realtime: bool = spec(True,

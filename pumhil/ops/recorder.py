@@ -398,6 +398,8 @@ def _bus(bus: dict, bitrate: float, pdo_dlcs: tuple[int, int], heartbeats: int, 
     bus_doc = {
         "frames_sent": sent, "frames_received": received, "errors": errors,
         "late_tpdos": int(bus.get("late_tpdos", 0)),
+        # lockstep over unixcan: windows the simulator's echo ended, its TPDOs not sent
+        "echo_windows": int(bus.get("echo_windows", 0)),
         "send_errors": int(bus.get("send_errors", 0)),
         "frames_dropped": int(bus.get("frames_dropped", 0)),
         "frames_other": int(bus.get("frames_other", 0)),

@@ -22,6 +22,10 @@ Records with ``CAN_ERR_FLAG`` are the server's control records, never frames: th
 a connection is the server's hello (data ``b"unixcan\\x01"``: protocol version 1), which tells
 the client it is a member of the bus - every frame put on it from then on reaches it; a server
 already serving its maximum of clients sends a refusal (``b"toomany\\x00"``) and closes.
+:meth:`UnixCanBus.request_echo` sends an echo request (data ``b"echo"`` and a u32 token); the
+server answers it after every frame it had queued for this client, and :attr:`UnixCanBus.echoed`
+takes the token when ``recv`` reads the answer (that ``recv`` returns None at once). A lockstep
+host asks for one when a TPDO is late: the answer without it means that it is lost.
 
 Semantics as on SocketCAN: every frame the others put on the bus, never one's own; a send into
 a full socket buffer (the simulator stalled and has stopped reading) fails at once with
@@ -43,7 +47,7 @@ from typing import Any
 
 import can
 
-__all__ = ["INTERFACE", "RECORD_SIZE", "HELLO", "REFUSED", "UnixCanBus", "encode", "decode",
+__all__ = ["INTERFACE", "RECORD_SIZE", "ECHO", "HELLO", "REFUSED", "UnixCanBus", "encode", "decode",
            "socket_address", "register"]
 
 INTERFACE = "unixcan"
@@ -59,6 +63,7 @@ CAN_SFF_MASK = 0x000007FF
 #: The server's control records (CAN_ERR_FLAG set): its hello, and a refusal before it closes.
 HELLO = b"unixcan\x01"
 REFUSED = b"toomany\x00"
+ECHO = b"echo"
 
 #: How long the constructor waits for the server's hello.
 CONNECT_TIMEOUT_S = 5.0
@@ -195,8 +200,12 @@ class UnixCanBus(can.BusABC):
         self._t_read = 0.0     # when the bytes in _buf were read
         self._eof = False
         self._closed = False
-        #: control records after the hello (none expected; counted)
+        #: control records after the hello (echo answers and any other; counted)
         self.control_records = 0
+        #: the token of the last echo answer read (0: none yet)
+        self.echoed = 0
+        self._echo_token = 0
+        self._echo_read = False
         self._sock = self._connect(connect_timeout_s)
         self._fd = self._sock.fileno()
         self._recv_into = self._sock.recv_into
@@ -317,6 +326,13 @@ class UnixCanBus(can.BusABC):
         return can.CanOperationError(f"Failed to {what}: unixcan {self.path}: "
                                      f"{exc.strerror or exc}", exc.errno)
 
+    def request_echo(self) -> int:
+        """Ask the server for an echo: answered after every frame it had queued for this
+        client. Returns its token; :attr:`echoed` takes it when the answer is read."""
+        self._echo_token = self._echo_token % 0xFFFFFFFF + 1
+        self._write(_pack(CAN_ERR_FLAG, 8, ECHO + self._echo_token.to_bytes(4, "little")), None)
+        return self._echo_token
+
     # ------------------------------------------------------------------ receive
     def recv(self, timeout: float | None = None) -> can.Message | None:
         """Without filters (the 1 kHz loop's case) straight from the buffer and the socket,
@@ -329,6 +345,9 @@ class UnixCanBus(can.BusABC):
                 msg = self._parse()
                 if msg is not None:
                     return msg
+                if self._echo_read:  # the answer a caller waits for: back to it now
+                    self._echo_read = False
+                    return None
                 continue
             if not self._fill(timeout):
                 return None
@@ -356,6 +375,9 @@ class UnixCanBus(can.BusABC):
         self._pos = pos + RECORD_SIZE
         if raw & CAN_ERR_FLAG:
             self.control_records += 1
+            if data[:4] == ECHO:
+                self.echoed = int.from_bytes(data[4:8], "little")
+                self._echo_read = True
             return None
         if raw & CAN_EFF_FLAG:
             ext = True

@@ -57,6 +57,10 @@ _RECV_SLICE_S = 0.005
 #: A TPDO whose sample time is behind the last one taken (mod 65.536 ms) is a delayed one, if
 #: that last one came less than this ago (beyond, the u16 clock can no longer tell).
 _OLDER_WITHIN_NS = 30_000_000
+#: Lockstep: a window still without both TPDOs this long after its SYNC asks the bus for an
+#: echo. Far above the simulator's answer on a quiet machine (~0.2 ms), so that an echo is
+#: rare; a lost TPDO then costs this, not the window (loop.lockstep_sample_timeout_s).
+_ECHO_AFTER_NS = 2_000_000
 
 
 _BITS = tuple(int(frame_bits(n)) for n in range(9))
@@ -165,6 +169,8 @@ class Drives:
         # Counted per axis: the SYNCs sent since the one whose answer was taken last. In real
         # time the drain before each SYNC takes late TPDOs out instead.
         self._syncs_since: list[int] | None = [0, 0] if lockstep else None
+        #: lockstep over a bus that answers an echo after the frames it had queued (unixcan)
+        self._echo_bus: Any = bus if lockstep and hasattr(bus, "request_echo") else None
         self._encode_x, self._encode_y = (self._encoder(a, lay) for a, lay in enumerate(layouts))
         # frames only this host may send: one on these ids that arrives was sent by another
         # master (the loop never receives its own frames: socketcand and SocketCAN send a
@@ -192,6 +198,7 @@ class Drives:
         self.bits_received = 0
         self.malformed = 0
         self.late_tpdos = 0         # TPDOs that arrived after their cycle's sample window
+        self.echo_windows = 0       # lockstep windows the bus's echo ended (TPDOs not sent)
         self.duplicate_tpdos = 0
         self.send_errors = 0
         self.frames_dropped = 0     # frames lost to a transient send error (not sent)
@@ -403,31 +410,55 @@ class Drives:
 
     def receive_samples(self, until_ns: int) -> bool:
         """Start a cycle's sample window (call right after the SYNC): wait until both TPDOs
-        have arrived or ``until_ns``. Returns True if both came."""
+        have arrived or ``until_ns``. Returns True if both came. In lockstep over a bus with
+        an echo (unixcan), a window still open after :data:`_ECHO_AFTER_NS` asks for one:
+        the echo comes after every frame the simulator had for this host, so its answer
+        without the TPDOs ends the window then - a lost TPDO costs no wait."""
         fresh = self.fresh
         fresh[0] = fresh[1] = False
         recv = self._recv
         dispatch = self._dispatch
-        poll_end = _mono() + self.poll_ns if self.poll_ns else 0
+        now = _mono()
+        poll_end = now + self.poll_ns if self.poll_ns else 0
+        echo_bus = self._echo_bus
+        ask_at = until_ns if echo_bus is None else min(now + _ECHO_AFTER_NS, until_ns)
+        echo = 0  # the echo asked for this window (0: none yet; -1: it could not be sent)
         while True:
             now = _mono()
-            left = (until_ns - now) * 1e-9
-            if left <= 0.0:
-                if self._take_queued():
-                    return True
-                for axis in (0, 1):
-                    if self._untimed[axis] and not fresh[axis]:
-                        self._owed[axis] += 1
-                return False
+            if now >= until_ns:
+                return self._window_ended()
+            if now >= ask_at and not echo:
+                echo = self._request_echo(echo_bus)
+            left = ((until_ns if echo else ask_at) - now) * 1e-9
             # polling, the CPU stays with the loop and its caches warm for the step
             timeout = 0.0 if now < poll_end else (left if left < _RECV_SLICE_S else _RECV_SLICE_S)
             msg = recv(timeout)
             if msg is None:
+                if echo > 0 and echo_bus.echoed == echo:
+                    self.echo_windows += 1
+                    return self._window_ended()
                 if timeout and left > _RECV_SLICE_S and self.closed():
                     raise BusLost(CLOSED_BY_PEER)
                 continue
             if dispatch(msg, _mono()) and fresh[0] and fresh[1]:
                 return True
+
+    def _request_echo(self, bus: Any) -> int:
+        """The echo's token, or -1 if the bus would not take the request now (a full socket:
+        the window then runs its course)."""
+        try:
+            return int(bus.request_echo())
+        except (can.CanError, OSError):
+            return -1
+
+    def _window_ended(self) -> bool:
+        """The window is over: what is queued still counts; an untimed TPDO not here is owed."""
+        if self._take_queued():
+            return True
+        for axis in (0, 1):
+            if self._untimed[axis] and not self.fresh[axis]:
+                self._owed[axis] += 1
+        return False
 
     def _take_queued(self) -> bool:
         """At the window's end, what is already queued: a TPDO that came while this process
@@ -498,6 +529,7 @@ class Drives:
         return {"frames_sent": self.frames_sent, "frames_received": self.frames_received,
                 "frames_other": self.frames_other, "malformed": self.malformed,
                 "late_tpdos": self.late_tpdos, "duplicate_tpdos": self.duplicate_tpdos,
+                "echo_windows": self.echo_windows,
                 "send_errors": self.send_errors, "frames_dropped": self.frames_dropped,
                 "bits_sent": self.bits_sent, "bits_received": self.bits_received,
                 "foreign_own_id_frames": self.foreign_own_id_frames,

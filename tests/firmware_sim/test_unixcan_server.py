@@ -324,3 +324,24 @@ def test_what_a_client_sent_before_it_left_still_goes_on_the_bus():
     finally:
         hub.close()
         reactor.close()
+
+
+def test_an_echo_comes_after_every_frame_queued_for_the_client(sim_factory):
+    # lockstep, X's TPDO dropped at the 3rd SYNC: the echo asked right after that SYNC comes
+    # after Y's TPDO and tells the host that X's will not come (it never does)
+    path = f"@fwsim-test-{os.getpid()}-{time.monotonic_ns()}"
+    sim = sim_factory("--unixcan", path, "--lockstep", "--fault", "drop:frame=tpdo,axis=x,at=0.002")
+    uc = Raw(path)
+    uc.send(rec(0x000, b"\x01\x00"))  # NMT start all
+    for k in range(1, 5):
+        token = struct.pack("<I", 1000 + k)
+        uc.send(rec(0x080, bytes([k])) + RECORD.pack(ERR, 8, b"echo" + token))
+        seen = []
+        while not seen or seen[-1] != (ERR, b"echo" + token):
+            records = uc.records(1, timeout=HANG_S)
+            assert records, f"no echo after SYNC {k}: {seen}"
+            seen += [(raw, data[:dlc]) for raw, dlc, data in records if raw & 0x780 != 0x700]
+        ids = [raw for raw, _ in seen[:-1]]
+        assert ids == ([0x182] if k == 3 else [0x181, 0x182]), (k, seen)
+    sim.stop()
+    assert sim.stats["bus"]["unixcan"]["malformed"] == 0

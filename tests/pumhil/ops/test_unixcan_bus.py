@@ -170,6 +170,22 @@ def test_control_records_are_never_frames(server):
         bus.shutdown()
 
 
+def test_an_echo_request_and_its_answer(server):
+    bus = server.client()
+    try:
+        token = bus.request_echo()
+        assert server.read(16) == rec(0, b"echo" + struct.pack("<I", token), CAN_ERR_FLAG)
+        assert bus.echoed == 0
+        server.conn.sendall(rec(0x181, b"a") + rec(0, b"echo" + struct.pack("<I", token), CAN_ERR_FLAG))
+        assert bus.recv(1).arbitration_id == 0x181          # the frames before it first
+        t0 = time.monotonic()
+        assert bus.recv(5) is None                          # then the answer ends the wait
+        assert time.monotonic() - t0 < 1 and bus.echoed == token
+        assert bus.request_echo() == token + 1
+    finally:
+        bus.shutdown()
+
+
 def test_recv_0_reads_one_record_so_the_descriptor_stays_ready(server):
     """can.Notifier with an event loop waits on fileno() and calls recv(0) once per wake-up:
     frames must never hide in the client's buffer while the descriptor is quiet."""

@@ -373,7 +373,9 @@ def test_tpdo_lost_twice_continues(tmp_path):
     run = run_row(tmp_path, "tpdo-lost-twice")
     miss = np.nonzero(run.col("missing"))[0]
     assert len(miss) == 2 and miss[1] == miss[0] + 1
-    run.figures["detection"] = "both counted, in their cycles"
+    # over unixcan the simulator's echo ended both windows: a lost TPDO costs no wait
+    assert run.metrics["bus"]["echo_windows"] == 2
+    run.figures["detection"] = "both counted, in their cycles (each window ended by the bus's echo)"
     run.figures["detection_cycles"] = 1
     record_figures("tpdo-lost-twice", run.figures)
 
