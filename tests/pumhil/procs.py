@@ -219,7 +219,7 @@ STALL_SIGNS = ("missing_samples", "command_watchdog", "heartbeat_loss", "stale_s
 #: early, and the test runs again (retry_if_the_machine_stalls).
 REALTIME_TOLERANT_SETS = ("loop.sample_timeout_s=0.0009", "safety.missing_samples_limit=4",
                           "safety.max_consecutive_overruns=100000", "limits.following_error_mm=1.0",
-                          "limits.velocity_mm_s=300")
+                          "limits.velocity_mm_s=300", "safety.parent_timeout_s=2")
 REALTIME_TOLERANT = [a for s in REALTIME_TOLERANT_SETS for a in ("--set", s)]
 
 

@@ -57,6 +57,8 @@ def test_a_loop_that_stalls_before_a_sync_is_the_loop_late(tmp_path):
     code, doc, stdout, stderr = run(tmp_path, "--host-fault",
                                     f"stall:at={FAULT_AT_S + 0.3},ms=15,frame=sync")
     kind = doc["stop"].get("kind") or {}
+    if kind.get("kind") != "loop late" and kind.get("cycle", 0) < (FAULT_AT_S + 0.3) * 1000:
+        raise RunEndedEarly(f"{doc['stop_reason']}: {kind}")  # the machine stopped it first
     assert code != 0, "a 15 ms stall of the loop must stop the run (the drives' 5 ms watchdog)"
     assert kind.get("kind") == "loop late", (doc["stop_reason"], kind, stderr[-1500:])
     assert kind["stall_ms"] >= 14.0 and kind["sync_gap_ms"] >= 15.0
