@@ -14,7 +14,9 @@ cycle), so that nothing tune cannot know limits it:
 2. a grid over the gains ``pumhil tune`` and the stage file can set: the bandwidth, ks over
    w_c (``controllers.feedback.ks``), the friction rate and the a1/a0 rates of Gamma, every
    point on the true stage. Its best is a floor for gain tuning of this controller;
-3. for contrast, ``asmc_plus`` (issue 17: friction on the desired velocity, a delay-aware
+3. the other keys of the stage file that act on ASMC, one at a time from tune's gains: the
+   switching gain beta (and its boundary layer), k2 apart from k1, and the delay compensation;
+4. for contrast, ``asmc_plus`` (issue 17: friction on the desired velocity, a delay-aware
    feedforward...) with the identified model and tune's gains.
 
 Prints each figure and the best ratio against the target.
@@ -96,6 +98,26 @@ def gain_grid(model: list[str], experiment: str, axis: int) -> tuple[float, str,
     return best, best_label, n
 
 
+#: one key at a time from tune's gains (Y's; X keeps its own)
+OTHER_KEYS = (
+    ("beta_y 100 mm/s^2", ["controllers.feedback.beta={x: 0.001, y: 100}"]),
+    ("beta_y 500 mm/s^2", ["controllers.feedback.beta={x: 0.001, y: 500}"]),
+    ("beta_y 500, boundary layer 1 mm/s", ["controllers.feedback.beta={x: 0.001, y: 500}",
+                                           "controllers.asmc.boundary_layer=1"]),
+    ("k2_y 3000 1/s^2 (w_c: 352)", ["controllers.feedback.k2={x: 433.5, y: 3000}"]),
+    ("k2_y 30000 1/s^2", ["controllers.feedback.k2={x: 433.5, y: 30000}"]),
+    ("delay compensation 100 us", ["controllers.delay_compensation_s=0.0001"]),
+    ("delay compensation 300 us", ["controllers.delay_compensation_s=0.0003"]),
+)
+
+
+def other_keys(model: list[str], experiment: str, axis: int, paper_rms: float) -> None:
+    print("  other keys, one at a time from tune's gains:")
+    for label, sets in OTHER_KEYS:
+        _, rms = run(model + TUNED + sets, experiment, axis)
+        print(f"    {label:36s} {rms:6.3f}  ({rms / paper_rms:.3f} of the paper's)")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--experiment", default="circle-10hz")
@@ -117,6 +139,7 @@ def main() -> int:
         at, odd, rest = spectrum(r, axis, f0)
         print(f"  {label:32s} {rms:6.3f}  error power: {at:5.1%} at {f0:g} Hz, {odd:5.1%} at its "
               f"odd harmonics (3f and up), {rest:5.1%} elsewhere")
+    other_keys(model, args.experiment, axis, paper_rms)
     best, label, n = gain_grid(model, args.experiment, axis)
     ratio = best / paper_rms
     print(f"  best of {n} gain sets on the true stage: {best:.3f} ({label})")

@@ -26,6 +26,7 @@ import argparse
 import json
 import math
 import os
+import socket
 import statistics
 import struct
 import subprocess
@@ -113,6 +114,34 @@ def bench_send(n: int = 3000) -> None:
           f"mean of {n // 3}, best of 3 rounds):")
     for what, _ in cases:
         print(f"   {what:30s} {res[what]:6.2f} us")
+
+
+def bench_wakeup(n: int = 5000) -> float:
+    """The bare cost of a lockstep cycle's two hand-overs: a 16-byte record to a process
+    blocked in ``recv`` on a Unix socket and one back, Python on both ends; median, us."""
+    a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
+    pid = os.fork()
+    if pid == 0:  # the peer: echo every record, as fast as a simulator with no work
+        a.close()
+        try:
+            while d := b.recv(16):
+                b.send(d)
+        finally:
+            os._exit(0)
+    b.close()
+    rec = bytes(16)
+    ts = []
+    for _ in range(n + 200):
+        t0 = time.perf_counter_ns()
+        a.send(rec)
+        a.recv(16)
+        ts.append(time.perf_counter_ns() - t0)
+    a.close()
+    os.waitpid(pid, 0)
+    w = statistics.median(ts[200:]) / 1e3
+    print(f"0b. a record to a process blocked in recv and one back (Unix socket, Python both "
+          f"ends), median of {n}: {w:.1f} us")
+    return w
 
 
 # ---------------------------------------------------------------------------- 1. round trip
@@ -332,6 +361,7 @@ def main() -> int:
     print(f"bench_transport on {os.cpu_count()} CPUs, load average "
           f"{os.getloadavg()[0]:.2f} at the start")
     bench_send()
+    wake_us = bench_wakeup()
     bench_round_trip(args.syncs, args.blocks)
     if args.sets:
         print("lockstep runs with --set " + " --set ".join(args.sets))
@@ -357,8 +387,30 @@ def main() -> int:
     print("targets (medians of the runs):")
     for what, got, target, ok in checks:
         print(f"   {what:42s} {got:28s} target {target:9s} {'PASS' if ok else 'FAIL'}")
+    bounds(res, offline, wake_us)
     print(f"load average at the end {os.getloadavg()[0]:.2f}")
     return 0
+
+
+def bounds(res: dict[str, list[dict]], offline: float, wake_us: float) -> None:
+    """What the lockstep-speed targets ask of the simulator, from this run's medians: the host's
+    part of a cycle is all but "SYNC sent -> 1st TPDO in", which holds the simulator's work S,
+    the two hand-overs W (0b) and each transport's own cost on the simulator's side."""
+    def stage(t: str, k: str) -> float:
+        return statistics.median(r["stages"][k] for r in res[t])
+
+    first = "SYNC sent -> 1st TPDO in"
+    host = {t: stage(t, "cycle") - stage(t, first) for t in TRANSPORTS}
+    extra = stage("socketcand", first) - stage("unixcan", first)
+    best = (wake_us + extra + host["socketcand"]) / (wake_us + host["unixcan"])
+    need_s = (extra + host["socketcand"] - 2.5 * host["unixcan"]) / 1.5 - wake_us
+    cycle_max = 1e6 / (0.4 * offline * 1e3)
+    print(f"what the speed targets ask of the simulator (S: its work per cycle; W = {wake_us:.1f} us "
+          f"hand-overs; host per cycle {host['unixcan']:.1f} us on unixcan, "
+          f"{host['socketcand']:.1f} on socketcand; socketcand's text {extra:.1f} us more):")
+    print(f"   unixcan / socketcand speed, even at S = 0: {best:.2f} (target 2.5: S <= {need_s:.1f} us)")
+    print(f"   unixcan / offline >= 0.4: a cycle of {cycle_max:.1f} us or less, S <= "
+          f"{cycle_max - wake_us - host['unixcan']:.1f} us; now S + W = {stage('unixcan', first):.1f} us")
 
 
 if __name__ == "__main__":
