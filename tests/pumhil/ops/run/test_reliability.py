@@ -123,6 +123,11 @@ ROWS: dict[str, Row] = {
         ("--sim-fault", "bus_off:at=1.0,for=0.003"),
         "stop: missing samples; the disable goes out once the bus is back", 4,
         "missing_samples", "safe stop", sets=("loop.lockstep_sample_timeout_s=0.01",)),
+    "bus-off-lockstep": Row(
+        "bus refuses the host's frames for good (bus-off), on the lockstep clock",
+        ("--sim-fault", "bus_off:at=0.3"),
+        "stop: missing samples; the drives' command watchdog stops them (5 periods: a refused "
+        "SYNC's period still passes)", 4, "missing_samples", "safe stop", duration_s=0.8),
     "host-enobufs-once": Row(
         "one send fails with ENOBUFS (queue full)",
         ("--host-fault", "send_error:after=3000,frame=sync,error=enobufs"),
@@ -170,11 +175,9 @@ class Run:
         args = [EXP, "--sim", "--no-dashboard", "--no-report", "--out", str(out),
                 "--duration", str(row.duration_s), *row.args]
         if row.lockstep:
+            # the window stays the default's 0.5 s: over unixcan the simulator's echo ends the
+            # window of a TPDO it did not send, so a lost TPDO costs no wait
             args.append("--lockstep")
-        if row.lockstep:
-            # a missing sample costs this long in lockstep (default 0.5 s): shorter, but far
-            # beyond the simulator's answer even on this loaded machine
-            args += ["--set", "loop.lockstep_sample_timeout_s=0.25"]
         for s in row.sets:
             args += ["--set", s]
         self.p = pumhil("run", *args)
@@ -295,7 +298,9 @@ def check_not_driven_after_the_stop(run: Run) -> dict:
                 evidence += f", statusword 0x{tp[-1]:04X}"
         elif any(code == 0x8250 for _, code in emcy):
             t_wd = next(t for t, code in emcy if code == 0x8250)
-            evidence = f"its watchdog: EMCY 0x8250 {(t_wd - t_stop) / 1e6:.1f} ms after the stop"
+            # lockstep's stop time is on the simulated clock, the listener's on the wall's
+            evidence = ("its watchdog: EMCY 0x8250 after its last RPDO" if run.row.lockstep else
+                        f"its watchdog: EMCY 0x8250 {(t_wd - t_stop) / 1e6:.1f} ms after the stop")
         elif hb and hb[-1] in (0x00, 0x7F, 0x04):
             evidence = f"NMT {'pre-operational' if hb[-1] == 0x7F else hex(hb[-1])} (0 V)"
         else:
@@ -527,6 +532,20 @@ def test_brief_bus_off_stops_and_disables_when_the_bus_is_back(tmp_path):
     run.figures.update(detection=f"{cycles} cycles (missing samples)", detection_ms=ms,
                        detection_cycles=cycles)
     record_figures("bus-off-brief", run.figures)
+
+
+def test_bus_off_on_the_lockstep_clock_ends_on_the_drives_watchdog(tmp_path):
+    # the refused SYNCs' periods pass on the simulated stage: the drives' watchdog counts them
+    # and stops them 5 periods after the last RPDO, as the wall-clock one does in real time
+    run = run_row(tmp_path, "bus-off-lockstep")
+    ms, cycles = detection(run)
+    assert cycles == 3, cycles
+    for node in (1, 2):
+        assert any(cid == 0x080 + node and struct.unpack("<HBBi", d)[0] == 0x8250
+                   for _, cid, d in run.frames), f"node {node}: no command-watchdog EMCY"
+    run.figures.update(detection=f"{cycles} cycles (missing samples); both drives' watchdog "
+                                 f"EMCY", detection_cycles=cycles)
+    record_figures("bus-off-lockstep", run.figures)
 
 
 def test_one_enobufs_drops_one_frame_and_continues(tmp_path):
