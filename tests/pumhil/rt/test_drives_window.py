@@ -4,6 +4,7 @@ the host was not running is on time; only a TPDO not there at the window's end i
 from __future__ import annotations
 
 import can
+from can.interfaces.virtual import VirtualBus
 
 from pumhil.protocol.codec import encode_tpdo
 from pumhil.rt.drives import Drives, _mono
@@ -150,6 +151,49 @@ def test_in_lockstep_the_same_sample_again_is_left_to_the_stale_check():
             drive.send(_timed_tpdo(2, 1000))
             assert d.receive_samples(_mono() + 50_000_000) is True
         assert d.late_tpdos == 0 and d.sample_us == [1000, 1000]
+    finally:
+        drive.shutdown()
+        host.shutdown()
+
+
+class _EchoingBus(VirtualBus):
+    """python-can's virtual bus with unixcan's echo: answered once every frame queued before
+    the request has been read (as the simulator's server answers it)."""
+
+    def __init__(self, channel: str):
+        super().__init__(channel=channel, receive_own_messages=False)
+        self.echoed = 0
+        self.asked = 0
+
+    def request_echo(self) -> int:
+        self.asked += 1
+        return self.asked
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        m = super().recv(0)
+        if m is not None:
+            return m
+        if self.asked != self.echoed:
+            self.echoed = self.asked
+            return None
+        return super().recv(timeout)
+
+
+def test_in_lockstep_the_echo_ends_the_window_of_a_tpdo_that_was_not_sent():
+    host = _EchoingBus("window-echo")
+    drive = can.Bus(interface="virtual", channel="window-echo")
+    d = Drives(host, (1, 2), lockstep=True)
+    try:
+        d.send_sync(1)
+        drive.send(_timed_tpdo(1, 1000))               # Y's TPDO lost
+        # a 60 s window: only the echo's answer can end it now
+        assert d.receive_samples(_mono() + 60_000_000_000) is False
+        assert d.fresh == [True, False] and d.echo_windows == 1 and host.asked == 1
+        d.send_sync(2)
+        drive.send(_timed_tpdo(1, 2000))
+        drive.send(_timed_tpdo(2, 2000))
+        assert d.receive_samples(_mono() + 60_000_000_000) is True   # no echo asked
+        assert host.asked == 1 and d.sample_us == [2000, 2000]
     finally:
         drive.shutdown()
         host.shutdown()
