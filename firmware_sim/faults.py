@@ -574,7 +574,7 @@ class FaultInjector:
             self._skip = None
             return False
         cid = f.can_id
-        is_sync = cid == 0x080 and not f.extended and len(f.data) == 1
+        is_sync = _is_sync(f)
         if is_sync:
             self.n_sync += 1
             if self._delayed:
@@ -686,7 +686,7 @@ class FaultInjector:
 
     def _gone(self, f: Any) -> None:
         """A frame taken for good: a SYNC's period still passes on the stage (lockstep)."""
-        if f.can_id == 0x080 and not f.extended and len(f.data) == 1:
+        if _is_sync(f):
             self.stage.sync_lost()
 
     def _frame_selected(self, st: _State, t: float) -> bool:
@@ -898,3 +898,8 @@ def _is_client(src: Any) -> bool:
     """Whether ``src`` is a client of the bus's servers (the host: socketcand over TCP
     or unixcan), not a drive or the kernel link."""
     return isinstance(src, (Client, UnixClient))
+
+
+def _is_sync(f: Any) -> bool:
+    """A SYNC frame (with its counter byte, as the host sends it)."""
+    return f.can_id == 0x080 and not f.extended and len(f.data) == 1

@@ -166,9 +166,11 @@ class Drives:
         # Lockstep: the drives answer each SYNC with a sample one period after the one before,
         # so a TPDO older than the newest SYNC's answer is a late answer to an earlier SYNC (a
         # simulator that stalled past the window, a delay fault), never this cycle's sample.
-        # Counted per axis: the SYNCs sent since the one whose answer was taken last. In real
-        # time the drain before each SYNC takes late TPDOs out instead.
-        self._syncs_since: list[int] | None = [0, 0] if lockstep else None
+        # Counted per axis: the SYNCs sent since the one whose answer was taken last (in real
+        # time too; only lockstep judges by it: there the drain before each SYNC takes late
+        # TPDOs out instead).
+        self._lockstep = lockstep
+        self._syncs_since = [0, 0]
         #: lockstep over a bus that answers an echo after the frames it had queued (unixcan)
         self._echo_bus: Any = bus if lockstep and hasattr(bus, "request_echo") else None
         self._encode_x, self._encode_y = (self._encoder(a, lay) for a, lay in enumerate(layouts))
@@ -240,9 +242,10 @@ class Drives:
 
     def send_sync(self, counter: int) -> None:
         self._sync.data[0] = counter
-        if self._send(self._sync) and self._syncs_since is not None:
-            self._syncs_since[0] += 1
-            self._syncs_since[1] += 1
+        if self._send(self._sync):
+            since = self._syncs_since
+            since[0] += 1
+            since[1] += 1
         clock = self._sync_us
         clock[0] = (clock[0] + self._sample_period_us) & 0xFFFF
 
@@ -345,12 +348,15 @@ class Drives:
                         # that arrived in a later one's window - late, never used
                         self.late_tpdos += 1
                         return 0
-                    if self._syncs_since is not None and self._late_in_lockstep(axis, newer_us):
+                    # lockstep: newer than the last sample taken, but older than the answer
+                    # to the newest SYNC (a period per SYNC sent since) - an earlier SYNC's,
+                    # late. The same sample again (0) is stale, for the step to judge.
+                    if (self._lockstep and 0 < newer_us
+                            < self._syncs_since[axis] * self._sample_period_us < 0x8000):
                         self.late_tpdos += 1
                         return 0
                 self._have_sample[axis] = True
-                if self._syncs_since is not None:
-                    self._syncs_since[axis] = 0
+                self._syncs_since[axis] = 0
                 if self.fresh[axis]:
                     self.duplicate_tpdos += 1
                 self.fresh[axis] = True
@@ -374,14 +380,6 @@ class Drives:
         except FrameError:
             self.malformed += 1
         return 0
-
-    def _late_in_lockstep(self, axis: int, newer_us: int) -> bool:
-        """Newer than the last sample taken by ``newer_us``, but older than the answer to the
-        newest SYNC (a period per SYNC sent since): an earlier SYNC's, late. The same sample
-        again (0) is stale, for the step to judge."""
-        assert self._syncs_since is not None
-        due_us = self._syncs_since[axis] * self._sample_period_us
-        return 0 < newer_us < due_us < 0x8000
 
     def _other(self, msg: can.Message, t_ns: int) -> None:
         cid = msg.arbitration_id

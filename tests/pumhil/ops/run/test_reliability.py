@@ -412,8 +412,7 @@ def test_tpdo_delayed_counts_late_and_continues(tmp_path):
     assert run.metrics["timing"]["missing_sample_cycles"] == 1
     assert run.metrics["bus"]["late_tpdos"] == 1
     # the late sample was never used: the samples the controller saw only move forward
-    ok = run.col("missing") == 0
-    st = run.col("sample_time_x_us")[ok].astype(int)
+    _, st = _used_sample_times(run)
     assert (((np.diff(st) % 65536) - 1) < 0x7FFF).all()
     run.figures["detection"] = ("missing in its cycle, then counted late "
                                 f"({run.metrics['bus']['late_tpdos']} late TPDO)")
@@ -421,12 +420,16 @@ def test_tpdo_delayed_counts_late_and_continues(tmp_path):
     record_figures("tpdo-delayed", run.figures)
 
 
+def _used_sample_times(run: Run) -> tuple[np.ndarray, np.ndarray]:
+    """(cycle, X's sample time in us) of every cycle with fresh samples."""
+    ok = run.col("missing") == 0
+    return run.col("cycle")[ok].astype(int), run.col("sample_time_x_us")[ok].astype(int)
+
+
 def _each_sample_answers_its_cycle(run: Run) -> None:
     """In lockstep the drives sample one period a SYNC: the sample times the controller used
     keep one offset to the cycle number throughout (none a cycle behind after the fault)."""
-    ok = run.col("missing") == 0
-    st = run.col("sample_time_x_us")[ok].astype(int)
-    cycle = run.col("cycle")[ok].astype(int)
+    cycle, st = _used_sample_times(run)
     offsets = set(((st - cycle * 1000) % 65536)[1:].tolist())
     assert len(offsets) == 1, offsets
 
@@ -445,8 +448,7 @@ def test_a_lost_sync_is_one_missing_sample_and_time_goes_on(tmp_path):
     run = run_row(tmp_path, "sync-lost")
     assert run.metrics["timing"]["missing_sample_cycles"] == 1
     assert run.metrics["bus"]["late_tpdos"] == 0
-    ok = run.col("missing") == 0
-    st = run.col("sample_time_x_us")[ok].astype(int)
+    _, st = _used_sample_times(run)
     assert sorted(set((np.diff(st) % 65536).tolist())) == [1000, 2000]
     _each_sample_answers_its_cycle(run)
     run.figures["detection"] = "counted in its cycle (records.csv missing = 1)"
